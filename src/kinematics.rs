@@ -1,0 +1,340 @@
+//! The planar hyper-redundant chain that stands in for the actuator.
+//!
+//! Conventions (method.md §1): the base is clamped at the origin and the
+//! unactuated actuator lies along +y. `theta_i` is the **absolute** angle of
+//! link `i` from the +x axis, so the neutral chain has every `theta_i = π/2`.
+//! Millimetres and radians throughout.
+//!
+//! Everything here is pure arithmetic on a [`Chain`] and a slice of angles;
+//! no allocation happens in the hot functions ([`Chain::tip`],
+//! [`Chain::tip_and_jacobian_into`]) so that solvers can call them millions
+//! of times.
+
+use std::f64::consts::FRAC_PI_2;
+
+use nalgebra::{DMatrix, Vector2};
+
+use crate::error::InputError;
+
+/// Smallest number of links a chain may have: fewer cannot bend and reach.
+pub const MIN_LINKS: usize = 2;
+/// Largest number of links: beyond this the per-frame cost stops being
+/// interactive and nothing physical is gained.
+pub const MAX_LINKS: usize = 256;
+/// The paper's discretisation.
+pub const DEFAULT_LINKS: usize = 16;
+/// The paper's actuator length (20 × 3 × 0.17 mm PPy tri-layer).
+pub const DEFAULT_LENGTH_MM: f64 = 20.0;
+
+/// A point or vector in the bending plane, millimetres.
+pub type Point = Vector2<f64>;
+
+/// The neutral (straight) angle of every link: along +y.
+pub const NEUTRAL_ANGLE: f64 = FRAC_PI_2;
+
+/// A planar chain of rigid links clamped at the origin.
+///
+/// Link lengths are validated once at construction so every kinematic
+/// function can assume a well-formed chain.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Chain {
+    lengths_mm: Vec<f64>,
+    /// Arc length at the far end of each link: `s_i = l_1 + … + l_i`.
+    cumulative_mm: Vec<f64>,
+}
+
+impl Chain {
+    /// A chain of `links` equal links whose lengths sum to `length_mm`.
+    pub fn uniform(links: usize, length_mm: f64) -> Result<Self, InputError> {
+        check_link_count(links)?;
+        if !(length_mm.is_finite() && length_mm > 0.0) {
+            return Err(InputError::invalid(
+                "length_mm",
+                format!("must be a positive finite number of millimetres, got {length_mm}"),
+            ));
+        }
+        Self::from_lengths(vec![length_mm / links as f64; links])
+    }
+
+    /// A chain with the given link lengths (mm), base to tip.
+    pub fn from_lengths(lengths_mm: Vec<f64>) -> Result<Self, InputError> {
+        check_link_count(lengths_mm.len())?;
+        if let Some((i, l)) = lengths_mm
+            .iter()
+            .enumerate()
+            .find(|(_, l)| !(l.is_finite() && **l > 0.0))
+        {
+            return Err(InputError::invalid(
+                format!("link_lengths_mm[{i}]"),
+                format!("must be a positive finite length, got {l}"),
+            ));
+        }
+        let cumulative_mm = lengths_mm
+            .iter()
+            .scan(0.0, |s, l| {
+                *s += l;
+                Some(*s)
+            })
+            .collect();
+        Ok(Self {
+            lengths_mm,
+            cumulative_mm,
+        })
+    }
+
+    /// Number of links `n`.
+    pub fn links(&self) -> usize {
+        self.lengths_mm.len()
+    }
+
+    /// Link lengths, base to tip (mm).
+    pub fn lengths_mm(&self) -> &[f64] {
+        &self.lengths_mm
+    }
+
+    /// Total length `L` (mm).
+    pub fn length_mm(&self) -> f64 {
+        *self.cumulative_mm.last().expect("a chain has at least two links")
+    }
+
+    /// Arc length at the far end of each link (mm); the last entry is `L`.
+    pub fn cumulative_mm(&self) -> &[f64] {
+        &self.cumulative_mm
+    }
+
+    /// Arc length of joint `i` (0-based; joint 0 is the clamp at s = 0).
+    pub fn joint_arc_mm(&self, joint: usize) -> f64 {
+        if joint == 0 {
+            0.0
+        } else {
+            self.cumulative_mm[joint - 1]
+        }
+    }
+
+    /// The neutral, straight chain.
+    pub fn neutral(&self) -> Vec<f64> {
+        vec![NEUTRAL_ANGLE; self.links()]
+    }
+
+    /// The tip of the chain for absolute angles `theta`.
+    pub fn tip(&self, theta: &[f64]) -> Point {
+        debug_assert_eq!(theta.len(), self.links());
+        let (mut x, mut y) = (0.0, 0.0);
+        for (l, t) in self.lengths_mm.iter().zip(theta) {
+            let (s, c) = t.sin_cos();
+            x += l * c;
+            y += l * s;
+        }
+        Point::new(x, y)
+    }
+
+    /// All `n + 1` joint points, from the clamp (origin) to the tip.
+    pub fn joints(&self, theta: &[f64]) -> Vec<Point> {
+        let mut points = Vec::with_capacity(self.links() + 1);
+        let mut p = Point::zeros();
+        points.push(p);
+        for (l, t) in self.lengths_mm.iter().zip(theta) {
+            p += *l * Point::new(t.cos(), t.sin());
+            points.push(p);
+        }
+        points
+    }
+
+    /// The tip and its Jacobian `∂tip/∂theta` (2 × n) written into
+    /// `jac`, which the caller owns so that no allocation happens per call.
+    ///
+    /// Column `i` is `l_i (−sin θ_i, cos θ_i)` (method.md §1).
+    pub fn tip_and_jacobian_into(&self, theta: &[f64], jac: &mut DMatrix<f64>) -> Point {
+        debug_assert_eq!(jac.shape(), (2, self.links()));
+        let (mut x, mut y) = (0.0, 0.0);
+        for (i, (l, t)) in self.lengths_mm.iter().zip(theta).enumerate() {
+            let (s, c) = t.sin_cos();
+            x += l * c;
+            y += l * s;
+            jac[(0, i)] = -l * s;
+            jac[(1, i)] = l * c;
+        }
+        Point::new(x, y)
+    }
+
+    /// The tip Jacobian (2 × n).
+    pub fn jacobian(&self, theta: &[f64]) -> DMatrix<f64> {
+        let mut jac = DMatrix::zeros(2, self.links());
+        self.tip_and_jacobian_into(theta, &mut jac);
+        jac
+    }
+
+    /// The point of the backbone at arc length `s_mm` (clamped to `[0, L]`),
+    /// interpolating linearly along the link that contains it.
+    pub fn backbone_at(&self, theta: &[f64], s_mm: f64) -> Point {
+        let s = s_mm.clamp(0.0, self.length_mm());
+        let mut p = Point::zeros();
+        let mut start = 0.0;
+        for (l, t) in self.lengths_mm.iter().zip(theta) {
+            let along = (s - start).min(*l);
+            p += along * Point::new(t.cos(), t.sin());
+            if s <= start + l {
+                break;
+            }
+            start += l;
+        }
+        p
+    }
+
+    /// The backbone sampled at each arc length of `s_mm`.
+    pub fn backbone(&self, theta: &[f64], s_mm: &[f64]) -> Vec<Point> {
+        s_mm.iter().map(|s| self.backbone_at(theta, *s)).collect()
+    }
+
+    /// The Frenet frame of each link: unit tangent `(cos θ, sin θ)` and unit
+    /// normal, the tangent turned +90° (towards the centre of a
+    /// counter-clockwise bend). In the plane the binormal is ±z and the
+    /// torsion is zero (paper eqs. 5-10).
+    pub fn frenet_frames(&self, theta: &[f64]) -> Vec<FrenetFrame> {
+        theta
+            .iter()
+            .map(|t| {
+                let tangent = Point::new(t.cos(), t.sin());
+                FrenetFrame {
+                    tangent,
+                    normal: Point::new(-tangent.y, tangent.x),
+                }
+            })
+            .collect()
+    }
+
+    /// Deflection of each link from neutral: `d_i = θ_i − π/2` (rad).
+    pub fn deflections(&self, theta: &[f64]) -> Vec<f64> {
+        theta.iter().map(|t| t - NEUTRAL_ANGLE).collect()
+    }
+
+    /// Relative joint angles: `q_1 = θ_1 − π/2` at the clamp and
+    /// `q_i = θ_i − θ_{i−1}` (rad).
+    pub fn joint_angles(&self, theta: &[f64]) -> Vec<f64> {
+        joint_angles(theta)
+    }
+
+    /// Discrete curvature at each inner joint `i = 2..n` (1/mm):
+    /// `q_i` divided by the mean of the two adjacent link lengths.
+    /// Positive is counter-clockwise (bending towards −x from neutral).
+    pub fn curvature(&self, theta: &[f64]) -> Vec<f64> {
+        (1..self.links())
+            .map(|i| {
+                let mean = 0.5 * (self.lengths_mm[i - 1] + self.lengths_mm[i]);
+                (theta[i] - theta[i - 1]) / mean
+            })
+            .collect()
+    }
+
+    /// The "joint arm" `m_i` of each joint: the stretch of backbone a joint's
+    /// rotation stands for. Half the first link at the clamp, the mean of
+    /// the two adjacent links at inner joints. `q_i = κ_i m_i`.
+    pub fn joint_arms_mm(&self) -> Vec<f64> {
+        (0..self.links())
+            .map(|i| {
+                if i == 0 {
+                    0.5 * self.lengths_mm[0]
+                } else {
+                    0.5 * (self.lengths_mm[i - 1] + self.lengths_mm[i])
+                }
+            })
+            .collect()
+    }
+}
+
+/// Relative joint angles of absolute angles `theta` (see [`Chain::joint_angles`]).
+pub fn joint_angles(theta: &[f64]) -> Vec<f64> {
+    let mut prev = NEUTRAL_ANGLE;
+    theta
+        .iter()
+        .map(|t| {
+            let q = t - prev;
+            prev = *t;
+            q
+        })
+        .collect()
+}
+
+/// Unit tangent and normal of one link.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrenetFrame {
+    /// Along the link, from its base joint to its far joint.
+    pub tangent: Point,
+    /// The tangent turned +90°.
+    pub normal: Point,
+}
+
+fn check_link_count(links: usize) -> Result<(), InputError> {
+    if (MIN_LINKS..=MAX_LINKS).contains(&links) {
+        Ok(())
+    } else {
+        Err(InputError::invalid(
+            "links",
+            format!("must be between {MIN_LINKS} and {MAX_LINKS}, got {links}"),
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn neutral_chain_points_up() {
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let tip = chain.tip(&chain.neutral());
+        assert!((tip - Point::new(0.0, 20.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn quarter_turn_arc_closes_on_known_point() {
+        // Links turning by a constant angle lie on a circle: a 2-link chain
+        // at 0 and −π/2 reaches (l, −l)... check a simple L shape instead.
+        let chain = Chain::from_lengths(vec![3.0, 4.0]).unwrap();
+        let tip = chain.tip(&[NEUTRAL_ANGLE, 0.0]);
+        assert!((tip - Point::new(4.0, 3.0)).norm() < 1e-12);
+        let joints = chain.joints(&[NEUTRAL_ANGLE, 0.0]);
+        assert_eq!(joints.len(), 3);
+        assert!((joints[1] - Point::new(0.0, 3.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn backbone_interpolates_along_links() {
+        let chain = Chain::from_lengths(vec![3.0, 4.0]).unwrap();
+        let theta = [NEUTRAL_ANGLE, 0.0];
+        assert!((chain.backbone_at(&theta, 0.0)).norm() < 1e-12);
+        assert!((chain.backbone_at(&theta, 1.5) - Point::new(0.0, 1.5)).norm() < 1e-12);
+        assert!((chain.backbone_at(&theta, 5.0) - Point::new(2.0, 3.0)).norm() < 1e-12);
+        assert!((chain.backbone_at(&theta, 99.0) - Point::new(4.0, 3.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn derived_angles_follow_the_conventions() {
+        let chain = Chain::uniform(3, 3.0).unwrap();
+        let theta = [1.5, 1.2, 0.7];
+        let q = chain.joint_angles(&theta);
+        assert!((q[0] - (1.5 - NEUTRAL_ANGLE)).abs() < 1e-15);
+        assert!((q[1] + 0.3).abs() < 1e-15);
+        assert!((q[2] + 0.5).abs() < 1e-15);
+        let kappa = chain.curvature(&theta);
+        assert_eq!(kappa.len(), 2);
+        assert!((kappa[1] + 0.5).abs() < 1e-15);
+        let frames = chain.frenet_frames(&theta);
+        assert!((frames[0].tangent.dot(&frames[0].normal)).abs() < 1e-15);
+        assert!((frames[2].normal.perp(&frames[2].tangent) + 1.0).abs() < 1e-15);
+    }
+
+    #[test]
+    fn bad_geometry_is_refused_with_the_field_named() {
+        let e = Chain::uniform(1, 20.0).unwrap_err();
+        assert!(e.to_string().contains("links"), "{e}");
+        let e = Chain::uniform(300, 20.0).unwrap_err();
+        assert!(e.to_string().contains("links"), "{e}");
+        let e = Chain::uniform(16, 0.0).unwrap_err();
+        assert!(e.to_string().contains("length_mm"), "{e}");
+        let e = Chain::uniform(16, f64::NAN).unwrap_err();
+        assert!(e.to_string().contains("length_mm"), "{e}");
+        let e = Chain::from_lengths(vec![1.0, -2.0]).unwrap_err();
+        assert!(e.to_string().contains("link_lengths_mm[1]"), "{e}");
+    }
+}

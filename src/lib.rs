@@ -1,0 +1,31 @@
+//! # eapshape
+//!
+//! The whole shape of a bending soft actuator at every instant, from nothing
+//! more than where its tip was.
+//!
+//! An electroactive-polymer actuator is modelled as a planar hyper-redundant
+//! chain ([`kinematics::Chain`], 16 links by default) and each frame of a
+//! measured tip track ([`track::TipTrack`]) is turned into a whole shape by
+//! constrained inverse kinematics ([`solver`], AngleOPT and the paper's
+//! baselines). [`rates`] adds angular velocities and accelerations,
+//! [`metrics`] the paper's accuracy measures, and [`report`] assembles the
+//! document the CLI prints.
+//!
+//! The numerical modules are pure: no I/O, no async, no global state.
+//! Units: millimetres, seconds, radians. Angles are absolute from +x; the
+//! neutral actuator lies along +y.
+
+pub mod cli;
+pub mod error;
+pub mod kinematics;
+pub mod metrics;
+pub mod rates;
+pub mod report;
+pub mod solver;
+pub mod track;
+
+pub use error::InputError;
+pub use kinematics::{Chain, Point};
+pub use report::ShapeReport;
+pub use solver::{FrameSolution, FrameStatus, Method, SolveOptions, TrackSolver};
+pub use track::TipTrack;

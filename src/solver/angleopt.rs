@@ -1,0 +1,653 @@
+//! AngleOPT: the paper's constrained inverse kinematics (eqs. 12 and 18),
+//! made unique and reproducible.
+//!
+//! # The problem solved per frame
+//!
+//! ```text
+//! minimise   E(θ) = ½ ‖G θ − h‖² + ½ μ ‖θ − θ_prev‖²
+//! subject to ‖tip(θ) − X_k‖ ≤ τ            (τ = 0: the tip exactly)
+//!            the constraints of `constraints` (bounds, one direction,
+//!            monotone deflection, adaptive bounds, user rows A θ ≤ b)
+//! ```
+//!
+//! The paper minimises only the tip error, which leaves n − 2 directions of
+//! the shape to the solver's path. We add the documented smoothness `E`:
+//!
+//! - **smoothness** `½ ‖G θ − h‖²` is the discrete bending-energy-like
+//!   integral `½ L⁵ ∫ (d²κ/ds²)² ds`: `G θ − h` holds the second divided
+//!   differences of the joint curvatures `κ_i = q_i / m_i` over the joints'
+//!   arc positions, each row weighted by the square root of the stretch of
+//!   backbone it stands for (relative to L) and scaled by `L³` to be
+//!   dimensionless. Its zero
+//!   set is every shape whose curvature varies *linearly* along the length:
+//!   the constant-curvature arc, the small-deflection tip-loaded
+//!   cantilever, and a linearly tapered actuation all cost nothing. With the
+//!   tip fixed (2 equations) this 2-parameter family pins the shape, so the
+//!   solution is unique for every target it reaches;
+//! - **temporal** `½ μ ‖θ − θ_prev‖²` prefers the shape closest to the
+//!   previous frame. It matters only where the tip is not matched exactly
+//!   or the constraints bind; by default μ = 0, or 1 with a tip tolerance.
+//!
+//! # The noise-aware setting
+//!
+//! A tracked tip carries noise (about 0.05 mm from video). Near the neutral
+//! pose the tip's y moves only to second order with the bend, so the
+//! curvature *gradient* is poorly determined by the tip: matched exactly,
+//! the noise becomes a hooked or flattened tip. With a tip tolerance τ the
+//! tip may sit anywhere within τ of the measurement, and the temporal term
+//! (μ = 1 unless set) keeps the poorly determined part of the shape where
+//! the previous frames put it, while a small tip weight ε still pulls the
+//! tip towards the measurement inside the tolerance. Measured on the test
+//! suite's noisy tracks (σ = 0.05 mm, τ = 0.05 mm) this cuts the backbone
+//! error by 23-47 % on arcs, a tip-loaded elastica and the shipped
+//! simulation; on a fast-moving, non-linearly curved elastica it costs 5 %
+//! (the temporal prior lags).
+//!
+//! # Two paths, one answer
+//!
+//! *Fast path* (τ = 0, μ = 0): the minimiser of `E` is
+//! the member of the linear-curvature family that reaches the tip, found by
+//! a 2 × 2 Newton iteration warm-started from the previous frame (or, from
+//! a straight previous frame, from the constant-curvature arc through the
+//! target: the straight chain is singular). If that shape satisfies every
+//! constraint it *is* the solution (E = 0 is the global minimum).
+//!
+//! *General path* (otherwise, or when the fast candidate violates a
+//! constraint): SQP with a trust region. Each step solves, with Clarabel,
+//!
+//! ```text
+//! minimise  ∇Eᵀδ + ½ δᵀ (∇²E + Λ) δ + ρ t + ½ ε ‖r − J δ‖²
+//! subject to ‖r − J δ‖ ≤ τ + t,  t ≥ 0,  C (θ + δ) ≤ d,  |δ_i| ≤ Δ
+//! ```
+//!
+//! with `r` the tip error, `J` the tip Jacobian and `Λ` the (diagonal,
+//! clipped to ≥ 0) curvature of the tip condition weighted by the previous
+//! subproblem's multipliers. Steps are accepted on the exact-penalty merit
+//! `E + ρ max(0, ‖r‖ − τ) + ½ ε ‖r‖²` by the usual trust-region ratio test,
+//! with a second-order correction (a minimum-norm step back onto the tip
+//! condition, under the same constraints) against the Maratos effect. The
+//! second-order-cone
+//! row is an exact penalty on the tip condition: for reachable targets the
+//! step reaches the tip, and for unreachable ones the iteration settles on
+//! the feasible shape whose tip is closest (up to the tiny weight of `E`
+//! against `ρ`), which is what the frame reports, with status
+//! `unreachable`. The linear constraints are kept at every iterate, so the
+//! answer satisfies them to the QP tolerance (about 1e-11 rad).
+
+use nalgebra::{DMatrix, DVector, Vector2};
+use serde::{Deserialize, Serialize};
+
+use super::family::CurvatureFamily;
+use super::constraints::{self, BendDirection, ConstraintOptions, FrameConstraints};
+use super::qp::{self, Cone, Outcome};
+use super::{FrameSolution, FrameStatus, REACHED_MM};
+use crate::error::InputError;
+use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
+
+/// Exact-penalty weight ρ of the tip condition (per mm). Far above any
+/// multiplier the smoothness term produces on the actuators we model, so
+/// reachable tips are met exactly.
+const TIP_PENALTY: f64 = 1e4;
+/// Largest violation the fast path accepts before handing over (rad).
+const FAST_PATH_SLACK: f64 = 1e-12;
+
+/// AngleOPT's options.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AngleOptOptions {
+    /// The constraint set (physical, bounds, adaptive, user rows).
+    #[serde(flatten)]
+    pub constraints: ConstraintOptions,
+    /// Tip tolerance τ (mm): the noise-aware setting. 0 (default) matches
+    /// the tip exactly; a value near the tracking noise (e.g. 0.05 mm)
+    /// lets the shape stay smooth and admissible where an exact match
+    /// would have to bend the noise into it.
+    pub tip_tolerance_mm: f64,
+    /// Temporal weight μ (1/rad², relative to the dimensionless
+    /// smoothness): pulls each frame towards the previous shape. `null`
+    /// (default) means 1 with a tip tolerance, else 0.
+    pub temporal_weight: Option<f64>,
+    /// Tip weight ε (1/mm²): inside the tip tolerance, how strongly the
+    /// tip is still pulled towards the measurement.
+    pub tip_weight: f64,
+    /// SQP iteration limit per frame.
+    pub max_iterations: u32,
+    /// Use the fast path when it applies. Off forces the general SQP for
+    /// every frame (slower; the answers agree, which the tests check).
+    pub fast_path: bool,
+}
+
+impl Default for AngleOptOptions {
+    fn default() -> Self {
+        Self {
+            constraints: ConstraintOptions::default(),
+            tip_tolerance_mm: 0.0,
+            temporal_weight: None,
+            tip_weight: 1e-2,
+            max_iterations: 100,
+            fast_path: true,
+        }
+    }
+}
+
+impl AngleOptOptions {
+    /// Checks the options against a chain.
+    pub fn validate(&self, chain: &Chain) -> Result<(), InputError> {
+        if !(self.tip_tolerance_mm.is_finite() && self.tip_tolerance_mm >= 0.0) {
+            return Err(InputError::invalid(
+                "tip_tolerance_mm",
+                format!("must be finite and ≥ 0, got {}", self.tip_tolerance_mm),
+            ));
+        }
+        if let Some(mu) = self.temporal_weight {
+            if !(mu.is_finite() && mu >= 0.0) {
+                return Err(InputError::invalid(
+                    "temporal_weight",
+                    format!("must be finite and ≥ 0, got {mu}"),
+                ));
+            }
+        }
+        if !(self.tip_weight.is_finite() && self.tip_weight >= 0.0) {
+            return Err(InputError::invalid(
+                "tip_weight",
+                format!("must be finite and ≥ 0, got {}", self.tip_weight),
+            ));
+        }
+        if self.max_iterations == 0 {
+            return Err(InputError::invalid("max_iterations", "must be at least 1"));
+        }
+        self.constraints.validate(chain.links())
+    }
+
+    /// The temporal weight in force (see [`Self::temporal_weight`]).
+    pub fn effective_temporal_weight(&self) -> f64 {
+        self.temporal_weight
+            .unwrap_or(if self.tip_tolerance_mm > 0.0 { 1.0 } else { 0.0 })
+    }
+}
+
+/// The smoothness term `½ ‖G θ − h‖²` of the module docs.
+#[derive(Debug, Clone)]
+struct Smoothness {
+    g: DMatrix<f64>,
+    h: DVector<f64>,
+    gtg: DMatrix<f64>,
+}
+
+impl Smoothness {
+    fn new(chain: &Chain) -> Self {
+        let n = chain.links();
+        let length = chain.length_mm();
+        let arms = chain.joint_arms_mm();
+        // κ = K θ − k0 with K bidiagonal: κ_i = (θ_i − θ_{i−1}) / m_i, θ_0 = π/2.
+        let mut k = DMatrix::zeros(n, n);
+        let mut k0 = DVector::zeros(n);
+        for i in 0..n {
+            k[(i, i)] = 1.0 / arms[i];
+            if i == 0 {
+                k0[0] = NEUTRAL_ANGLE / arms[0];
+            } else {
+                k[(i, i - 1)] = -1.0 / arms[i];
+            }
+        }
+        let sigma = |j: usize| chain.joint_arc_mm(j);
+        let rows = n.saturating_sub(2);
+        let mut d = DMatrix::zeros(rows, n);
+        // Second divided differences over the joint positions σ_j.
+        for r in 0..rows {
+            let j = r + 1;
+            let (h1, h2) = (sigma(j) - sigma(j - 1), sigma(j + 1) - sigma(j));
+            let weight = length.powi(3) * ((h1 + h2) / (2.0 * length)).sqrt();
+            d[(r, j - 1)] = weight * 2.0 / (h1 * (h1 + h2));
+            d[(r, j)] = -weight * 2.0 / (h1 * h2);
+            d[(r, j + 1)] = weight * 2.0 / (h2 * (h1 + h2));
+        }
+        let g = &d * &k;
+        let h = &d * &k0;
+        let gtg = g.transpose() * &g;
+        Self { g, h, gtg }
+    }
+
+    fn residual(&self, theta: &DVector<f64>) -> DVector<f64> {
+        &self.g * theta - &self.h
+    }
+}
+
+/// What AngleOPT remembers from the previous frame.
+#[derive(Debug, Clone)]
+struct Previous {
+    t_s: f64,
+    theta: Vec<f64>,
+    family: Option<Vector2<f64>>,
+}
+
+/// AngleOPT over one track; create with [`AngleOpt::new`], then call
+/// [`AngleOpt::solve_frame`] frame by frame in time order.
+#[derive(Debug, Clone)]
+pub struct AngleOpt {
+    chain: Chain,
+    options: AngleOptOptions,
+    family: CurvatureFamily,
+    smoothness: Smoothness,
+    user_rows: Option<(DMatrix<f64>, Vec<f64>)>,
+    previous: Option<Previous>,
+    last_sign: f64,
+}
+
+impl AngleOpt {
+    /// Validates the options, checks that some shape satisfies the static
+    /// constraints, and prepares the per-chain operators.
+    pub fn new(chain: &Chain, options: &AngleOptOptions) -> Result<Self, InputError> {
+        options.validate(chain)?;
+        let user_rows = constraints::user_rows(&options.constraints);
+        let signs: &[f64] = match options.constraints.bend {
+            BendDirection::Auto => &[-1.0, 1.0],
+            BendDirection::Clockwise => &[-1.0],
+            BendDirection::CounterClockwise => &[1.0],
+        };
+        let feasible = signs.iter().any(|&sign| {
+            let set = FrameConstraints::for_frame(
+                chain,
+                &options.constraints,
+                sign,
+                None,
+                user_rows.as_ref(),
+            );
+            if set.box_is_empty().is_some() {
+                return false;
+            }
+            let (rows, rhs) = set.as_rows();
+            qp::feasible(chain.links(), &rows, &rhs)
+        });
+        if !feasible {
+            return Err(InputError::invalid(
+                "constraints",
+                "the constraint set is infeasible: no shape satisfies the bounds, the physical \
+                 constraints and the linear rows together",
+            ));
+        }
+        Ok(Self {
+            chain: chain.clone(),
+            options: options.clone(),
+            family: CurvatureFamily::new(chain),
+            smoothness: Smoothness::new(chain),
+            user_rows,
+            previous: None,
+            last_sign: -1.0,
+        })
+    }
+
+    /// The constraint set frame `t_s` was (or would be) solved under, for a
+    /// given target; lets callers and tests check what was enforced.
+    pub fn constraints_for(&self, t_s: f64, target: Point) -> FrameConstraints {
+        let sign = self.sign_for(target);
+        let previous = self
+            .previous
+            .as_ref()
+            .map(|p| (p.theta.as_slice(), t_s - p.t_s));
+        FrameConstraints::for_frame(
+            &self.chain,
+            &self.options.constraints,
+            sign,
+            previous,
+            self.user_rows.as_ref(),
+        )
+    }
+
+    fn sign_for(&self, target: Point) -> f64 {
+        match self.options.constraints.bend {
+            BendDirection::Clockwise => -1.0,
+            BendDirection::CounterClockwise => 1.0,
+            BendDirection::Auto if target.x > 0.0 => -1.0,
+            BendDirection::Auto if target.x < 0.0 => 1.0,
+            BendDirection::Auto => self.last_sign,
+        }
+    }
+
+    /// Solves one frame.
+    pub fn solve_frame(&mut self, t_s: f64, target: Point) -> FrameSolution {
+        let set = self.constraints_for(t_s, target);
+        self.last_sign = set.sign;
+        let fast_applies = self.options.fast_path
+            && self.options.tip_tolerance_mm == 0.0
+            && self.options.effective_temporal_weight() == 0.0;
+
+        // The linear-curvature candidate: the answer itself when it is
+        // admissible, else the general path's start.
+        let warm = self
+            .previous
+            .as_ref()
+            .and_then(|p| p.family)
+            .filter(|p| p.norm() * self.chain.length_mm() > 1e-9);
+        let arc = CurvatureFamily::arc_start(&self.chain, target);
+        let budget = 50;
+        let candidate = warm
+            .and_then(|w| self.family.reach(&self.chain, target, w, budget))
+            .or_else(|| self.family.reach(&self.chain, target, arc, budget));
+
+        let mut theta = vec![0.0; self.chain.links()];
+        if let Some((p, iterations)) = candidate {
+            self.family.angles_into(p, &mut theta);
+            if fast_applies && set.violation(&theta) <= FAST_PATH_SLACK {
+                return self.finish(t_s, theta, Some(p), target, iterations + 1, FrameStatus::Ok);
+            }
+        } else {
+            let start = self
+                .previous
+                .as_ref()
+                .map(|p| p.theta.clone())
+                .unwrap_or_else(|| {
+                    let mut t = vec![0.0; self.chain.links()];
+                    self.family.angles_into(arc, &mut t);
+                    t
+                });
+            theta = start;
+        }
+
+        let outcome = self.sqp(target, theta, &set);
+        let status = match outcome.state {
+            SqpState::Converged if outcome.residual <= self.options.tip_tolerance_mm + REACHED_MM => {
+                FrameStatus::Ok
+            }
+            SqpState::Converged | SqpState::Infeasible => FrameStatus::Unreachable,
+            SqpState::IterationLimit => FrameStatus::NotConverged,
+        };
+        self.finish(t_s, outcome.theta, None, target, outcome.iterations, status)
+    }
+
+    fn finish(
+        &mut self,
+        t_s: f64,
+        theta: Vec<f64>,
+        family: Option<Vector2<f64>>,
+        target: Point,
+        iterations: u32,
+        status: FrameStatus,
+    ) -> FrameSolution {
+        self.previous = Some(Previous {
+            t_s,
+            theta: theta.clone(),
+            family,
+        });
+        FrameSolution::new(&self.chain, theta, target, iterations, status)
+    }
+
+    /// The general path: SQP with a trust region and an exact SOC penalty.
+    fn sqp(&self, target: Point, start: Vec<f64>, set: &FrameConstraints) -> SqpOutcome {
+        let n = self.chain.links();
+        let mu = self.options.effective_temporal_weight();
+        let reference: Option<DVector<f64>> = self
+            .previous
+            .as_ref()
+            .filter(|_| mu > 0.0)
+            .map(|p| DVector::from_column_slice(&p.theta));
+        let mut hessian = self.smoothness.gtg.clone();
+        if reference.is_some() {
+            for i in 0..n {
+                hessian[(i, i)] += mu;
+            }
+        }
+        let problem = Subproblem {
+            chain: &self.chain,
+            target,
+            tau: self.options.tip_tolerance_mm,
+            tip_weight: self.options.tip_weight,
+            rows: set.as_rows(),
+        };
+        let energy = |theta: &DVector<f64>| -> (f64, DVector<f64>) {
+            let s = self.smoothness.residual(theta);
+            let mut e = 0.5 * s.norm_squared();
+            let mut grad = self.smoothness.g.transpose() * s;
+            if let Some(r) = &reference {
+                let d = theta - r;
+                e += 0.5 * mu * d.norm_squared();
+                grad += d * mu;
+            }
+            (e, grad)
+        };
+
+        let mut theta = DVector::from_vec(start);
+        // The first step may move far: it projects the start onto the
+        // constraints. Later steps are held to the trust region.
+        let mut projected = set.violation(theta.as_slice()) <= 1e-9;
+        let mut radius = if projected { 0.5 } else { 2.0 * std::f64::consts::PI };
+        let mut multipliers = Point::zeros();
+        let mut iterations = 0;
+        loop {
+            if iterations >= self.options.max_iterations {
+                return self.outcome(theta, target, SqpState::IterationLimit, iterations);
+            }
+            iterations += 1;
+            let lin = problem.linearise(&theta);
+            let (e, grad) = energy(&theta);
+            let phi = problem.merit(e, lin.residual.norm());
+            // Λ: the tip condition's curvature, weighted by its multipliers.
+            let mut model_hessian = hessian.clone();
+            for (i, (l, t)) in self.chain.lengths_mm().iter().zip(theta.iter()).enumerate() {
+                let curvature = -l * (multipliers.x * t.cos() + multipliers.y * t.sin());
+                model_hessian[(i, i)] += curvature.max(0.0);
+            }
+            let (delta, duals) = match problem.step(&lin, &theta, &model_hessian, &grad, radius) {
+                Step::Solved(delta, duals) => (delta, duals),
+                Step::Infeasible if !projected => {
+                    return self.outcome(theta, target, SqpState::Infeasible, iterations);
+                }
+                Step::Infeasible | Step::Failed => {
+                    radius *= 0.25;
+                    if radius < 1e-12 {
+                        return self.outcome(theta, target, SqpState::Converged, iterations);
+                    }
+                    continue;
+                }
+            };
+            let step = delta.amax();
+            let model = e
+                + grad.dot(&delta)
+                + 0.5 * (delta.transpose() * &model_hessian * &delta)[(0, 0)]
+                + problem.penalty_of(&(lin.residual - &lin.jacobian * &delta));
+            let predicted = phi - model;
+            let mut trial = &theta + &delta;
+            if !projected {
+                // The projecting first step: take it whatever the merit says.
+                theta = trial;
+                projected = true;
+                radius = 0.5;
+                continue;
+            }
+            multipliers = duals;
+            if predicted <= 1e-14 * (1.0 + phi.abs()) || step <= 1e-13 {
+                return self.outcome(theta, target, SqpState::Converged, iterations);
+            }
+            let merit_at = |t: &DVector<f64>| {
+                let tip = self.chain.tip(t.as_slice());
+                problem.merit(energy(t).0, (target - tip).norm())
+            };
+            let mut ratio = (phi - merit_at(&trial)) / predicted;
+            if ratio < 0.1 {
+                // Second-order correction: back onto the tip condition.
+                if let Some(corrected) = problem.correction(&trial) {
+                    let r2 = (phi - merit_at(&corrected)) / predicted;
+                    if r2 > ratio {
+                        ratio = r2;
+                        trial = corrected;
+                    }
+                }
+            }
+            if ratio > 0.1 {
+                theta = trial;
+            }
+            if ratio < 0.25 {
+                radius = 0.25 * step.max(1e-12);
+            } else if ratio > 0.75 && step >= 0.99 * radius {
+                radius = (radius * 2.0).min(1.0);
+            }
+        }
+    }
+
+    fn outcome(
+        &self,
+        theta: DVector<f64>,
+        target: Point,
+        state: SqpState,
+        iterations: u32,
+    ) -> SqpOutcome {
+        let residual = (self.chain.tip(theta.as_slice()) - target).norm();
+        SqpOutcome {
+            theta: theta.as_slice().to_vec(),
+            residual,
+            state,
+            iterations,
+        }
+    }
+}
+
+/// The tip condition linearised at an iterate.
+struct Linearised {
+    residual: Point,
+    jacobian: DMatrix<f64>,
+}
+
+enum Step {
+    Solved(DVector<f64>, Point),
+    Infeasible,
+    Failed,
+}
+
+/// The conic subproblems of one frame's SQP.
+struct Subproblem<'a> {
+    chain: &'a Chain,
+    target: Point,
+    tau: f64,
+    tip_weight: f64,
+    rows: (Vec<Vec<f64>>, Vec<f64>),
+}
+
+impl Subproblem<'_> {
+    fn linearise(&self, theta: &DVector<f64>) -> Linearised {
+        let mut jacobian = DMatrix::zeros(2, self.chain.links());
+        let tip = self.chain.tip_and_jacobian_into(theta.as_slice(), &mut jacobian);
+        Linearised {
+            residual: self.target - tip,
+            jacobian,
+        }
+    }
+
+    /// `ρ max(0, ‖r‖ − τ) + ½ ε ‖r‖²`.
+    fn penalty_of(&self, r: &Point) -> f64 {
+        let norm = r.norm();
+        TIP_PENALTY * (norm - self.tau).max(0.0) + 0.5 * self.tip_weight * norm * norm
+    }
+
+    fn merit(&self, energy: f64, tip_error: f64) -> f64 {
+        energy + self.penalty_of(&Point::new(tip_error, 0.0))
+    }
+
+    /// Solves `min ½ δᵀ(H + ε JᵀJ)δ + (g − ε Jᵀr)ᵀδ + ρ t` under the SOC tip
+    /// row, the linear constraints at `theta + δ` and `|δ_i| ≤ radius`.
+    fn step(
+        &self,
+        lin: &Linearised,
+        theta: &DVector<f64>,
+        hessian: &DMatrix<f64>,
+        grad: &DVector<f64>,
+        radius: f64,
+    ) -> Step {
+        let n = theta.len();
+        let jac = &lin.jacobian;
+        let r = lin.residual;
+        let jtj = jac.transpose() * jac;
+        let jtr = jac.transpose() * r;
+        let mut p = DMatrix::zeros(n + 1, n + 1);
+        for i in 0..n {
+            for j in 0..n {
+                p[(i, j)] = hessian[(i, j)] + self.tip_weight * jtj[(i, j)];
+            }
+            p[(i, i)] += 1e-9;
+        }
+        let mut q: Vec<f64> = (0..n).map(|i| grad[i] - self.tip_weight * jtr[i]).collect();
+        q.push(TIP_PENALTY);
+        let (rows, rhs, cones, soc_at) = self.constraint_rows(lin, theta, radius);
+        match qp::solve(&p, &q, &rows, &rhs, &cones) {
+            Outcome::Solved { x, z } => Step::Solved(
+                DVector::from_column_slice(&x[..n]),
+                Point::new(z[soc_at + 1], z[soc_at + 2]),
+            ),
+            Outcome::Infeasible => Step::Infeasible,
+            Outcome::Failed => Step::Failed,
+        }
+    }
+
+    /// A minimum-norm step from `trial` back onto the tip condition under
+    /// the same constraints; `None` when the subproblem fails.
+    fn correction(&self, trial: &DVector<f64>) -> Option<DVector<f64>> {
+        let n = trial.len();
+        let lin = self.linearise(trial);
+        let mut p = DMatrix::identity(n + 1, n + 1);
+        p[(n, n)] = 0.0;
+        let mut q = vec![0.0; n];
+        q.push(TIP_PENALTY);
+        let (rows, rhs, cones, _) = self.constraint_rows(&lin, trial, 0.1);
+        match qp::solve(&p, &q, &rows, &rhs, &cones) {
+            Outcome::Solved { x, .. } => Some(trial + DVector::from_column_slice(&x[..n])),
+            _ => None,
+        }
+    }
+
+    /// Rows over `x = [δ, t]`: linear constraints at `theta + δ`, the trust
+    /// region, `t ≥ 0`, then the SOC block `‖r − J δ‖ ≤ τ + t` (whose first
+    /// row index is returned with the rows).
+    fn constraint_rows(
+        &self,
+        lin: &Linearised,
+        theta: &DVector<f64>,
+        radius: f64,
+    ) -> (Vec<Vec<f64>>, Vec<f64>, [Cone; 2], usize) {
+        let n = theta.len();
+        let (c_rows, c_rhs) = &self.rows;
+        let mut rows: Vec<Vec<f64>> = Vec::with_capacity(c_rows.len() + 2 * n + 4);
+        let mut rhs: Vec<f64> = Vec::with_capacity(rows.capacity());
+        for (row, d) in c_rows.iter().zip(c_rhs) {
+            let lhs: f64 = row.iter().zip(theta.iter()).map(|(a, b)| a * b).sum();
+            let mut x = row.clone();
+            x.push(0.0);
+            rows.push(x);
+            rhs.push(d - lhs);
+        }
+        for i in 0..n {
+            for sign in [1.0, -1.0] {
+                let mut x = vec![0.0; n + 1];
+                x[i] = sign;
+                rows.push(x);
+                rhs.push(radius);
+            }
+        }
+        let mut t_row = vec![0.0; n + 1];
+        t_row[n] = -1.0;
+        rows.push(t_row.clone());
+        rhs.push(0.0);
+        let soc_at = rows.len();
+        rows.push(t_row);
+        rhs.push(self.tau);
+        for (axis, value) in [lin.residual.x, lin.residual.y].into_iter().enumerate() {
+            let mut x: Vec<f64> = lin.jacobian.row(axis).iter().copied().collect();
+            x.push(0.0);
+            rows.push(x);
+            rhs.push(value);
+        }
+        (rows, rhs, [Cone::Inequalities(soc_at), Cone::SecondOrder(3)], soc_at)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SqpState {
+    Converged,
+    Infeasible,
+    IterationLimit,
+}
+
+struct SqpOutcome {
+    theta: Vec<f64>,
+    residual: f64,
+    state: SqpState,
+    iterations: u32,
+}

@@ -1,0 +1,380 @@
+//! The constraint set of AngleOPT, frame by frame.
+//!
+//! All constraints are linear in the absolute angles θ, which is what lets
+//! the general path hand them to a QP solver unchanged:
+//!
+//! - **one bending direction**: every deflection `d_i = θ_i − π/2` has the
+//!   sign `σ` of the bend (`σ d_i ≥ 0`);
+//! - **monotone deflection** (Appendix A): `|d_{i−1}| ≤ |d_i|`, which with one
+//!   direction is `σ q_i ≥ 0` for every relative joint angle `q_i`;
+//! - **maximum tip deflection**: `σ d_n ≤ d_max`;
+//! - **bounds** `lb ≤ θ ≤ ub` given by the user;
+//! - **adaptive bounds** (Appendix A, "adaptive constraint speciation"):
+//!   `|θ_i^k − θ_i^{k−1}| ≤ Δ_i^k` with
+//!
+//!   ```text
+//!   Δ_i^k = q0 · (1 + β · s_i / L) · (t_k − t_{k−1})
+//!   ```
+//!
+//!   where `s_i` is the arc length at the far end of link `i`. `q0` (rad/s)
+//!   is the largest angular speed allowed at the clamp and `β` how much
+//!   faster the free end may turn: links nearer the free end move more, as
+//!   the paper asks. The first frame of a track has no previous frame and so
+//!   no adaptive bounds;
+//! - **user rows** `A θ ≤ b`.
+//!
+//! The bend sign `σ` is fixed by [`BendDirection`]: `auto` takes, frame by
+//! frame, the side of the y axis the target tip lies on.
+
+use std::f64::consts::PI;
+
+use nalgebra::DMatrix;
+use serde::{Deserialize, Serialize};
+
+use crate::error::InputError;
+use crate::kinematics::{Chain, NEUTRAL_ANGLE};
+
+/// Which way the actuator bends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BendDirection {
+    /// Per frame, towards the side of the y axis the target lies on.
+    #[default]
+    Auto,
+    /// Clockwise from neutral: the tip moves towards +x (θ decreases).
+    Clockwise,
+    /// Counter-clockwise from neutral: the tip moves towards −x.
+    CounterClockwise,
+}
+
+impl std::str::FromStr for BendDirection {
+    type Err = InputError;
+    fn from_str(s: &str) -> Result<Self, InputError> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "clockwise" | "cw" | "+x" => Ok(Self::Clockwise),
+            "counter_clockwise" | "counter-clockwise" | "ccw" | "-x" => Ok(Self::CounterClockwise),
+            other => Err(InputError::invalid(
+                "bend",
+                format!("unknown bend direction \"{other}\"; use auto, clockwise or counter_clockwise"),
+            )),
+        }
+    }
+}
+
+/// Parameters of the adaptive bounds (see the module docs for the formula).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdaptiveBounds {
+    /// Largest angular speed of the link at the clamp, rad/s.
+    pub q0_rad_per_s: f64,
+    /// Growth of the allowed speed towards the free end (dimensionless):
+    /// the tip link may turn `1 + β` times faster than `q0`.
+    pub beta: f64,
+}
+
+impl Default for AdaptiveBounds {
+    /// Generous defaults: 1 rad/s at the clamp, 3 rad/s at the tip. Fast
+    /// enough for the paper's 0.25-1 V steps (their tip turns well under
+    /// 0.5 rad/s), tight enough to stop a tracking glitch from flipping
+    /// the shape between two video frames.
+    fn default() -> Self {
+        Self {
+            q0_rad_per_s: 1.0,
+            beta: 2.0,
+        }
+    }
+}
+
+/// User-given linear constraints `A θ ≤ b` on the absolute angles.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinearConstraints {
+    /// Rows of `A`, each with one coefficient per link.
+    pub a: Vec<Vec<f64>>,
+    /// Right-hand sides, one per row.
+    pub b: Vec<f64>,
+}
+
+/// Everything that constrains the shape, as the user configured it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ConstraintOptions {
+    /// Which way the actuator bends.
+    pub bend: BendDirection,
+    /// All deflections share the bend's sign.
+    pub one_direction: bool,
+    /// Deflection grows (weakly) from base to tip; implies `one_direction`.
+    pub monotone: bool,
+    /// Largest tip deflection `|d_n|`, rad.
+    pub max_tip_deflection_rad: f64,
+    /// Per-link lower bounds on θ (rad); `null` for none.
+    pub lower_bounds_rad: Option<Vec<f64>>,
+    /// Per-link upper bounds on θ (rad); `null` for none.
+    pub upper_bounds_rad: Option<Vec<f64>>,
+    /// Adaptive per-frame bounds; `null` to switch them off.
+    pub adaptive: Option<AdaptiveBounds>,
+    /// Extra linear constraints `A θ ≤ b`.
+    pub linear: Option<LinearConstraints>,
+}
+
+impl Default for ConstraintOptions {
+    fn default() -> Self {
+        Self {
+            bend: BendDirection::Auto,
+            one_direction: true,
+            monotone: true,
+            max_tip_deflection_rad: PI,
+            lower_bounds_rad: None,
+            upper_bounds_rad: None,
+            adaptive: Some(AdaptiveBounds::default()),
+            linear: None,
+        }
+    }
+}
+
+impl ConstraintOptions {
+    /// Checks shapes and values against the chain, so that every later use
+    /// can index freely.
+    pub fn validate(&self, links: usize) -> Result<(), InputError> {
+        if !(self.max_tip_deflection_rad.is_finite() && self.max_tip_deflection_rad >= 0.0) {
+            return Err(InputError::invalid(
+                "max_tip_deflection_rad",
+                format!("must be a finite angle ≥ 0, got {}", self.max_tip_deflection_rad),
+            ));
+        }
+        for (name, bounds) in [
+            ("lower_bounds_rad", &self.lower_bounds_rad),
+            ("upper_bounds_rad", &self.upper_bounds_rad),
+        ] {
+            if let Some(v) = bounds {
+                if v.len() != links {
+                    return Err(InputError::invalid(
+                        name,
+                        format!("needs one value per link ({links}), got {}", v.len()),
+                    ));
+                }
+                if let Some(i) = v.iter().position(|x| x.is_nan()) {
+                    return Err(InputError::invalid(format!("{name}[{i}]"), "must not be NaN"));
+                }
+            }
+        }
+        if let (Some(lo), Some(hi)) = (&self.lower_bounds_rad, &self.upper_bounds_rad) {
+            if let Some(i) = (0..links).find(|&i| lo[i] > hi[i]) {
+                return Err(InputError::invalid(
+                    format!("lower_bounds_rad[{i}]"),
+                    format!("lower bound {} exceeds upper bound {}", lo[i], hi[i]),
+                ));
+            }
+        }
+        if let Some(a) = &self.adaptive {
+            if !(a.q0_rad_per_s.is_finite() && a.q0_rad_per_s > 0.0) {
+                return Err(InputError::invalid(
+                    "adaptive.q0_rad_per_s",
+                    format!("must be a positive finite speed, got {}", a.q0_rad_per_s),
+                ));
+            }
+            if !(a.beta.is_finite() && a.beta >= 0.0) {
+                return Err(InputError::invalid(
+                    "adaptive.beta",
+                    format!("must be finite and ≥ 0, got {}", a.beta),
+                ));
+            }
+        }
+        if let Some(lin) = &self.linear {
+            if lin.a.len() != lin.b.len() {
+                return Err(InputError::invalid(
+                    "linear.b",
+                    format!("has {} values but linear.a has {} rows", lin.b.len(), lin.a.len()),
+                ));
+            }
+            for (r, row) in lin.a.iter().enumerate() {
+                if row.len() != links {
+                    return Err(InputError::invalid(
+                        format!("linear.a[{r}]"),
+                        format!("needs one coefficient per link ({links}), got {}", row.len()),
+                    ));
+                }
+                if let Some(c) = row.iter().position(|x| !x.is_finite()) {
+                    return Err(InputError::invalid(format!("linear.a[{r}][{c}]"), "must be finite"));
+                }
+            }
+            if let Some(r) = lin.b.iter().position(|x| !x.is_finite()) {
+                return Err(InputError::invalid(format!("linear.b[{r}]"), "must be finite"));
+            }
+        }
+        Ok(())
+    }
+
+    /// True when nothing beyond the built-in constraints is asked for, so
+    /// the fast path can check a candidate cheaply.
+    pub fn has_linear_rows(&self) -> bool {
+        self.linear.as_ref().is_some_and(|l| !l.a.is_empty())
+    }
+}
+
+/// The constraint set of one frame: boxes on θ plus rows `C θ ≤ d`.
+#[derive(Debug, Clone)]
+pub struct FrameConstraints {
+    /// Lower bound on each θ_i (may be −∞).
+    pub lower: Vec<f64>,
+    /// Upper bound on each θ_i (may be +∞).
+    pub upper: Vec<f64>,
+    /// Bend sign σ used for this frame (+1 counter-clockwise, −1 clockwise).
+    pub sign: f64,
+    /// Whether the monotone rows `−σ q_i ≤ 0` apply.
+    pub monotone: bool,
+    /// User rows, `C θ ≤ d`.
+    pub rows: Option<(DMatrix<f64>, Vec<f64>)>,
+}
+
+impl FrameConstraints {
+    /// Assembles the set for one frame.
+    ///
+    /// `previous` is the solution of the previous frame and `dt_s` the time
+    /// since it; both `None` on the first frame.
+    pub fn for_frame(
+        chain: &Chain,
+        options: &ConstraintOptions,
+        sign: f64,
+        previous: Option<(&[f64], f64)>,
+        user_rows: Option<&(DMatrix<f64>, Vec<f64>)>,
+    ) -> Self {
+        let n = chain.links();
+        let mut lower = options
+            .lower_bounds_rad
+            .clone()
+            .unwrap_or_else(|| vec![f64::NEG_INFINITY; n]);
+        let mut upper = options
+            .upper_bounds_rad
+            .clone()
+            .unwrap_or_else(|| vec![f64::INFINITY; n]);
+        let dmax = options.max_tip_deflection_rad;
+        let monotone = options.monotone;
+        if options.one_direction || monotone {
+            // σ d_i ≥ 0 and σ d_i ≤ d_max on every link: with monotone
+            // deflection the tip's bound implies the others, and stating
+            // them all makes the box alone bound the problem.
+            let (lo, hi) = if sign > 0.0 {
+                (NEUTRAL_ANGLE, NEUTRAL_ANGLE + dmax)
+            } else {
+                (NEUTRAL_ANGLE - dmax, NEUTRAL_ANGLE)
+            };
+            for i in 0..n {
+                lower[i] = lower[i].max(lo);
+                upper[i] = upper[i].min(hi);
+            }
+        } else {
+            let i = n - 1;
+            lower[i] = lower[i].max(NEUTRAL_ANGLE - dmax);
+            upper[i] = upper[i].min(NEUTRAL_ANGLE + dmax);
+        }
+        if let (Some(adaptive), Some((prev, dt))) = (options.adaptive, previous) {
+            let length = chain.length_mm();
+            for i in 0..n {
+                let reach = adaptive.q0_rad_per_s
+                    * (1.0 + adaptive.beta * chain.cumulative_mm()[i] / length)
+                    * dt;
+                lower[i] = lower[i].max(prev[i] - reach);
+                upper[i] = upper[i].min(prev[i] + reach);
+            }
+        }
+        Self {
+            lower,
+            upper,
+            sign,
+            monotone,
+            rows: user_rows.cloned(),
+        }
+    }
+
+    /// The adaptive half-widths `Δ_i` for a time step, exposed so tests and
+    /// users can see exactly what was enforced.
+    pub fn adaptive_reach(chain: &Chain, adaptive: &AdaptiveBounds, dt_s: f64) -> Vec<f64> {
+        let length = chain.length_mm();
+        chain
+            .cumulative_mm()
+            .iter()
+            .map(|s| adaptive.q0_rad_per_s * (1.0 + adaptive.beta * s / length) * dt_s)
+            .collect()
+    }
+
+    /// The largest violation of any constraint by `theta` (0 when feasible).
+    pub fn violation(&self, theta: &[f64]) -> f64 {
+        let mut worst: f64 = 0.0;
+        for (i, t) in theta.iter().enumerate() {
+            worst = worst.max(self.lower[i] - t).max(t - self.upper[i]);
+        }
+        if self.monotone {
+            let mut prev = NEUTRAL_ANGLE;
+            for t in theta {
+                worst = worst.max(-self.sign * (t - prev));
+                prev = *t;
+            }
+        }
+        if let Some((c, d)) = &self.rows {
+            for r in 0..c.nrows() {
+                let lhs: f64 = (0..c.ncols()).map(|j| c[(r, j)] * theta[j]).sum();
+                worst = worst.max(lhs - d[r]);
+            }
+        }
+        worst
+    }
+
+    /// True when the box is empty somewhere (lower > upper).
+    pub fn box_is_empty(&self) -> Option<usize> {
+        (0..self.lower.len()).find(|&i| self.lower[i] > self.upper[i])
+    }
+
+    /// Every constraint as dense rows `C θ ≤ d` (boxes included, infinite
+    /// bounds dropped), the form the QP solver takes.
+    pub fn as_rows(&self) -> (Vec<Vec<f64>>, Vec<f64>) {
+        let n = self.lower.len();
+        let mut rows = Vec::new();
+        let mut rhs = Vec::new();
+        for i in 0..n {
+            if self.upper[i].is_finite() {
+                let mut r = vec![0.0; n];
+                r[i] = 1.0;
+                rows.push(r);
+                rhs.push(self.upper[i]);
+            }
+            if self.lower[i].is_finite() {
+                let mut r = vec![0.0; n];
+                r[i] = -1.0;
+                rows.push(r);
+                rhs.push(-self.lower[i]);
+            }
+        }
+        if self.monotone {
+            // −σ (θ_i − θ_{i−1}) ≤ 0, with θ_0 = π/2 fixed.
+            for i in 0..n {
+                let mut r = vec![0.0; n];
+                r[i] = -self.sign;
+                if i == 0 {
+                    rows.push(r);
+                    rhs.push(-self.sign * NEUTRAL_ANGLE);
+                } else {
+                    r[i - 1] = self.sign;
+                    rows.push(r);
+                    rhs.push(0.0);
+                }
+            }
+        }
+        if let Some((c, d)) = &self.rows {
+            for r in 0..c.nrows() {
+                rows.push(c.row(r).iter().copied().collect());
+                rhs.push(d[r]);
+            }
+        }
+        (rows, rhs)
+    }
+}
+
+/// The user's rows as a matrix, built once per track.
+pub fn user_rows(options: &ConstraintOptions) -> Option<(DMatrix<f64>, Vec<f64>)> {
+    let lin = options.linear.as_ref().filter(|l| !l.a.is_empty())?;
+    let n = lin.a[0].len();
+    let c = DMatrix::from_fn(lin.a.len(), n, |r, j| lin.a[r][j]);
+    Some((c, lin.b.clone()))
+}
