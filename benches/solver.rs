@@ -1,1 +1,115 @@
-fn main(){}
+#![allow(missing_docs)] // criterion_group! generates undocumented items.
+//! Solver benchmarks (criterion): `cargo bench --bench solver`.
+//!
+//! - `frame/angleopt-16-warm`: one warm-started 16-link AngleOPT frame;
+//! - `track/81` and `track/900`, `track/9000`: whole tracks (the shipped
+//!   40 s example at 2 Hz; 30 s and 5 min of a periodically actuated
+//!   actuator at 30 fps), for the cost per frame and its growth with frames;
+//! - `links/N`: the 81-frame example on chains of 8..128 links;
+//! - `frame/angleopt-16-general`: the same warm frame on the general SQP
+//!   path, for the fast path's speed-up as a ratio in one run.
+
+use std::hint::black_box;
+use std::ops::ControlFlow;
+
+use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
+use eapshape::solver::{solve_track, AngleOpt, AngleOptOptions, SolveOptions};
+use eapshape::{Chain, TipTrack};
+
+fn example() -> TipTrack {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/example_taper040/track.csv");
+    TipTrack::parse(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// A 30 fps track of an actuator driven by a slow periodic voltage: its
+/// rest curvature tapers along the length and swings between 10 % and
+/// 100 % of its peak every 20 s. Tips come from a fine 256-link chain, so
+/// the shapes are not in AngleOPT's own family.
+fn periodic_track(frames: usize) -> TipTrack {
+    let fine = Chain::uniform(256, 20.0).unwrap();
+    let arms = fine.joint_arms_mm();
+    let (mut t, mut x, mut y) = (Vec::new(), Vec::new(), Vec::new());
+    for k in 0..frames {
+        let time = k as f64 / 30.0;
+        let level = 0.55 - 0.45 * (2.0 * std::f64::consts::PI * time / 20.0).cos();
+        let mut theta = Vec::with_capacity(256);
+        let mut acc = std::f64::consts::FRAC_PI_2;
+        for (j, m) in arms.iter().enumerate() {
+            let s = fine.joint_arc_mm(j);
+            acc -= 0.04 * level * (1.0 - 0.4 * s / 20.0) * m;
+            theta.push(acc);
+        }
+        let tip = fine.tip(&theta);
+        t.push(time);
+        x.push(tip.x);
+        y.push(tip.y);
+    }
+    TipTrack::new(t, x, y).unwrap()
+}
+
+fn solve(chain: &Chain, track: &TipTrack, options: &SolveOptions) -> usize {
+    solve_track(chain, track, options, |_, _| ControlFlow::Continue(()))
+        .unwrap()
+        .len()
+}
+
+fn frame(c: &mut Criterion) {
+    let chain = Chain::uniform(16, 20.0).unwrap();
+    let track = example();
+    let mut group = c.benchmark_group("frame");
+    for (name, fast_path) in [("angleopt-16-warm", true), ("angleopt-16-general", false)] {
+        let options = AngleOptOptions {
+            fast_path,
+            ..AngleOptOptions::default()
+        };
+        // Solve up to frame 40, then time frame 41 from that warm state.
+        let mut solver = AngleOpt::new(&chain, &options).unwrap();
+        for k in 0..41 {
+            solver.solve_frame(track.times()[k], track.point(k));
+        }
+        let (t, target) = (track.times()[41], track.point(41));
+        group.bench_function(name, |b| {
+            b.iter_batched(
+                || solver.clone(),
+                |mut s| black_box(s.solve_frame(t, target)),
+                BatchSize::SmallInput,
+            )
+        });
+    }
+    group.finish();
+}
+
+fn tracks(c: &mut Criterion) {
+    let chain = Chain::uniform(16, 20.0).unwrap();
+    let options = SolveOptions::default();
+    let mut group = c.benchmark_group("track");
+    group.sample_size(20);
+    for (name, track) in [
+        ("81", example()),
+        ("900", periodic_track(900)),
+        ("9000", periodic_track(9000)),
+    ] {
+        group.throughput(Throughput::Elements(track.len() as u64));
+        group.bench_function(name, |b| b.iter(|| solve(&chain, black_box(&track), &options)));
+    }
+    group.finish();
+}
+
+fn links(c: &mut Criterion) {
+    let track = example();
+    let options = SolveOptions::default();
+    let mut group = c.benchmark_group("links");
+    for n in [8, 16, 32, 64, 128] {
+        let chain = Chain::uniform(n, 20.0).unwrap();
+        group.throughput(Throughput::Elements(track.len() as u64));
+        group.bench_function(n.to_string(), |b| b.iter(|| solve(&chain, black_box(&track), &options)));
+    }
+    group.finish();
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default();
+    targets = frame, tracks, links
+}
+criterion_main!(benches);

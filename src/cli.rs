@@ -14,9 +14,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use crate::error::InputError;
 use crate::kinematics::{Chain, DEFAULT_LENGTH_MM, DEFAULT_LINKS};
 use crate::report::ShapeReport;
-use crate::solver::{
-    self, AdaptiveBounds, BendDirection, LinearConstraints, SolveOptions,
-};
+use crate::solver::{self, AdaptiveBounds, BendDirection, LinearConstraints, SolveOptions};
 use crate::track::TipTrack;
 
 /// Whole-shape estimation of bending soft actuators from their tip track.
@@ -49,11 +47,16 @@ pub struct GeometryArgs {
     #[arg(long, default_value_t = DEFAULT_LINKS)]
     pub links: usize,
     /// Total length L, mm.
-    #[arg(long = "length", value_name = "MM", default_value_t = DEFAULT_LENGTH_MM)]
+    #[arg(long = "length", value_name = "MM", default_value_t = DEFAULT_LENGTH_MM, allow_negative_numbers = true)]
     pub length_mm: f64,
     /// Custom link lengths, mm, comma separated base to tip (overrides
     /// --links and --length).
-    #[arg(long, value_name = "MM,MM,...", value_delimiter = ',')]
+    #[arg(
+        long,
+        value_name = "MM,MM,...",
+        value_delimiter = ',',
+        allow_negative_numbers = true
+    )]
     pub link_lengths: Option<Vec<f64>>,
 }
 
@@ -75,11 +78,16 @@ pub struct MethodArgs {
     #[arg(long, default_value = "angleopt")]
     pub method: String,
     /// AngleOPT tip tolerance, mm (noise-aware; 0 matches the tip exactly).
-    #[arg(long = "tip-tolerance", value_name = "MM", default_value_t = 0.0)]
+    #[arg(
+        long = "tip-tolerance",
+        value_name = "MM",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
     pub tip_tolerance_mm: f64,
     /// AngleOPT temporal weight μ: pull towards the previous frame's shape
     /// (default 0, or 1 with a tip tolerance).
-    #[arg(long, value_name = "MU")]
+    #[arg(long, value_name = "MU", allow_negative_numbers = true)]
     pub temporal_weight: Option<f64>,
     /// Bend direction: auto, clockwise (towards +x), counter_clockwise.
     #[arg(long, default_value = "auto")]
@@ -91,22 +99,32 @@ pub struct MethodArgs {
     #[arg(long)]
     pub no_monotone: bool,
     /// Largest tip deflection |d_n|, rad.
-    #[arg(long, value_name = "RAD", default_value_t = std::f64::consts::PI)]
+    #[arg(long, value_name = "RAD", default_value_t = std::f64::consts::PI, allow_negative_numbers = true)]
     pub max_tip_deflection: f64,
     /// Switch the adaptive per-frame bounds off.
     #[arg(long)]
     pub no_adaptive: bool,
     /// Adaptive bounds: angular speed allowed at the clamp, rad/s.
-    #[arg(long, value_name = "RAD_PER_S", default_value_t = AdaptiveBounds::default().q0_rad_per_s)]
+    #[arg(long, value_name = "RAD_PER_S", default_value_t = AdaptiveBounds::default().q0_rad_per_s, allow_negative_numbers = true)]
     pub q0: f64,
     /// Adaptive bounds: growth towards the free end (tip link: 1 + beta times q0).
-    #[arg(long, default_value_t = AdaptiveBounds::default().beta)]
+    #[arg(long, default_value_t = AdaptiveBounds::default().beta, allow_negative_numbers = true)]
     pub beta: f64,
     /// Per-link lower bounds on θ, rad, comma separated.
-    #[arg(long, value_name = "RAD,...", value_delimiter = ',', allow_hyphen_values = true)]
+    #[arg(
+        long,
+        value_name = "RAD,...",
+        value_delimiter = ',',
+        allow_hyphen_values = true
+    )]
     pub lower_bounds: Option<Vec<f64>>,
     /// Per-link upper bounds on θ, rad, comma separated.
-    #[arg(long, value_name = "RAD,...", value_delimiter = ',', allow_hyphen_values = true)]
+    #[arg(
+        long,
+        value_name = "RAD,...",
+        value_delimiter = ',',
+        allow_hyphen_values = true
+    )]
     pub upper_bounds: Option<Vec<f64>>,
     /// Extra linear constraints A·θ ≤ b: a JSON file {"a": [[...]], "b": [...]}.
     #[arg(long, value_name = "FILE")]
@@ -118,7 +136,7 @@ pub struct MethodArgs {
     #[arg(long, value_name = "N")]
     pub max_iterations: Option<u32>,
     /// Damping λ of jacobian-dls, mm.
-    #[arg(long, value_name = "MM", default_value_t = solver::BaselineOptions::default().dls_damping_mm)]
+    #[arg(long, value_name = "MM", default_value_t = solver::BaselineOptions::default().dls_damping_mm, allow_negative_numbers = true)]
     pub dls_damping: f64,
 }
 
@@ -149,7 +167,10 @@ impl MethodArgs {
             let lin: LinearConstraints = serde_json::from_str(&text).map_err(|e| {
                 InputError::invalid(
                     "constraints",
-                    format!("{}: expected {{\"a\": [[...]], \"b\": [...]}}: {e}", path.display()),
+                    format!(
+                        "{}: expected {{\"a\": [[...]], \"b\": [...]}}: {e}",
+                        path.display()
+                    ),
                 )
             })?;
             c.linear = Some(lin);
@@ -281,7 +302,13 @@ pub fn read_input(path: &Path) -> Result<String, CliError> {
 fn write_stdout(text: &str) -> Result<(), CliError> {
     let mut out = std::io::stdout().lock();
     out.write_all(text.as_bytes())
-        .and_then(|_| if text.ends_with('\n') { Ok(()) } else { out.write_all(b"\n") })
+        .and_then(|_| {
+            if text.ends_with('\n') {
+                Ok(())
+            } else {
+                out.write_all(b"\n")
+            }
+        })
         .and_then(|_| out.flush())
         .map_err(|source| CliError::Io {
             path: "stdout".into(),

@@ -94,7 +94,10 @@ impl Chain {
 
     /// Total length `L` (mm).
     pub fn length_mm(&self) -> f64 {
-        *self.cumulative_mm.last().expect("a chain has at least two links")
+        *self
+            .cumulative_mm
+            .last()
+            .expect("a chain has at least two links")
     }
 
     /// Arc length at the far end of each link (mm); the last entry is `L`.

@@ -82,9 +82,8 @@ impl TipTrack {
 
     /// Parses the JSON form `{"t": [...], "x": [...], "y": [...]}`.
     pub fn parse_json(text: &str) -> Result<Self, InputError> {
-        let raw: TipTrackJson = serde_json::from_str(text).map_err(|e| {
-            InputError::line(e.line().max(1), format!("invalid track JSON: {e}"))
-        })?;
+        let raw: TipTrackJson = serde_json::from_str(text)
+            .map_err(|e| InputError::line(e.line().max(1), format!("invalid track JSON: {e}")))?;
         Self::try_from(raw)
     }
 
@@ -225,7 +224,10 @@ mod tests {
         assert!(err("").contains("empty"));
         assert!(err("t,x\n0,1\n").contains("line 1"));
         assert!(err("t,x,y,z\n0,1,2,3\n").contains("header"));
-        assert_eq!(err("t,x,y\n0,1,2\n1,abc,3\n"), "line 3: column \"x\": not a number: \"abc\"");
+        assert_eq!(
+            err("t,x,y\n0,1,2\n1,abc,3\n"),
+            "line 3: column \"x\": not a number: \"abc\""
+        );
         assert!(err("t,x,y\n0,1\n").starts_with("line 2: expected 3 cells"));
         assert!(err("t,x,y\n0,1,2,3\n").starts_with("line 2: expected 3 cells"));
         assert!(err("t,x,y\n0,NaN,2\n").starts_with("line 2: column \"x\": must be finite"));

@@ -39,8 +39,8 @@
 //! the previous frames put it, while a small tip weight ε still pulls the
 //! tip towards the measurement inside the tolerance. Measured on the test
 //! suite's noisy tracks (σ = 0.05 mm, τ = 0.05 mm) this cuts the backbone
-//! error by 23-47 % on arcs, a tip-loaded elastica and the shipped
-//! simulation; on a fast-moving, non-linearly curved elastica it costs 5 %
+//! error by 17-55 % on arcs, a tip-loaded elastica and the shipped
+//! simulation; on a fast-moving, non-linearly curved elastica it costs 12 %
 //! (the temporal prior lags).
 //!
 //! # Two paths, one answer
@@ -77,17 +77,21 @@
 use nalgebra::{DMatrix, DVector, Vector2};
 use serde::{Deserialize, Serialize};
 
-use super::family::CurvatureFamily;
 use super::constraints::{self, BendDirection, ConstraintOptions, FrameConstraints};
+use super::family::CurvatureFamily;
 use super::qp::{self, Cone, Outcome};
 use super::{FrameSolution, FrameStatus, REACHED_MM};
 use crate::error::InputError;
 use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
 
 /// Exact-penalty weight ρ of the tip condition (per mm). Far above any
-/// multiplier the smoothness term produces on the actuators we model, so
-/// reachable tips are met exactly.
-const TIP_PENALTY: f64 = 1e4;
+/// multiplier the smoothness term produces (a rigidly rotated straight
+/// chain, the smoothness term's worst case, stays below 1e7 per mm), so
+/// reachable tips are met exactly and unreachable ones get the admissible
+/// shape whose tip is closest.
+const TIP_PENALTY: f64 = 1e9;
+/// SQP steps (rad) below this end the iteration.
+const STEP_TOLERANCE: f64 = 1e-11;
 /// Largest violation the fast path accepts before handing over (rad).
 const FAST_PATH_SLACK: f64 = 1e-12;
 
@@ -162,7 +166,11 @@ impl AngleOptOptions {
     /// The temporal weight in force (see [`Self::temporal_weight`]).
     pub fn effective_temporal_weight(&self) -> f64 {
         self.temporal_weight
-            .unwrap_or(if self.tip_tolerance_mm > 0.0 { 1.0 } else { 0.0 })
+            .unwrap_or(if self.tip_tolerance_mm > 0.0 {
+                1.0
+            } else {
+                0.0
+            })
     }
 }
 
@@ -218,7 +226,11 @@ impl Smoothness {
 struct Previous {
     t_s: f64,
     theta: Vec<f64>,
+    /// The frame's linear-curvature parameters, when it was on the family.
     family: Option<Vector2<f64>>,
+    /// Their rate of change over the last step (per s), to extrapolate the
+    /// next frame's start.
+    family_rate: Option<Vector2<f64>>,
 }
 
 /// AngleOPT over one track; create with [`AngleOpt::new`], then call
@@ -246,18 +258,8 @@ impl AngleOpt {
             BendDirection::CounterClockwise => &[1.0],
         };
         let feasible = signs.iter().any(|&sign| {
-            let set = FrameConstraints::for_frame(
-                chain,
-                &options.constraints,
-                sign,
-                None,
-                user_rows.as_ref(),
-            );
-            if set.box_is_empty().is_some() {
-                return false;
-            }
-            let (rows, rhs) = set.as_rows();
-            qp::feasible(chain.links(), &rows, &rhs)
+            FrameConstraints::for_frame(chain, &options.constraints, sign, None, user_rows.as_ref())
+                .is_feasible()
         });
         if !feasible {
             return Err(InputError::invalid(
@@ -314,11 +316,13 @@ impl AngleOpt {
 
         // The linear-curvature candidate: the answer itself when it is
         // admissible, else the general path's start.
-        let warm = self
-            .previous
-            .as_ref()
-            .and_then(|p| p.family)
-            .filter(|p| p.norm() * self.chain.length_mm() > 1e-9);
+        // Warm start: the previous frame's parameters, moved on along their
+        // last rate of change.
+        let warm = self.previous.as_ref().and_then(|prev| {
+            let p = prev.family?;
+            let ahead = prev.family_rate.map_or(p, |rate| p + rate * (t_s - prev.t_s));
+            (p.norm() * self.chain.length_mm() > 1e-9).then_some(ahead)
+        });
         let arc = CurvatureFamily::arc_start(&self.chain, target);
         let budget = 50;
         let candidate = warm
@@ -329,7 +333,7 @@ impl AngleOpt {
         if let Some((p, iterations)) = candidate {
             self.family.angles_into(p, &mut theta);
             if fast_applies && set.violation(&theta) <= FAST_PATH_SLACK {
-                return self.finish(t_s, theta, Some(p), target, iterations + 1, FrameStatus::Ok);
+                return self.finish(t_s, theta, Some(p), target, iterations, FrameStatus::Ok);
             }
         } else {
             let start = self
@@ -346,7 +350,9 @@ impl AngleOpt {
 
         let outcome = self.sqp(target, theta, &set);
         let status = match outcome.state {
-            SqpState::Converged if outcome.residual <= self.options.tip_tolerance_mm + REACHED_MM => {
+            SqpState::Converged
+                if outcome.residual <= self.options.tip_tolerance_mm + REACHED_MM =>
+            {
                 FrameStatus::Ok
             }
             SqpState::Converged | SqpState::Infeasible => FrameStatus::Unreachable,
@@ -364,10 +370,15 @@ impl AngleOpt {
         iterations: u32,
         status: FrameStatus,
     ) -> FrameSolution {
+        let family_rate = match (&self.previous, family) {
+            (Some(prev), Some(p)) => prev.family.map(|q| (p - q) / (t_s - prev.t_s)),
+            _ => None,
+        };
         self.previous = Some(Previous {
             t_s,
             theta: theta.clone(),
             family,
+            family_rate,
         });
         FrameSolution::new(&self.chain, theta, target, iterations, status)
     }
@@ -410,7 +421,11 @@ impl AngleOpt {
         // The first step may move far: it projects the start onto the
         // constraints. Later steps are held to the trust region.
         let mut projected = set.violation(theta.as_slice()) <= 1e-9;
-        let mut radius = if projected { 0.5 } else { 2.0 * std::f64::consts::PI };
+        let mut radius = if projected {
+            0.5
+        } else {
+            2.0 * std::f64::consts::PI
+        };
         let mut multipliers = Point::zeros();
         let mut iterations = 0;
         loop {
@@ -455,7 +470,10 @@ impl AngleOpt {
                 continue;
             }
             multipliers = duals;
-            if predicted <= 1e-14 * (1.0 + phi.abs()) || step <= 1e-13 {
+            // Converged: nothing left to gain, or steps below the answer's
+            // precision (the tip residual's floating-point floor, ~1e-15 mm,
+            // times ρ can keep `predicted` from reaching zero).
+            if predicted <= 1e-14 * (1.0 + phi.abs()) || step <= STEP_TOLERANCE {
                 return self.outcome(theta, target, SqpState::Converged, iterations);
             }
             let merit_at = |t: &DVector<f64>| {
@@ -477,7 +495,10 @@ impl AngleOpt {
                 theta = trial;
             }
             if ratio < 0.25 {
-                radius = 0.25 * step.max(1e-12);
+                radius = 0.25 * step;
+                if radius <= STEP_TOLERANCE {
+                    return self.outcome(theta, target, SqpState::Converged, iterations);
+                }
             } else if ratio > 0.75 && step >= 0.99 * radius {
                 radius = (radius * 2.0).min(1.0);
             }
@@ -525,7 +546,9 @@ struct Subproblem<'a> {
 impl Subproblem<'_> {
     fn linearise(&self, theta: &DVector<f64>) -> Linearised {
         let mut jacobian = DMatrix::zeros(2, self.chain.links());
-        let tip = self.chain.tip_and_jacobian_into(theta.as_slice(), &mut jacobian);
+        let tip = self
+            .chain
+            .tip_and_jacobian_into(theta.as_slice(), &mut jacobian);
         Linearised {
             residual: self.target - tip,
             jacobian,
@@ -634,7 +657,12 @@ impl Subproblem<'_> {
             rows.push(x);
             rhs.push(value);
         }
-        (rows, rhs, [Cone::Inequalities(soc_at), Cone::SecondOrder(3)], soc_at)
+        (
+            rows,
+            rhs,
+            [Cone::Inequalities(soc_at), Cone::SecondOrder(3)],
+            soc_at,
+        )
     }
 }
 

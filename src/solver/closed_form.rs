@@ -83,7 +83,9 @@ impl ConstantCurvature {
         let start = CurvatureFamily::arc_start(&self.chain, target).x;
         let mut a = self.previous.unwrap_or(start);
         let cost = |a: f64| {
-            let (tip, _) = self.family.tip_and_jacobian(&self.chain, Vector2::new(a, 0.0));
+            let (tip, _) = self
+                .family
+                .tip_and_jacobian(&self.chain, Vector2::new(a, 0.0));
             (target - tip).norm_squared()
         };
         if cost(start) < cost(a) {
@@ -92,7 +94,9 @@ impl ConstantCurvature {
         let mut iterations = 0;
         while iterations < self.max_iterations {
             iterations += 1;
-            let (tip, m) = self.family.tip_and_jacobian(&self.chain, Vector2::new(a, 0.0));
+            let (tip, m) = self
+                .family
+                .tip_and_jacobian(&self.chain, Vector2::new(a, 0.0));
             let r = target - tip;
             let col = m.column(0);
             let denom = col.norm_squared();
@@ -121,7 +125,8 @@ impl ConstantCurvature {
         self.previous = Some(a);
         let mut theta = vec![0.0; self.chain.links()];
         self.family.angles_into(Vector2::new(a, 0.0), &mut theta);
-        let mut solution = FrameSolution::new(&self.chain, theta, target, iterations, FrameStatus::Ok);
+        let mut solution =
+            FrameSolution::new(&self.chain, theta, target, iterations, FrameStatus::Ok);
         if solution.residual_mm > REACHED_MM {
             solution.status = FrameStatus::Unreachable;
         }

@@ -56,7 +56,9 @@ impl std::str::FromStr for BendDirection {
             "counter_clockwise" | "counter-clockwise" | "ccw" | "-x" => Ok(Self::CounterClockwise),
             other => Err(InputError::invalid(
                 "bend",
-                format!("unknown bend direction \"{other}\"; use auto, clockwise or counter_clockwise"),
+                format!(
+                    "unknown bend direction \"{other}\"; use auto, clockwise or counter_clockwise"
+                ),
             )),
         }
     }
@@ -140,7 +142,10 @@ impl ConstraintOptions {
         if !(self.max_tip_deflection_rad.is_finite() && self.max_tip_deflection_rad >= 0.0) {
             return Err(InputError::invalid(
                 "max_tip_deflection_rad",
-                format!("must be a finite angle ≥ 0, got {}", self.max_tip_deflection_rad),
+                format!(
+                    "must be a finite angle ≥ 0, got {}",
+                    self.max_tip_deflection_rad
+                ),
             ));
         }
         for (name, bounds) in [
@@ -155,7 +160,10 @@ impl ConstraintOptions {
                     ));
                 }
                 if let Some(i) = v.iter().position(|x| x.is_nan()) {
-                    return Err(InputError::invalid(format!("{name}[{i}]"), "must not be NaN"));
+                    return Err(InputError::invalid(
+                        format!("{name}[{i}]"),
+                        "must not be NaN",
+                    ));
                 }
             }
         }
@@ -185,22 +193,35 @@ impl ConstraintOptions {
             if lin.a.len() != lin.b.len() {
                 return Err(InputError::invalid(
                     "linear.b",
-                    format!("has {} values but linear.a has {} rows", lin.b.len(), lin.a.len()),
+                    format!(
+                        "has {} values but linear.a has {} rows",
+                        lin.b.len(),
+                        lin.a.len()
+                    ),
                 ));
             }
             for (r, row) in lin.a.iter().enumerate() {
                 if row.len() != links {
                     return Err(InputError::invalid(
                         format!("linear.a[{r}]"),
-                        format!("needs one coefficient per link ({links}), got {}", row.len()),
+                        format!(
+                            "needs one coefficient per link ({links}), got {}",
+                            row.len()
+                        ),
                     ));
                 }
                 if let Some(c) = row.iter().position(|x| !x.is_finite()) {
-                    return Err(InputError::invalid(format!("linear.a[{r}][{c}]"), "must be finite"));
+                    return Err(InputError::invalid(
+                        format!("linear.a[{r}][{c}]"),
+                        "must be finite",
+                    ));
                 }
             }
             if let Some(r) = lin.b.iter().position(|x| !x.is_finite()) {
-                return Err(InputError::invalid(format!("linear.b[{r}]"), "must be finite"));
+                return Err(InputError::invalid(
+                    format!("linear.b[{r}]"),
+                    "must be finite",
+                ));
             }
         }
         Ok(())
@@ -270,13 +291,10 @@ impl FrameConstraints {
             upper[i] = upper[i].min(NEUTRAL_ANGLE + dmax);
         }
         if let (Some(adaptive), Some((prev, dt))) = (options.adaptive, previous) {
-            let length = chain.length_mm();
+            let reach = Self::adaptive_reach(chain, &adaptive, dt);
             for i in 0..n {
-                let reach = adaptive.q0_rad_per_s
-                    * (1.0 + adaptive.beta * chain.cumulative_mm()[i] / length)
-                    * dt;
-                lower[i] = lower[i].max(prev[i] - reach);
-                upper[i] = upper[i].min(prev[i] + reach);
+                lower[i] = lower[i].max(prev[i] - reach[i]);
+                upper[i] = upper[i].min(prev[i] + reach[i]);
             }
         }
         Self {
@@ -321,9 +339,34 @@ impl FrameConstraints {
         worst
     }
 
-    /// True when the box is empty somewhere (lower > upper).
-    pub fn box_is_empty(&self) -> Option<usize> {
-        (0..self.lower.len()).find(|&i| self.lower[i] > self.upper[i])
+    /// Whether any shape satisfies the set. Boxes with the monotone rows
+    /// are decided exactly by a greedy pass (each angle as close to its
+    /// predecessor as its box allows); user rows need a feasibility LP.
+    pub fn is_feasible(&self) -> bool {
+        if (0..self.lower.len()).any(|i| self.lower[i] > self.upper[i]) {
+            return false;
+        }
+        if self.rows.is_some() {
+            let (rows, rhs) = self.as_rows();
+            return super::qp::feasible(self.lower.len(), &rows, &rhs);
+        }
+        if !self.monotone {
+            return true;
+        }
+        // σ (θ_i − θ_{i−1}) ≥ 0: move as little as possible from θ_{i−1}.
+        let mut prev = NEUTRAL_ANGLE;
+        for i in 0..self.lower.len() {
+            let theta = if self.sign > 0.0 {
+                prev.max(self.lower[i])
+            } else {
+                prev.min(self.upper[i])
+            };
+            if theta < self.lower[i] || theta > self.upper[i] {
+                return false;
+            }
+            prev = theta;
+        }
+        true
     }
 
     /// Every constraint as dense rows `C θ ≤ d` (boxes included, infinite
@@ -362,9 +405,9 @@ impl FrameConstraints {
             }
         }
         if let Some((c, d)) = &self.rows {
-            for r in 0..c.nrows() {
-                rows.push(c.row(r).iter().copied().collect());
-                rhs.push(d[r]);
+            for (row, bound) in c.row_iter().zip(d) {
+                rows.push(row.iter().copied().collect());
+                rhs.push(*bound);
             }
         }
         (rows, rhs)
@@ -377,4 +420,41 @@ pub fn user_rows(options: &ConstraintOptions) -> Option<(DMatrix<f64>, Vec<f64>)
     let n = lin.a[0].len();
     let c = DMatrix::from_fn(lin.a.len(), n, |r, j| lin.a[r][j]);
     Some((c, lin.b.clone()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn set(lower: f64, upper: f64, sign: f64) -> FrameConstraints {
+        let chain = Chain::uniform(4, 20.0).unwrap();
+        let options = ConstraintOptions {
+            lower_bounds_rad: Some(vec![lower; 4]),
+            upper_bounds_rad: Some(vec![upper; 4]),
+            ..ConstraintOptions::default()
+        };
+        FrameConstraints::for_frame(&chain, &options, sign, None, None)
+    }
+
+    #[test]
+    fn feasibility_of_boxes_with_monotone_rows_is_exact() {
+        // Angles above neutral exclude a clockwise bend, not a
+        // counter-clockwise one.
+        assert!(!set(1.7, 2.0, -1.0).is_feasible());
+        assert!(set(1.7, 2.0, 1.0).is_feasible());
+        // A box around neutral admits the straight chain either way.
+        assert!(set(1.0, 2.0, -1.0).is_feasible());
+        assert!(set(1.0, 2.0, 1.0).is_feasible());
+        // An empty box is infeasible whatever the rows.
+        assert!(!set(2.0, 1.0, 1.0).is_feasible());
+    }
+
+    #[test]
+    fn violation_measures_each_kind_of_constraint() {
+        let s = set(0.0, 3.0, -1.0);
+        // Clockwise box: π/2 − π ≤ θ ≤ π/2, and θ non-increasing.
+        assert_eq!(s.violation(&[1.5, 1.4, 1.3, 1.2]), 0.0);
+        assert!((s.violation(&[1.5, 1.6, 1.3, 1.2]) - 0.1).abs() < 1e-12);
+        assert!((s.violation(&[1.7, 1.6, 1.5, 1.4]) - (1.7 - NEUTRAL_ANGLE)).abs() < 1e-12);
+    }
 }

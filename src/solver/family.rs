@@ -110,4 +110,3 @@ impl CurvatureFamily {
         Vector2::new(turn / chain.length_mm(), 0.0)
     }
 }
-

@@ -113,7 +113,9 @@ impl DampedLeastSquares {
         let (lo, hi) = self
             .theta
             .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), t| (lo.min(*t), hi.max(*t)));
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), t| {
+                (lo.min(*t), hi.max(*t))
+            });
         if hi - lo < 1e-9 {
             let arc = CurvatureFamily::arc_start(&self.chain, target);
             self.family.angles_into(arc, &mut self.theta);

@@ -95,7 +95,10 @@ impl FromStr for Method {
                 let names: Vec<_> = Method::ALL.iter().map(|m| m.name()).collect();
                 InputError::invalid(
                     "method",
-                    format!("unknown method \"{s}\"; expected one of {}", names.join(", ")),
+                    format!(
+                        "unknown method \"{s}\"; expected one of {}",
+                        names.join(", ")
+                    ),
                 )
             })
     }
@@ -207,7 +210,10 @@ impl SolveOptions {
         if !(self.baseline.dls_damping_mm.is_finite() && self.baseline.dls_damping_mm > 0.0) {
             return Err(InputError::invalid(
                 "dls_damping_mm",
-                format!("must be positive and finite, got {}", self.baseline.dls_damping_mm),
+                format!(
+                    "must be positive and finite, got {}",
+                    self.baseline.dls_damping_mm
+                ),
             ));
         }
         if self.baseline.max_iterations == 0 {

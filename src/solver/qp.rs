@@ -6,9 +6,7 @@
 //! form in one place.
 
 use clarabel::algebra::CscMatrix;
-use clarabel::solver::{
-    DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
-};
+use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 use nalgebra::DMatrix;
 
 /// A cone block of the constraint rows, in row order.
@@ -48,7 +46,11 @@ pub(crate) fn solve(
 ) -> Outcome {
     let n = q.len();
     let upper: Vec<Vec<f64>> = (0..n)
-        .map(|i| (0..n).map(|j| if j >= i { p[(i, j)] } else { 0.0 }).collect())
+        .map(|i| {
+            (0..n)
+                .map(|j| if j >= i { p[(i, j)] } else { 0.0 })
+                .collect()
+        })
         .collect();
     let p_csc = CscMatrix::from(upper.iter());
     let a_csc = if rows.is_empty() {
@@ -97,7 +99,13 @@ pub(crate) fn feasible(n: usize, rows: &[Vec<f64>], rhs: &[f64]) -> bool {
     // Minimise a tiny ‖x‖² so the problem is bounded whatever the rows.
     let p = DMatrix::identity(n, n) * 1e-6;
     matches!(
-        solve(&p, &vec![0.0; n], rows, rhs, &[Cone::Inequalities(rows.len())]),
+        solve(
+            &p,
+            &vec![0.0; n],
+            rows,
+            rhs,
+            &[Cone::Inequalities(rows.len())]
+        ),
         Outcome::Solved { .. }
     )
 }

@@ -84,7 +84,12 @@ impl Elastica {
             let s = k as f64 * h;
             let k1 = rhs(s, st);
             let add = |a: [f64; 4], b: [f64; 4], c: f64| {
-                [a[0] + c * b[0], a[1] + c * b[1], a[2] + c * b[2], a[3] + c * b[3]]
+                [
+                    a[0] + c * b[0],
+                    a[1] + c * b[1],
+                    a[2] + c * b[2],
+                    a[3] + c * b[3],
+                ]
             };
             let k2 = rhs(s + h / 2.0, add(st, k1, h / 2.0));
             let k3 = rhs(s + h / 2.0, add(st, k2, h / 2.0));
@@ -146,7 +151,10 @@ pub fn example() -> Example {
                 .iter()
                 .map(|p| Point::new(p[1].as_f64().unwrap(), p[2].as_f64().unwrap()))
                 .collect();
-            Tabulated { ds: 0.5, points: pts }
+            Tabulated {
+                ds: 0.5,
+                points: pts,
+            }
         })
         .collect();
     Example {
@@ -196,7 +204,12 @@ impl Noise {
 
 /// A track from the tips of reference shapes at the given times, with
 /// optional Gaussian noise.
-pub fn track_of(times: &[f64], shapes: &[&dyn Backbone], length: f64, noise: Option<(f64, u64)>) -> TipTrack {
+pub fn track_of(
+    times: &[f64],
+    shapes: &[&dyn Backbone],
+    length: f64,
+    noise: Option<(f64, u64)>,
+) -> TipTrack {
     let mut rng = noise.map(|(_, seed)| Noise::new(seed));
     let sigma = noise.map_or(0.0, |(s, _)| s);
     let (mut x, mut y) = (Vec::new(), Vec::new());

@@ -1,0 +1,396 @@
+//! AngleOPT: reachability, constraints on every frame, the two paths
+//! agreeing, reproducibility, adaptive bounds, unreachable targets and bad
+//! constraint sets.
+
+mod common;
+
+use std::f64::consts::FRAC_PI_2;
+
+use common::Noise;
+use eapshape::kinematics::NEUTRAL_ANGLE;
+use eapshape::solver::constraints::FrameConstraints;
+use eapshape::solver::{AngleOpt, AngleOptOptions, LinearConstraints};
+use eapshape::{Chain, FrameStatus, Point};
+
+const L: f64 = 20.0;
+
+/// A random admissible shape: every joint angle of one sign, so the
+/// deflection is one-directional and monotone; total tip deflection up to
+/// about 1.2 rad.
+fn random_monotone_shape(rng: &mut Noise, n: usize) -> Vec<f64> {
+    let sign = if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
+    let scale = 1.2 / n as f64 * 2.0 * rng.uniform();
+    let mut theta = Vec::with_capacity(n);
+    let mut acc = NEUTRAL_ANGLE;
+    for _ in 0..n {
+        acc += sign * scale * rng.uniform();
+        theta.push(acc);
+    }
+    theta
+}
+
+/// The independent checks of the physical constraints.
+fn assert_physical(theta: &[f64], what: &str) {
+    let d: Vec<f64> = theta.iter().map(|t| t - FRAC_PI_2).collect();
+    let sign = d
+        .iter()
+        .copied()
+        .find(|x| x.abs() > 1e-9)
+        .map_or(1.0, f64::signum);
+    for i in 0..d.len() {
+        assert!(
+            sign * d[i] >= -1e-9,
+            "{what}: d[{i}] = {} has the wrong sign",
+            d[i]
+        );
+        if i > 0 {
+            assert!(
+                d[i - 1].abs() <= d[i].abs() + 1e-9,
+                "{what}: |d| decreases at {i}: {d:?}"
+            );
+        }
+    }
+}
+
+fn solve_single(
+    chain: &Chain,
+    options: &AngleOptOptions,
+    target: Point,
+) -> (eapshape::FrameSolution, FrameConstraints) {
+    let mut solver = AngleOpt::new(chain, options).unwrap();
+    let set = solver.constraints_for(0.0, target);
+    (solver.solve_frame(0.0, target), set)
+}
+
+#[test]
+fn random_reachable_shapes_are_reached_under_every_constraint() {
+    let mut rng = Noise::new(11);
+    for &n in &[2usize, 3, 8, 16, 32] {
+        let chain = Chain::uniform(n, L).unwrap();
+        for case in 0..40 {
+            let truth = random_monotone_shape(&mut rng, n);
+            let target = chain.tip(&truth);
+            for fast in [true, false] {
+                let options = AngleOptOptions {
+                    fast_path: fast,
+                    ..AngleOptOptions::default()
+                };
+                let (sol, set) = solve_single(&chain, &options, target);
+                let what = format!("n={n} case {case} fast={fast}");
+                assert_eq!(sol.status, FrameStatus::Ok, "{what}: {sol:?}");
+                assert!(
+                    sol.residual_mm <= 1e-6,
+                    "{what}: residual {}",
+                    sol.residual_mm
+                );
+                assert!(
+                    set.violation(&sol.angles) <= 1e-9,
+                    "{what}: violation {}",
+                    set.violation(&sol.angles)
+                );
+                assert_physical(&sol.angles, &what);
+            }
+        }
+    }
+}
+
+#[test]
+fn tracks_of_arcs_keep_every_constraint_on_every_frame() {
+    let chain = Chain::uniform(16, L).unwrap();
+    let mut solver = AngleOpt::new(&chain, &AngleOptOptions::default()).unwrap();
+    let mut previous: Option<(f64, Vec<f64>)> = None;
+    for k in 0..200 {
+        let t = k as f64 / 30.0;
+        // A bend that grows, then relaxes part way, like a step then release.
+        let kappa = -0.05 * (1.0 - (-t / 1.5).exp()) * (1.0 - 0.3 * (t / 6.0).min(1.0));
+        let arc = common::Arc { kappa };
+        use common::Backbone;
+        let target = arc.at(L);
+        let set = solver.constraints_for(t, target);
+        let sol = solver.solve_frame(t, target);
+        assert_eq!(sol.status, FrameStatus::Ok, "frame {k}");
+        assert!(sol.residual_mm <= 1e-6, "frame {k}: {}", sol.residual_mm);
+        assert!(set.violation(&sol.angles) <= 1e-9, "frame {k}");
+        assert_physical(&sol.angles, &format!("frame {k}"));
+        if let Some((t0, prev)) = &previous {
+            let reach = FrameConstraints::adaptive_reach(&chain, &Default::default(), t - t0);
+            for i in 0..16 {
+                assert!(
+                    (sol.angles[i] - prev[i]).abs() <= reach[i] + 1e-9,
+                    "frame {k} link {i}"
+                );
+            }
+        }
+        previous = Some((t, sol.angles));
+    }
+}
+
+#[test]
+fn fast_path_and_general_path_agree() {
+    let mut rng = Noise::new(5);
+    let chain = Chain::uniform(16, L).unwrap();
+    let general = AngleOptOptions {
+        fast_path: false,
+        ..AngleOptOptions::default()
+    };
+    let mut agreed = 0;
+    for _ in 0..60 {
+        // Targets from linear-curvature shapes of one sign: the fast path's
+        // own family, where its candidate is admissible.
+        let a = -0.06 * rng.uniform();
+        let b = a * (rng.uniform() - 0.5);
+        let mut theta = vec![0.0; 16];
+        let arms = chain.joint_arms_mm();
+        let mut acc = NEUTRAL_ANGLE;
+        for i in 0..16 {
+            acc += (a + b * chain.joint_arc_mm(i) / L) * arms[i];
+            theta[i] = acc;
+        }
+        let target = chain.tip(&theta);
+        let (fast, _) = solve_single(&chain, &AngleOptOptions::default(), target);
+        let (slow, _) = solve_single(&chain, &general, target);
+        assert_eq!(fast.status, FrameStatus::Ok);
+        assert_eq!(slow.status, FrameStatus::Ok);
+        let worst = fast
+            .angles
+            .iter()
+            .zip(&slow.angles)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            worst < 1e-6,
+            "paths differ by {worst} rad for target {target:?}"
+        );
+        // And both found the generating shape itself.
+        let to_truth = fast
+            .angles
+            .iter()
+            .zip(&theta)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            to_truth < 1e-9,
+            "fast path missed the generating shape by {to_truth}"
+        );
+        agreed += 1;
+    }
+    assert_eq!(agreed, 60);
+}
+
+#[test]
+fn two_runs_give_identical_results() {
+    let ex = common::example();
+    let chain = Chain::uniform(16, L).unwrap();
+    for options in [
+        AngleOptOptions::default(),
+        AngleOptOptions {
+            tip_tolerance_mm: 0.05,
+            ..AngleOptOptions::default()
+        },
+    ] {
+        let run = || {
+            let mut s = AngleOpt::new(&chain, &options).unwrap();
+            (0..ex.noisy.len())
+                .map(|k| s.solve_frame(ex.noisy.times()[k], ex.noisy.point(k)))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(run(), run());
+    }
+}
+
+#[test]
+fn a_tracking_glitch_is_held_by_the_adaptive_bounds() {
+    let chain = Chain::uniform(16, L).unwrap();
+    let mut solver = AngleOpt::new(&chain, &AngleOptOptions::default()).unwrap();
+    let arc = |kappa: f64| {
+        use common::Backbone;
+        common::Arc { kappa }.at(L)
+    };
+    let first = solver.solve_frame(0.0, arc(-0.01));
+    assert_eq!(first.status, FrameStatus::Ok);
+    // 1/30 s later the tracker jumps to a bend no actuator makes that fast.
+    let set = solver.constraints_for(1.0 / 30.0, arc(-0.06));
+    let glitch = solver.solve_frame(1.0 / 30.0, arc(-0.06));
+    assert_eq!(glitch.status, FrameStatus::Unreachable);
+    assert!(glitch.residual_mm > 1.0);
+    assert!(set.violation(&glitch.angles) <= 1e-9);
+    let reach = FrameConstraints::adaptive_reach(&chain, &Default::default(), 1.0 / 30.0);
+    for i in 0..16 {
+        assert!((glitch.angles[i] - first.angles[i]).abs() <= reach[i] + 1e-9);
+    }
+    // The closest admissible shape moved as far towards the target as allowed.
+    assert!(glitch.tip.x > first.tip.x + 0.1);
+    // With the adaptive bounds off, the same jump is simply solved.
+    let mut free = AngleOpt::new(
+        &chain,
+        &AngleOptOptions {
+            constraints: eapshape::solver::ConstraintOptions {
+                adaptive: None,
+                ..Default::default()
+            },
+            ..AngleOptOptions::default()
+        },
+    )
+    .unwrap();
+    free.solve_frame(0.0, arc(-0.01));
+    assert_eq!(
+        free.solve_frame(1.0 / 30.0, arc(-0.06)).status,
+        FrameStatus::Ok
+    );
+}
+
+#[test]
+fn out_of_reach_targets_get_the_closest_shape() {
+    let chain = Chain::uniform(16, L).unwrap();
+    // Beyond the chain's length: the closest admissible shape is straight
+    // and points at the target, so the residual is |target| − L.
+    let target = Point::new(5.0, 21.0);
+    let (sol, set) = solve_single(&chain, &AngleOptOptions::default(), target);
+    assert_eq!(sol.status, FrameStatus::Unreachable);
+    assert!(
+        (sol.residual_mm - (target.norm() - L)).abs() < 1e-4,
+        "{}",
+        sol.residual_mm
+    );
+    assert!(set.violation(&sol.angles) <= 1e-9);
+    // A tip straight below the clamp needs an S-shape or a fold: with one
+    // bending direction and a 90° tip limit it cannot be reached.
+    let options = AngleOptOptions {
+        constraints: eapshape::solver::ConstraintOptions {
+            max_tip_deflection_rad: FRAC_PI_2,
+            ..Default::default()
+        },
+        ..AngleOptOptions::default()
+    };
+    let (sol, set) = solve_single(&chain, &options, Point::new(0.5, -5.0));
+    assert_eq!(sol.status, FrameStatus::Unreachable);
+    assert!(set.violation(&sol.angles) <= 1e-9);
+}
+
+#[test]
+fn user_linear_constraints_hold() {
+    let chain = Chain::uniform(16, L).unwrap();
+    // Keep the first two links nearly straight: |d_i| ≤ 0.01 rad, written
+    // as rows A θ ≤ b (clockwise bend: θ_i ≥ π/2 − 0.01).
+    let mut a = Vec::new();
+    let mut b = Vec::new();
+    for i in 0..2 {
+        let mut row = vec![0.0; 16];
+        row[i] = -1.0;
+        a.push(row);
+        b.push(-(FRAC_PI_2 - 0.01));
+    }
+    let options = AngleOptOptions {
+        constraints: eapshape::solver::ConstraintOptions {
+            linear: Some(LinearConstraints {
+                a: a.clone(),
+                b: b.clone(),
+            }),
+            ..Default::default()
+        },
+        ..AngleOptOptions::default()
+    };
+    let target = {
+        use common::Backbone;
+        common::Arc { kappa: -0.03 }.at(L)
+    };
+    let (sol, set) = solve_single(&chain, &options, target);
+    assert_eq!(sol.status, FrameStatus::Ok, "{sol:?}");
+    assert!(sol.residual_mm <= 1e-6);
+    assert!(set.violation(&sol.angles) <= 1e-9);
+    for (row, rhs) in a.iter().zip(&b) {
+        let lhs: f64 = row.iter().zip(&sol.angles).map(|(x, y)| x * y).sum();
+        assert!(lhs <= rhs + 1e-9, "{lhs} > {rhs}");
+    }
+    assert_physical(&sol.angles, "user rows");
+}
+
+#[test]
+fn infeasible_or_malformed_constraints_are_refused() {
+    let chain = Chain::uniform(4, L).unwrap();
+    let with = |linear: LinearConstraints| AngleOptOptions {
+        constraints: eapshape::solver::ConstraintOptions {
+            linear: Some(linear),
+            ..Default::default()
+        },
+        ..AngleOptOptions::default()
+    };
+    // θ_1 ≤ 0 and θ_1 ≥ 1: empty.
+    let e = AngleOpt::new(
+        &chain,
+        &with(LinearConstraints {
+            a: vec![vec![1.0, 0.0, 0.0, 0.0], vec![-1.0, 0.0, 0.0, 0.0]],
+            b: vec![0.0, -1.0],
+        }),
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("infeasible"), "{e}");
+    let e = AngleOpt::new(
+        &chain,
+        &with(LinearConstraints {
+            a: vec![vec![1.0, 0.0, 0.0]],
+            b: vec![0.0],
+        }),
+    )
+    .unwrap_err();
+    assert!(
+        e.to_string()
+            .starts_with("linear.a[0]: needs one coefficient per link (4), got 3"),
+        "{e}"
+    );
+    let e = AngleOpt::new(
+        &chain,
+        &with(LinearConstraints {
+            a: vec![vec![1.0, 0.0, 0.0, 0.0]],
+            b: vec![0.0, 1.0],
+        }),
+    )
+    .unwrap_err();
+    assert!(
+        e.to_string()
+            .starts_with("linear.b: has 2 values but linear.a has 1 rows"),
+        "{e}"
+    );
+    let mut bad_bounds = AngleOptOptions::default();
+    bad_bounds.constraints.lower_bounds_rad = Some(vec![2.0; 4]);
+    bad_bounds.constraints.upper_bounds_rad = Some(vec![1.0; 4]);
+    let e = AngleOpt::new(&chain, &bad_bounds).unwrap_err();
+    assert!(e.to_string().starts_with("lower_bounds_rad[0]"), "{e}");
+}
+
+#[test]
+fn an_iteration_limit_is_reported_as_not_converged() {
+    let chain = Chain::uniform(16, L).unwrap();
+    let options = AngleOptOptions {
+        fast_path: false,
+        max_iterations: 1,
+        ..AngleOptOptions::default()
+    };
+    let (sol, _) = solve_single(&chain, &options, Point::new(6.0, 18.0));
+    assert_eq!(sol.status, FrameStatus::NotConverged);
+    assert_eq!(sol.iterations, 1);
+}
+
+#[test]
+fn the_noise_aware_setting_respects_its_tolerance() {
+    let ex = common::example();
+    let chain = Chain::uniform(16, L).unwrap();
+    let options = AngleOptOptions {
+        tip_tolerance_mm: 0.05,
+        ..AngleOptOptions::default()
+    };
+    let mut solver = AngleOpt::new(&chain, &options).unwrap();
+    for k in 0..ex.noisy.len() {
+        let (t, target) = (ex.noisy.times()[k], ex.noisy.point(k));
+        let set = solver.constraints_for(t, target);
+        let sol = solver.solve_frame(t, target);
+        assert!(set.violation(&sol.angles) <= 1e-9, "frame {k}");
+        if sol.status == FrameStatus::Ok {
+            assert!(
+                sol.residual_mm <= 0.05 + 1e-6,
+                "frame {k}: {}",
+                sol.residual_mm
+            );
+        }
+    }
+}
