@@ -17,7 +17,10 @@ use eapshape::solver::{solve_track, AngleOpt, AngleOptOptions, SolveOptions};
 use eapshape::{Chain, TipTrack};
 
 fn example() -> TipTrack {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/example_taper040/track.csv");
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/example_taper040/track.csv"
+    );
     TipTrack::parse(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
@@ -90,7 +93,9 @@ fn tracks(c: &mut Criterion) {
         ("9000", periodic_track(9000)),
     ] {
         group.throughput(Throughput::Elements(track.len() as u64));
-        group.bench_function(name, |b| b.iter(|| solve(&chain, black_box(&track), &options)));
+        group.bench_function(name, |b| {
+            b.iter(|| solve(&chain, black_box(&track), &options))
+        });
     }
     group.finish();
 }
@@ -102,7 +107,9 @@ fn links(c: &mut Criterion) {
     for n in [8, 16, 32, 64, 128] {
         let chain = Chain::uniform(n, 20.0).unwrap();
         group.throughput(Throughput::Elements(track.len() as u64));
-        group.bench_function(n.to_string(), |b| b.iter(|| solve(&chain, black_box(&track), &options)));
+        group.bench_function(n.to_string(), |b| {
+            b.iter(|| solve(&chain, black_box(&track), &options))
+        });
     }
     group.finish();
 }

@@ -153,8 +153,10 @@ impl ShapeReport {
         }
         out.push('\n');
         for f in &self.frames {
+            // `{:?}` is the shortest round-trip form, in exponent notation
+            // for tiny residuals.
             out.push_str(&format!(
-                "{},{},{},{},{},{},{},{}",
+                "{:?},{:?},{:?},{:?},{:?},{:?},{},{}",
                 f.t,
                 f.target[0],
                 f.target[1],
@@ -165,7 +167,7 @@ impl ShapeReport {
                 f.iterations
             ));
             for a in &f.angles {
-                out.push_str(&format!(",{a}"));
+                out.push_str(&format!(",{a:?}"));
             }
             out.push('\n');
         }

@@ -188,7 +188,10 @@ impl TipTrack {
     pub fn to_csv(&self) -> String {
         let mut out = String::from("t,x,y\n");
         for k in 0..self.len() {
-            out.push_str(&format!("{},{},{}\n", self.t[k], self.x[k], self.y[k]));
+            out.push_str(&format!(
+                "{:?},{:?},{:?}\n",
+                self.t[k], self.x[k], self.y[k]
+            ));
         }
         out
     }

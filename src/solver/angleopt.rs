@@ -320,7 +320,9 @@ impl AngleOpt {
         // last rate of change.
         let warm = self.previous.as_ref().and_then(|prev| {
             let p = prev.family?;
-            let ahead = prev.family_rate.map_or(p, |rate| p + rate * (t_s - prev.t_s));
+            let ahead = prev
+                .family_rate
+                .map_or(p, |rate| p + rate * (t_s - prev.t_s));
             (p.norm() * self.chain.length_mm() > 1e-9).then_some(ahead)
         });
         let arc = CurvatureFamily::arc_start(&self.chain, target);
