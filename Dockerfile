@@ -1,6 +1,6 @@
 # eapshape: a two-stage build. The builder needs only the Rust toolchain and
-# crates.io (no protoc, no system libraries); the runtime image holds one
-# static-ish binary and its CA-free, non-root user.
+# crates.io (no protoc, no system libraries); the runtime image holds the
+# binary and runs it as a non-root user.
 FROM rust:1.95-slim-bookworm AS build
 WORKDIR /src
 # Fetch and build dependencies first, so source edits reuse the layer.

@@ -19,6 +19,7 @@ pub mod cli;
 pub mod error;
 pub mod kinematics;
 pub mod metrics;
+pub mod model;
 pub mod rates;
 pub mod report;
 pub mod solver;

@@ -224,3 +224,38 @@ pub fn track_of(
     }
     TipTrack::new(times.to_vec(), x, y).unwrap()
 }
+
+/// The tip of an actuator whose rest curvature tapers linearly to 60 % at
+/// the free end (like the shipped simulation) with peak curvature
+/// `kappa` (1/mm, clockwise), by forward kinematics of a fine 256-link
+/// chain: a reference independent of the solvers' 16-link chains.
+pub fn taper_tip(kappa: f64, length: f64) -> Point {
+    let fine = Chain::uniform(256, length).unwrap();
+    let arms = fine.joint_arms_mm();
+    let mut acc = FRAC_PI_2;
+    let theta: Vec<f64> = arms
+        .iter()
+        .enumerate()
+        .map(|(j, m)| {
+            acc -= kappa * (1.0 - 0.4 * fine.joint_arc_mm(j) / length) * m;
+            acc
+        })
+        .collect();
+    fine.tip(&theta)
+}
+
+/// A step response of a voltage-driven taper actuator: the peak curvature
+/// grows with the voltage (faster than linearly) and settles with a time
+/// constant that shortens as the voltage rises, so the tip track is not a
+/// polynomial and depends non-linearly on V.
+pub fn step_response(voltage: f64, times: &[f64], length: f64) -> TipTrack {
+    let k_final = 0.05 * voltage * (0.8 + 0.2 * voltage);
+    let tau = 9.0 * (1.0 - 0.35 * voltage);
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    for t in times {
+        let p = taper_tip(k_final * (1.0 - (-t / tau).exp()), length);
+        x.push(p.x);
+        y.push(p.y);
+    }
+    TipTrack::new(times.to_vec(), x, y).unwrap()
+}

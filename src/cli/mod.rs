@@ -1,21 +1,21 @@
-//! The `eapshape` command line: offline solves of tip tracks.
+//! The `eapshape` command line: offline solves of tip tracks (`solve`),
+//! and the parametric voltage model (`fit`, `predict`).
 //!
 //! Exit codes: 0 success, 2 bad input (the message names field, line or
 //! frame), 1 an I/O failure.
 
+mod model;
+mod solve;
+
 use std::io::{IsTerminal, Read, Write};
-use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::Instant;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::error::InputError;
 use crate::kinematics::{Chain, DEFAULT_LENGTH_MM, DEFAULT_LINKS};
-use crate::report::ShapeReport;
 use crate::solver::{self, AdaptiveBounds, BendDirection, LinearConstraints, SolveOptions};
-use crate::track::TipTrack;
 
 /// Whole-shape estimation of bending soft actuators from their tip track.
 #[derive(Debug, Parser)]
@@ -28,7 +28,11 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Solve every frame of a tip track for the whole shape.
-    Solve(SolveArgs),
+    Solve(solve::SolveArgs),
+    /// Fit the quintic voltage model to step-response tracks.
+    Fit(model::FitArgs),
+    /// Predict tip tracks (and shapes) for voltage steps from a fitted model.
+    Predict(model::PredictArgs),
 }
 
 /// Output format.
@@ -184,23 +188,6 @@ impl MethodArgs {
     }
 }
 
-#[derive(Debug, Args)]
-struct SolveArgs {
-    /// The tip track: CSV with header t,x,y (s, mm) or JSON
-    /// {"t": [...], "x": [...], "y": [...]}; `-` reads stdin.
-    track: PathBuf,
-    #[command(flatten)]
-    geometry: GeometryArgs,
-    #[command(flatten)]
-    method: MethodArgs,
-    /// Output format.
-    #[arg(long, value_enum, default_value_t = Format::Json)]
-    format: Format,
-    /// Print the pure solve time (no I/O) to stderr.
-    #[arg(long)]
-    timings: bool,
-}
-
 /// What can stop a command.
 #[derive(Debug, thiserror::Error)]
 pub enum CliError {
@@ -234,54 +221,10 @@ pub fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
-        Command::Solve(args) => solve(args),
+        Command::Solve(args) => solve::run(args),
+        Command::Fit(args) => model::fit(args),
+        Command::Predict(args) => model::predict(args),
     }
-}
-
-fn solve(args: SolveArgs) -> Result<(), CliError> {
-    let chain = args.geometry.chain()?;
-    let options = args.method.options()?;
-    let track = TipTrack::parse(&read_input(&args.track)?)?;
-    let report = solve_report(&chain, &track, &options, args.timings)?;
-    let text = match args.format {
-        Format::Json => serde_json::to_string(&report).expect("a report always serialises"),
-        Format::Csv => report.to_csv(),
-    };
-    write_stdout(&text)
-}
-
-/// Solves a track and builds its report, with a progress bar on a terminal.
-pub fn solve_report(
-    chain: &Chain,
-    track: &TipTrack,
-    options: &SolveOptions,
-    timings: bool,
-) -> Result<ShapeReport, CliError> {
-    let mut progress = Progress::new(track.len());
-    let started = Instant::now();
-    let frames = solver::solve_track(chain, track, options, |done, _| {
-        progress.update(done);
-        ControlFlow::Continue(())
-    })?;
-    let elapsed = started.elapsed();
-    progress.finish();
-    if timings {
-        eprintln!(
-            "solved {} frames in {:.3} ms ({:.3} µs/frame)",
-            frames.len(),
-            elapsed.as_secs_f64() * 1e3,
-            elapsed.as_secs_f64() * 1e6 / frames.len() as f64
-        );
-    }
-    let targets: Vec<_> = (0..track.len()).map(|k| track.point(k)).collect();
-    Ok(ShapeReport::build(
-        chain,
-        options.method,
-        track.times(),
-        &targets,
-        &frames,
-        None,
-    ))
 }
 
 /// Reads a file, or stdin for `-`.
@@ -299,7 +242,8 @@ pub fn read_input(path: &Path) -> Result<String, CliError> {
     }
 }
 
-fn write_stdout(text: &str) -> Result<(), CliError> {
+/// Writes `text` to stdout, newline-terminated.
+pub fn write_stdout(text: &str) -> Result<(), CliError> {
     let mut out = std::io::stdout().lock();
     out.write_all(text.as_bytes())
         .and_then(|_| {
@@ -318,14 +262,14 @@ fn write_stdout(text: &str) -> Result<(), CliError> {
 
 /// A progress bar on stderr, drawn only when stderr is a terminal and the
 /// track is long enough to wait for.
-struct Progress {
+pub(crate) struct Progress {
     total: usize,
     shown: Option<usize>,
     enabled: bool,
 }
 
 impl Progress {
-    fn new(total: usize) -> Self {
+    pub(crate) fn new(total: usize) -> Self {
         Self {
             total,
             shown: None,
@@ -333,7 +277,7 @@ impl Progress {
         }
     }
 
-    fn update(&mut self, done: usize) {
+    pub(crate) fn update(&mut self, done: usize) {
         if !self.enabled {
             return;
         }
@@ -345,7 +289,7 @@ impl Progress {
         }
     }
 
-    fn finish(&self) {
+    pub(crate) fn finish(&self) {
         if self.enabled {
             eprintln!();
         }
