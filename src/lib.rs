@@ -16,14 +16,23 @@
 //! neutral actuator lies along +y.
 
 pub mod cli;
+pub mod config;
 pub mod error;
+pub mod grpc;
+pub mod http;
 pub mod kinematics;
 pub mod metrics;
 pub mod model;
+pub mod proto;
 pub mod rates;
 pub mod report;
+pub mod server;
+pub mod service;
 pub mod solver;
+pub mod storage;
+pub mod telemetry;
 pub mod track;
+pub mod workers;
 
 pub use error::InputError;
 pub use kinematics::{Chain, Point};

@@ -24,7 +24,7 @@ pub struct TipTrack {
 }
 
 /// The JSON form of a track, before validation.
-#[derive(Debug, Clone, Deserialize, Serialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct TipTrackJson {
     /// Times, seconds.

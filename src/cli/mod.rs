@@ -5,6 +5,7 @@
 //! frame), 1 an I/O failure.
 
 mod model;
+mod serve;
 mod solve;
 
 use std::io::{IsTerminal, Read, Write};
@@ -33,6 +34,8 @@ enum Command {
     Fit(model::FitArgs),
     /// Predict tip tracks (and shapes) for voltage steps from a fitted model.
     Predict(model::PredictArgs),
+    /// Run the service: HTTP and gRPC APIs, the job pool, the database.
+    Serve(crate::config::ServeConfig),
 }
 
 /// Output format.
@@ -194,6 +197,9 @@ pub enum CliError {
     /// Bad input: exit code 2.
     #[error(transparent)]
     Input(#[from] InputError),
+    /// The server could not start or failed: exit code 1.
+    #[error("{0}")]
+    Server(String),
     /// A file could not be read or written: exit code 1.
     #[error("{path}: {source}")]
     Io {
@@ -213,7 +219,7 @@ pub fn main() -> ExitCode {
             eprintln!("eapshape: error: {e}");
             match e {
                 CliError::Input(_) => ExitCode::from(2),
-                CliError::Io { .. } => ExitCode::from(1),
+                CliError::Io { .. } | CliError::Server(_) => ExitCode::from(1),
             }
         }
     }
@@ -224,6 +230,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Solve(args) => solve::run(args),
         Command::Fit(args) => model::fit(args),
         Command::Predict(args) => model::predict(args),
+        Command::Serve(config) => serve::run(config),
     }
 }
 

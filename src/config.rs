@@ -1,0 +1,62 @@
+//! Configuration of `eapshape serve`, by flags or environment variables.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use clap::Args;
+
+/// How the server runs. Every option also reads an environment variable.
+#[derive(Debug, Clone, Args)]
+pub struct ServeConfig {
+    /// HTTP listen address (port 0: any free port).
+    #[arg(long, env = "EAPSHAPE_HTTP_ADDR", default_value = "127.0.0.1:8080")]
+    pub http_addr: SocketAddr,
+    /// gRPC listen address (port 0: any free port).
+    #[arg(long, env = "EAPSHAPE_GRPC_ADDR", default_value = "127.0.0.1:50051")]
+    pub grpc_addr: SocketAddr,
+    /// The database: `sqlite://FILE` (created with its schema on first start).
+    #[arg(long, env = "DATABASE_URL", default_value = "sqlite://eapshape.db")]
+    pub database_url: String,
+    /// Solver threads of the job pool (default: the machine's cores).
+    #[arg(long, env = "EAPSHAPE_WORKERS")]
+    pub workers: Option<usize>,
+    /// Queued jobs at most; beyond, submissions get 429 / RESOURCE_EXHAUSTED.
+    #[arg(long, env = "EAPSHAPE_QUEUE_LIMIT", default_value_t = 10_000)]
+    pub queue_limit: u64,
+    /// Largest request body, bytes (beyond: 413).
+    #[arg(long, env = "EAPSHAPE_MAX_BODY_BYTES", default_value_t = 64 << 20)]
+    pub max_body_bytes: usize,
+    /// Frames a job may have.
+    #[arg(long, env = "EAPSHAPE_MAX_FRAMES", default_value_t = 1_000_000)]
+    pub max_frames_per_job: usize,
+    /// Frames `POST /v1/solve` takes (larger: 413, submit a job).
+    #[arg(long, env = "EAPSHAPE_MAX_SYNC_FRAMES", default_value_t = 2_000)]
+    pub max_sync_frames: usize,
+    /// Seconds running jobs get to finish on SIGTERM before they are handed
+    /// back to the queue.
+    #[arg(long, env = "EAPSHAPE_GRACE_S", default_value_t = 30.0)]
+    pub grace_s: f64,
+    /// Seconds a worker's claim on a job holds without renewal; after a
+    /// crash, its jobs run again this long after.
+    #[arg(long, env = "EAPSHAPE_LEASE_S", default_value_t = 15.0)]
+    pub lease_s: f64,
+}
+
+impl ServeConfig {
+    /// The worker count in force.
+    pub fn worker_count(&self) -> usize {
+        self.workers
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()))
+            .max(1)
+    }
+
+    /// The lease as a duration.
+    pub fn lease(&self) -> Duration {
+        Duration::from_secs_f64(self.lease_s.max(0.05))
+    }
+
+    /// The grace period as a duration.
+    pub fn grace(&self) -> Duration {
+        Duration::from_secs_f64(self.grace_s.max(0.0))
+    }
+}

@@ -1,0 +1,126 @@
+//! The protobuf messages of `proto/eapshape/v1/eapshape.proto` (generated
+//! at build time) and their conversions from the library's types.
+//!
+//! Both front ends use these conversions: the gRPC service, and the HTTP
+//! API when a client asks for `application/x-protobuf`, so the two can never
+//! carry different numbers.
+
+#![allow(missing_docs, clippy::all)]
+
+tonic::include_proto!("eapshape.v1");
+
+/// The encoded descriptor set of the schema, for gRPC server reflection.
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/eapshape_descriptor.bin"));
+
+use crate::model::{StepFit as ModelStepFit, VoltageModel as Model};
+use crate::report::{FrameReport, ShapeReport as Report};
+use crate::solver::FrameStatus as Status;
+
+impl From<Status> for FrameStatus {
+    fn from(s: Status) -> Self {
+        match s {
+            Status::Ok => FrameStatus::Ok,
+            Status::Unreachable => FrameStatus::Unreachable,
+            Status::NotConverged => FrameStatus::NotConverged,
+        }
+    }
+}
+
+impl FrameStatus {
+    /// The library's status, if this is one.
+    pub fn to_status(self) -> Option<Status> {
+        match self {
+            FrameStatus::Ok => Some(Status::Ok),
+            FrameStatus::Unreachable => Some(Status::Unreachable),
+            FrameStatus::NotConverged => Some(Status::NotConverged),
+            FrameStatus::Unspecified => None,
+        }
+    }
+}
+
+fn vec2(p: [f64; 2]) -> Option<Vec2> {
+    Some(Vec2 { x: p[0], y: p[1] })
+}
+
+impl Frame {
+    /// The protobuf form of report frame `index`.
+    pub fn from_report(index: usize, f: &FrameReport) -> Self {
+        Frame {
+            index: index as u64,
+            t: f.t,
+            target: vec2(f.target),
+            tip: vec2(f.tip),
+            residual: f.residual,
+            status: FrameStatus::from(f.status) as i32,
+            iterations: f.iterations,
+            angles: f.angles.clone(),
+            joint_angles: f.joint_angles.clone(),
+            joints: f.joints.iter().map(|p| Vec2 { x: p[0], y: p[1] }).collect(),
+            curvature: f.curvature.clone(),
+            angular_velocity: f.angular_velocity.clone(),
+            angular_acceleration: f.angular_acceleration.clone(),
+            angular_velocity_jacobian: f.angular_velocity_jacobian.clone(),
+            angular_acceleration_jacobian: f.angular_acceleration_jacobian.clone(),
+            tip_velocity: vec2(f.tip_velocity),
+            tip_acceleration: vec2(f.tip_acceleration),
+        }
+    }
+}
+
+impl From<&Report> for ShapeReport {
+    fn from(r: &Report) -> Self {
+        ShapeReport {
+            method: r.method.name().to_string(),
+            links: r.links as u32,
+            length_mm: r.length_mm,
+            link_lengths_mm: r.link_lengths_mm.clone(),
+            rms: Some(Vec2 {
+                x: r.rms.x,
+                y: r.rms.y,
+            }),
+            max_residual_mm: r.max_residual_mm,
+            status_counts: Some(StatusCounts {
+                ok: r.status_counts.ok as u64,
+                unreachable: r.status_counts.unreachable as u64,
+                not_converged: r.status_counts.not_converged as u64,
+            }),
+            frames: r
+                .frames
+                .iter()
+                .enumerate()
+                .map(|(k, f)| Frame::from_report(k, f))
+                .collect(),
+        }
+    }
+}
+
+impl VoltageModel {
+    /// The protobuf form of a stored model version.
+    pub fn from_model(m: &Model, actuator_id: &str, version: u32) -> Self {
+        VoltageModel {
+            format: m.format.clone(),
+            length_mm: m.length_mm,
+            links: m.links as u32,
+            window_start_s: m.window_s[0],
+            window_end_s: m.window_s[1],
+            starts_at_neutral: m.starts_at_neutral,
+            steps: m.steps.iter().map(step_fit).collect(),
+            version,
+            actuator_id: actuator_id.to_string(),
+        }
+    }
+}
+
+fn step_fit(s: &ModelStepFit) -> StepFit {
+    StepFit {
+        voltage: s.voltage,
+        a: s.a.0.to_vec(),
+        b: s.b.0.to_vec(),
+        rms_x_mm: s.rms_x_mm,
+        rms_y_mm: s.rms_y_mm,
+        window_start_s: s.window_s[0],
+        window_end_s: s.window_s[1],
+        samples: s.samples as u64,
+    }
+}

@@ -1,0 +1,114 @@
+//! The one error type of the service layer, and its one mapping to HTTP
+//! status codes and gRPC codes, side by side so the two front ends cannot
+//! disagree about what a failure means.
+
+use crate::error::InputError;
+use crate::storage::StoreError;
+
+/// Why a service operation did not succeed.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// The request is malformed; the message names the field, line or frame.
+    #[error(transparent)]
+    Invalid(#[from] InputError),
+    /// No such resource.
+    #[error("{what} {id} not found")]
+    NotFound {
+        /// `actuator`, `job`, ...
+        what: &'static str,
+        /// The id asked for.
+        id: String,
+    },
+    /// The resource is not in a state that allows the operation (a result
+    /// not ready yet, a schedule for an actuator with no model, ...).
+    #[error("{0}")]
+    Conflict(String),
+    /// The queue holds its limit of waiting jobs.
+    #[error("the job queue is full ({limit} jobs waiting); retry in {retry_after_s} s")]
+    QueueFull {
+        /// The configured limit.
+        limit: u64,
+        /// A suggested wait.
+        retry_after_s: u64,
+    },
+    /// The request is larger than this server takes.
+    #[error("{0}")]
+    TooLarge(String),
+    /// The body's content type is not one the endpoint reads.
+    #[error("{0}")]
+    UnsupportedMediaType(String),
+    /// The server is shutting down and takes no new work.
+    #[error("the server is shutting down; retry against another replica or later")]
+    Unavailable,
+    /// Something failed on our side (the database); details are logged.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl From<StoreError> for ServiceError {
+    fn from(e: StoreError) -> Self {
+        tracing::error!(error = %e, "storage failure");
+        ServiceError::Internal(e.to_string())
+    }
+}
+
+impl ServiceError {
+    /// The HTTP status of this error.
+    pub fn http_status(&self) -> u16 {
+        match self {
+            ServiceError::Invalid(_) => 400,
+            ServiceError::NotFound { .. } => 404,
+            ServiceError::Conflict(_) => 409,
+            ServiceError::TooLarge(_) => 413,
+            ServiceError::UnsupportedMediaType(_) => 415,
+            ServiceError::QueueFull { .. } => 429,
+            ServiceError::Internal(_) => 500,
+            ServiceError::Unavailable => 503,
+        }
+    }
+
+    /// The gRPC code of this error.
+    pub fn grpc_code(&self) -> tonic::Code {
+        match self {
+            ServiceError::Invalid(_) | ServiceError::UnsupportedMediaType(_) => {
+                tonic::Code::InvalidArgument
+            }
+            ServiceError::NotFound { .. } => tonic::Code::NotFound,
+            ServiceError::Conflict(_) => tonic::Code::FailedPrecondition,
+            ServiceError::TooLarge(_) | ServiceError::QueueFull { .. } => {
+                tonic::Code::ResourceExhausted
+            }
+            ServiceError::Internal(_) => tonic::Code::Internal,
+            ServiceError::Unavailable => tonic::Code::Unavailable,
+        }
+    }
+
+    /// A stable machine-readable name of the error kind.
+    pub fn code_name(&self) -> &'static str {
+        match self {
+            ServiceError::Invalid(_) => "invalid_argument",
+            ServiceError::NotFound { .. } => "not_found",
+            ServiceError::Conflict(_) => "failed_precondition",
+            ServiceError::TooLarge(_) => "too_large",
+            ServiceError::UnsupportedMediaType(_) => "unsupported_media_type",
+            ServiceError::QueueFull { .. } => "resource_exhausted",
+            ServiceError::Internal(_) => "internal",
+            ServiceError::Unavailable => "unavailable",
+        }
+    }
+
+    /// Seconds a client should wait before retrying, when that is known.
+    pub fn retry_after_s(&self) -> Option<u64> {
+        match self {
+            ServiceError::QueueFull { retry_after_s, .. } => Some(*retry_after_s),
+            ServiceError::Unavailable => Some(1),
+            _ => None,
+        }
+    }
+}
+
+impl From<ServiceError> for tonic::Status {
+    fn from(e: ServiceError) -> Self {
+        tonic::Status::new(e.grpc_code(), e.to_string())
+    }
+}

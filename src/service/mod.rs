@@ -1,0 +1,616 @@
+//! The service layer: every operation of the API, once.
+//!
+//! The HTTP and gRPC front ends translate their requests into calls on
+//! [`Service`] and its answers back into their formats; validation,
+//! storage, queueing and solving all happen here, so the two protocols
+//! cannot drift apart.
+
+pub mod error;
+pub mod spec;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tokio::sync::Semaphore;
+
+pub use error::ServiceError;
+use spec::{ActuatorDefaults, ActuatorSpec, CalibrationSpec, JobSpec, ResolvedJob};
+
+use crate::error::InputError;
+use crate::model::{Calibration, FitOptions, VoltageModel};
+use crate::report::ShapeReport;
+use crate::solver::{self, SolveOptions};
+use crate::storage::{self, codec, ActuatorRecord, Inserted, JobRecord, JobStatus, NewJob, Store};
+use crate::telemetry::Telemetry;
+use crate::track::TipTrack;
+use crate::workers::{Doorbell, LiveJobs, Liveness};
+
+/// Limits the service enforces.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    /// Queued jobs at most; beyond, submissions get "queue full".
+    pub queue_limit: u64,
+    /// Frames a job may have.
+    pub max_frames_per_job: usize,
+    /// Frames a synchronous solve may have.
+    pub max_sync_frames: usize,
+    /// Concurrent synchronous solves (each on a blocking thread).
+    pub sync_solvers: usize,
+}
+
+/// Progress of a job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Progress {
+    /// Frames solved.
+    pub done: u64,
+    /// Frames in all.
+    pub total: u64,
+}
+
+/// A job as clients see it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct JobInfo {
+    /// UUID v7.
+    pub id: String,
+    /// queued, running, succeeded, failed, cancelled.
+    pub status: JobStatus,
+    /// Frames solved of all.
+    pub progress: Progress,
+    /// Why it failed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    /// `track` or `schedule`.
+    pub kind: String,
+    /// The actuator, if any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub actuator_id: Option<String>,
+    /// ms since the epoch.
+    pub created_at_ms: i64,
+    /// ms since the epoch.
+    pub updated_at_ms: i64,
+}
+
+impl From<JobRecord> for JobInfo {
+    fn from(r: JobRecord) -> Self {
+        JobInfo {
+            id: r.id,
+            status: r.status,
+            progress: Progress {
+                done: r.frames_done,
+                total: r.frames_total,
+            },
+            error: r.error,
+            kind: r.kind,
+            actuator_id: r.actuator_id,
+            created_at_ms: r.created_at_ms,
+            updated_at_ms: r.updated_at_ms,
+        }
+    }
+}
+
+/// A registered actuator as clients see it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Actuator {
+    /// UUID v7.
+    pub id: String,
+    /// The lab's name.
+    pub name: String,
+    /// Length L, mm.
+    pub length_mm: f64,
+    /// Width, mm.
+    pub width_mm: f64,
+    /// Thickness, mm.
+    pub thickness_mm: f64,
+    /// Links of its chain.
+    pub links: u32,
+    /// Default solve options.
+    pub options: SolveOptions,
+    /// ms since the epoch.
+    pub created_at_ms: i64,
+}
+
+impl Actuator {
+    fn from_record(r: ActuatorRecord) -> Result<Self, ServiceError> {
+        let options = serde_json::from_str(&r.options).map_err(|e| {
+            ServiceError::Internal(format!("stored options of actuator {}: {e}", r.id))
+        })?;
+        Ok(Actuator {
+            id: r.id,
+            name: r.name,
+            length_mm: r.length_mm,
+            width_mm: r.width_mm,
+            thickness_mm: r.thickness_mm,
+            links: r.links,
+            options,
+            created_at_ms: r.created_at_ms,
+        })
+    }
+}
+
+/// A stored voltage model.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StoredModel {
+    /// Its actuator.
+    pub actuator_id: String,
+    /// 1 for the first calibration, +1 per refit.
+    pub version: u32,
+    /// ms since the epoch.
+    pub created_at_ms: i64,
+    /// The model.
+    pub model: VoltageModel,
+}
+
+/// One page of a listing.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Page<T> {
+    /// The items, in creation order.
+    pub items: Vec<T>,
+    /// The cursor of the next page (`after=`), if there may be one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub next: Option<String>,
+}
+
+/// Largest page.
+pub const MAX_PAGE: u32 = 1000;
+
+/// The service.
+pub struct Service {
+    store: Arc<dyn Store>,
+    limits: Limits,
+    doorbell: Arc<Doorbell>,
+    live: Arc<LiveJobs>,
+    telemetry: Arc<Telemetry>,
+    sync_solvers: Arc<Semaphore>,
+    liveness: Option<Liveness>,
+    accepting: AtomicBool,
+}
+
+impl Service {
+    /// A service over `store`.
+    pub fn new(
+        store: Arc<dyn Store>,
+        limits: Limits,
+        doorbell: Arc<Doorbell>,
+        live: Arc<LiveJobs>,
+        telemetry: Arc<Telemetry>,
+    ) -> Self {
+        Self {
+            store,
+            sync_solvers: Arc::new(Semaphore::new(limits.sync_solvers.max(1))),
+            limits,
+            doorbell,
+            live,
+            telemetry,
+            liveness: None,
+            accepting: AtomicBool::new(true),
+        }
+    }
+
+    /// Attaches the worker pool's liveness for readiness checks.
+    pub fn with_liveness(mut self, liveness: Liveness) -> Self {
+        self.liveness = Some(liveness);
+        self
+    }
+
+    /// The process's metrics.
+    pub fn telemetry(&self) -> &Telemetry {
+        &self.telemetry
+    }
+
+    /// The jobs being solved in this process.
+    pub fn live(&self) -> &LiveJobs {
+        &self.live
+    }
+
+    /// Refuses new work from now on (shutdown).
+    pub fn stop_accepting(&self) {
+        self.accepting.store(false, Ordering::SeqCst);
+    }
+
+    fn check_accepting(&self) -> Result<(), ServiceError> {
+        if self.accepting.load(Ordering::SeqCst) {
+            Ok(())
+        } else {
+            Err(ServiceError::Unavailable)
+        }
+    }
+
+    /// Registers an actuator.
+    pub async fn create_actuator(&self, spec: ActuatorSpec) -> Result<Actuator, ServiceError> {
+        let options = spec.validate()?;
+        let record = ActuatorRecord {
+            id: uuid::Uuid::now_v7().to_string(),
+            name: spec.name.trim().to_string(),
+            length_mm: spec.length_mm,
+            width_mm: spec.width_mm,
+            thickness_mm: spec.thickness_mm,
+            links: spec.links.unwrap_or(crate::kinematics::DEFAULT_LINKS) as u32,
+            options: serde_json::to_string(&options).expect("options serialise"),
+            created_at_ms: storage::now_ms(),
+        };
+        self.store.insert_actuator(&record).await?;
+        tracing::info!(id = %record.id, name = %record.name, "actuator registered");
+        Actuator::from_record(record)
+    }
+
+    /// One actuator.
+    pub async fn actuator(&self, id: &str) -> Result<Actuator, ServiceError> {
+        let record = self
+            .store
+            .actuator(id)
+            .await?
+            .ok_or_else(|| ServiceError::NotFound {
+                what: "actuator",
+                id: id.to_string(),
+            })?;
+        Actuator::from_record(record)
+    }
+
+    /// A page of actuators.
+    pub async fn actuators(
+        &self,
+        after: Option<&str>,
+        limit: Option<u32>,
+    ) -> Result<Page<Actuator>, ServiceError> {
+        let limit = page_limit(limit)?;
+        let records = self.store.actuators(after, limit).await?;
+        let next = (records.len() == limit as usize).then(|| records[records.len() - 1].id.clone());
+        Ok(Page {
+            items: records
+                .into_iter()
+                .map(Actuator::from_record)
+                .collect::<Result<_, _>>()?,
+            next,
+        })
+    }
+
+    async fn resolve(&self, spec: &JobSpec) -> Result<ResolvedJob, ServiceError> {
+        let actuator = match &spec.actuator_id {
+            Some(id) => Some(self.actuator(id).await?),
+            None => None,
+        };
+        let defaults = actuator.as_ref().map(|a| ActuatorDefaults {
+            id: a.id.clone(),
+            length_mm: a.length_mm,
+            links: a.links as usize,
+            options: a.options.clone(),
+        });
+        let model = match (&spec.schedule, &actuator) {
+            (Some(_), Some(a)) => Some(self.current_model(&a.id).await?.ok_or_else(|| {
+                ServiceError::Conflict(format!(
+                    "actuator {} has no voltage model yet; calibrate it first (POST /v1/actuators/{}/calibrations)",
+                    a.id, a.id
+                ))
+            })?),
+            (Some(_), None) => {
+                return Err(InputError::invalid("actuator_id", "a voltage schedule needs the actuator whose model predicts it").into())
+            }
+            _ => None,
+        };
+        let resolved = spec::resolve(spec, defaults.as_ref(), model.as_ref().map(|m| &m.model))?;
+        Ok(resolved)
+    }
+
+    /// Stores and queues a job. A known `idempotency_key` returns the job
+    /// it created (or a conflict, if the request differs).
+    pub async fn submit(
+        &self,
+        spec: JobSpec,
+        idempotency_key: Option<String>,
+    ) -> Result<JobInfo, ServiceError> {
+        self.check_accepting()?;
+        let resolved = self.resolve(&spec).await?;
+        if resolved.frames() > self.limits.max_frames_per_job {
+            return Err(ServiceError::TooLarge(format!(
+                "{} frames exceed this server's limit of {} frames per job",
+                resolved.frames(),
+                self.limits.max_frames_per_job
+            )));
+        }
+        let request_hash = fingerprint(&serde_json::to_string(&spec).expect("specs serialise"));
+        let job = NewJob {
+            id: uuid::Uuid::now_v7().to_string(),
+            kind: resolved.kind.name().to_string(),
+            actuator_id: resolved.actuator_id.clone(),
+            spec: serde_json::to_string(&resolved).expect("resolved jobs serialise"),
+            idempotency_key: idempotency_key.clone(),
+            request_hash: request_hash.clone(),
+            frames_total: resolved.frames() as u64,
+        };
+        match self.store.insert_job(&job, self.limits.queue_limit).await? {
+            Inserted::New(record) => {
+                tracing::info!(id = %record.id, frames = record.frames_total, "job queued");
+                self.doorbell.ring();
+                Ok(record.into())
+            }
+            Inserted::Existing(record, hash) if hash == request_hash => Ok(record.into()),
+            Inserted::Existing(record, _) => Err(ServiceError::Conflict(format!(
+                "Idempotency-Key {:?} was used for a different request (job {})",
+                idempotency_key.unwrap_or_default(),
+                record.id
+            ))),
+            Inserted::QueueFull => Err(ServiceError::QueueFull {
+                limit: self.limits.queue_limit,
+                retry_after_s: 5,
+            }),
+        }
+    }
+
+    /// One job.
+    pub async fn job(&self, id: &str) -> Result<JobInfo, ServiceError> {
+        Ok(self.job_record(id).await?.into())
+    }
+
+    async fn job_record(&self, id: &str) -> Result<JobRecord, ServiceError> {
+        self.store
+            .job(id)
+            .await?
+            .ok_or_else(|| ServiceError::NotFound {
+                what: "job",
+                id: id.to_string(),
+            })
+    }
+
+    /// Cancels a queued or running job.
+    pub async fn cancel(&self, id: &str) -> Result<JobInfo, ServiceError> {
+        let before = self.job_record(id).await?;
+        if before.status.is_final() {
+            return Err(ServiceError::Conflict(format!(
+                "job {id} already {}; only queued or running jobs can be cancelled",
+                before.status.name()
+            )));
+        }
+        let after = self
+            .store
+            .cancel(id)
+            .await?
+            .ok_or_else(|| ServiceError::NotFound {
+                what: "job",
+                id: id.to_string(),
+            })?;
+        tracing::info!(
+            id,
+            from = before.status.name(),
+            to = after.status.name(),
+            "job cancel requested"
+        );
+        Ok(after.into())
+    }
+
+    /// A page of jobs, optionally of one status.
+    pub async fn jobs(
+        &self,
+        status: Option<&str>,
+        after: Option<&str>,
+        limit: Option<u32>,
+    ) -> Result<Page<JobInfo>, ServiceError> {
+        let status = status
+            .filter(|s| !s.is_empty())
+            .map(|s| {
+                s.parse::<JobStatus>()
+                    .map_err(|m| InputError::invalid("status", m))
+            })
+            .transpose()?;
+        let limit = page_limit(limit)?;
+        let records = self.store.jobs(status, after, limit).await?;
+        let next = (records.len() == limit as usize).then(|| records[records.len() - 1].id.clone());
+        Ok(Page {
+            items: records.into_iter().map(JobInfo::from).collect(),
+            next,
+        })
+    }
+
+    /// The shapes of a succeeded job.
+    pub async fn result(&self, id: &str) -> Result<ShapeReport, ServiceError> {
+        let job = self.job_record(id).await?;
+        if job.status != JobStatus::Succeeded {
+            let detail = match (&job.status, &job.error) {
+                (JobStatus::Failed, Some(e)) => format!(": {e}"),
+                (JobStatus::Running | JobStatus::Queued, _) => {
+                    format!(" ({}/{} frames)", job.frames_done, job.frames_total)
+                }
+                _ => String::new(),
+            };
+            return Err(ServiceError::Conflict(format!(
+                "job {id} is {}{detail}; its result is not available",
+                job.status.name()
+            )));
+        }
+        let bytes = self.store.result(id).await?.ok_or_else(|| {
+            ServiceError::Internal(format!("job {id} succeeded but has no stored result"))
+        })?;
+        Ok(tokio::task::spawn_blocking(move || codec::decode(&bytes))
+            .await
+            .map_err(|e| ServiceError::Internal(e.to_string()))??)
+    }
+
+    /// Solves a short track directly, on a blocking thread.
+    pub async fn solve(&self, spec: JobSpec) -> Result<ShapeReport, ServiceError> {
+        self.check_accepting()?;
+        let resolved = self.resolve(&spec).await?;
+        if resolved.frames() > self.limits.max_sync_frames {
+            return Err(ServiceError::TooLarge(format!(
+                "{} frames exceed the synchronous limit of {} frames; submit it as a job (POST /v1/jobs)",
+                resolved.frames(),
+                self.limits.max_sync_frames
+            )));
+        }
+        let _permit = self
+            .sync_solvers
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|_| ServiceError::Unavailable)?;
+        let started = Instant::now();
+        let report = tokio::task::spawn_blocking(move || solve_resolved(&resolved))
+            .await
+            .map_err(|e| ServiceError::Internal(e.to_string()))??;
+        self.telemetry
+            .sync_solve_seconds
+            .observe(started.elapsed().as_secs_f64());
+        Ok(report)
+    }
+
+    /// Fits and stores a voltage model for an actuator.
+    pub async fn calibrate(
+        &self,
+        actuator_id: &str,
+        spec: CalibrationSpec,
+    ) -> Result<StoredModel, ServiceError> {
+        let actuator = self.actuator(actuator_id).await?;
+        let mut calibrations = Vec::with_capacity(spec.calibrations.len());
+        for (i, c) in spec.calibrations.into_iter().enumerate() {
+            let track = TipTrack::try_from(c.track).map_err(|e| {
+                InputError::invalid(format!("calibrations[{i}].track"), e.to_string())
+            })?;
+            calibrations.push(Calibration {
+                voltage: c.voltage,
+                track,
+            });
+        }
+        let options = FitOptions {
+            length_mm: actuator.length_mm,
+            links: actuator.links as usize,
+            start_at_neutral: spec.start_at_neutral,
+        };
+        let model = tokio::task::spawn_blocking(move || VoltageModel::fit(&calibrations, &options))
+            .await
+            .map_err(|e| ServiceError::Internal(e.to_string()))?
+            .map_err(|e| match e {
+                InputError::Invalid { field, message } => {
+                    InputError::invalid(field.replacen("tracks", "calibrations", 1), message)
+                }
+                other => other,
+            })?;
+        let text = serde_json::to_string(&model).expect("models serialise");
+        let version = self.store.insert_model(actuator_id, &text).await?;
+        tracing::info!(actuator = actuator_id, version, voltages = ?model.voltages(), "voltage model stored");
+        Ok(StoredModel {
+            actuator_id: actuator_id.to_string(),
+            version,
+            created_at_ms: storage::now_ms(),
+            model,
+        })
+    }
+
+    /// The current voltage model of an actuator.
+    pub async fn model(&self, actuator_id: &str) -> Result<StoredModel, ServiceError> {
+        self.actuator(actuator_id).await?;
+        self.current_model(actuator_id)
+            .await?
+            .ok_or_else(|| ServiceError::NotFound {
+                what: "voltage model of actuator",
+                id: actuator_id.to_string(),
+            })
+    }
+
+    async fn current_model(&self, actuator_id: &str) -> Result<Option<StoredModel>, ServiceError> {
+        let Some(record) = self.store.model(actuator_id).await? else {
+            return Ok(None);
+        };
+        let model = VoltageModel::from_json(&record.model).map_err(|e| {
+            ServiceError::Internal(format!("stored model of actuator {actuator_id}: {e}"))
+        })?;
+        Ok(Some(StoredModel {
+            actuator_id: actuator_id.to_string(),
+            version: record.version,
+            created_at_ms: record.created_at_ms,
+            model,
+        }))
+    }
+
+    /// Every stored model version of an actuator.
+    pub async fn model_versions(&self, actuator_id: &str) -> Result<Vec<u32>, ServiceError> {
+        Ok(self
+            .store
+            .model_history(actuator_id)
+            .await?
+            .iter()
+            .map(|m| m.version)
+            .collect())
+    }
+
+    /// Waits for the next change of a job (progress or status) after
+    /// `last`, polling the database so it works across replicas.
+    pub async fn next_change(
+        &self,
+        id: &str,
+        last: Option<&JobInfo>,
+    ) -> Result<JobInfo, ServiceError> {
+        loop {
+            let now: JobInfo = self.job(id).await?;
+            let changed = match last {
+                None => true,
+                Some(l) => l.status != now.status || l.progress != now.progress,
+            };
+            if changed {
+                return Ok(now);
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    /// Readiness: the database answers and every worker is alive.
+    pub async fn ready(&self) -> Result<(), String> {
+        self.store
+            .ping()
+            .await
+            .map_err(|e| format!("database unreachable: {e}"))?;
+        if let Some(l) = &self.liveness {
+            let (alive, expected) = l.workers();
+            if alive < expected {
+                return Err(format!("{alive} of {expected} workers alive"));
+            }
+        }
+        if !self.accepting.load(Ordering::SeqCst) {
+            return Err("shutting down".into());
+        }
+        Ok(())
+    }
+
+    /// The Prometheus exposition text.
+    pub async fn metrics_text(&self) -> Result<String, ServiceError> {
+        let counts = storage::full_counts(self.store.job_counts().await?);
+        Ok(self.telemetry.render(&counts))
+    }
+}
+
+/// Solves a resolved job in the calling (blocking) thread.
+pub fn solve_resolved(job: &ResolvedJob) -> Result<ShapeReport, ServiceError> {
+    let (chain, track, tip_rates) = job.parts()?;
+    let frames = solver::solve_track(&chain, &track, &job.options, |_, _| {
+        std::ops::ControlFlow::Continue(())
+    })?;
+    let targets: Vec<_> = (0..track.len()).map(|k| track.point(k)).collect();
+    Ok(ShapeReport::build(
+        &chain,
+        job.options.method,
+        track.times(),
+        &targets,
+        &frames,
+        tip_rates.as_ref(),
+    ))
+}
+
+fn page_limit(limit: Option<u32>) -> Result<u32, ServiceError> {
+    match limit.unwrap_or(100) {
+        0 => Err(InputError::invalid("limit", "must be at least 1").into()),
+        n if n > MAX_PAGE => {
+            Err(InputError::invalid("limit", format!("must be at most {MAX_PAGE}, got {n}")).into())
+        }
+        n => Ok(n),
+    }
+}
+
+/// FNV-1a, 64 bits: enough to tell a retried request from a different one
+/// reusing its idempotency key.
+fn fingerprint(text: &str) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in text.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}

@@ -1,0 +1,393 @@
+//! What clients send (the HTTP JSON bodies; gRPC messages are converted to
+//! these) and the resolved form a job is stored and solved in.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::InputError;
+use crate::kinematics::{Chain, Point, DEFAULT_LENGTH_MM, DEFAULT_LINKS};
+use crate::model::{Sampling, VoltageModel, VoltageSchedule, VoltageStep};
+use crate::report::TipRates;
+use crate::solver::{AngleOptOptions, BaselineOptions, SolveOptions};
+use crate::track::{TipTrack, TipTrackJson};
+
+/// A request to solve: a tip track, or a voltage step for a calibrated
+/// actuator, with geometry and options.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobSpec {
+    /// The measured tip track.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track: Option<TipTrackJson>,
+    /// A voltage step to predict (needs `actuator_id` with a model).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub schedule: Option<ScheduleSpec>,
+    /// An actuator whose geometry and defaults apply.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actuator_id: Option<String>,
+    /// Links n (default 16, or the actuator's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub links: Option<usize>,
+    /// Length L, mm (default 20; not with `actuator_id`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub length_mm: Option<f64>,
+    /// Custom link lengths, mm (not with `actuator_id`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub link_lengths_mm: Option<Vec<f64>>,
+    /// The method's name (default angleopt, or the actuator's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub method: Option<String>,
+    /// AngleOPT's options (see the README).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub angleopt: Option<AngleOptOptions>,
+    /// The baselines' options.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub baseline: Option<BaselineOptions>,
+}
+
+/// A voltage step: `voltage` (or one entry of `steps`) at t = 0, sampled at
+/// `times` or from 0 to `duration_s` at `rate_hz`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScheduleSpec {
+    /// The step voltage, V (shorthand for one step at t = 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub voltage: Option<f64>,
+    /// The steps of a schedule; only one step at t = 0 can be predicted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub steps: Option<Vec<VoltageStep>>,
+    /// Sample times, s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub times: Option<Vec<f64>>,
+    /// Length of the prediction, s (with `rate_hz`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_s: Option<f64>,
+    /// Samples per second (with `duration_s`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rate_hz: Option<f64>,
+    /// Predict outside the calibrated voltages or window (flagged).
+    #[serde(default)]
+    pub allow_extrapolation: bool,
+}
+
+impl ScheduleSpec {
+    /// The step voltage and the sampling, validated.
+    pub fn resolve(&self) -> Result<(f64, Sampling), InputError> {
+        let voltage = match (&self.voltage, &self.steps) {
+            (Some(v), None) => VoltageSchedule {
+                steps: vec![VoltageStep {
+                    t_s: 0.0,
+                    voltage: *v,
+                }],
+            }
+            .step_voltage(),
+            (None, Some(steps)) => VoltageSchedule {
+                steps: steps.clone(),
+            }
+            .step_voltage(),
+            (Some(_), Some(_)) => Err(InputError::invalid(
+                "schedule",
+                "give either voltage or steps, not both",
+            )),
+            (None, None) => Err(InputError::invalid(
+                "schedule.voltage",
+                "a schedule needs a voltage",
+            )),
+        }
+        .map_err(|e| prefix("schedule", e))?;
+        let sampling = match (&self.times, self.duration_s, self.rate_hz) {
+            (Some(t), None, None) => Sampling::Times(t.clone()),
+            (None, Some(duration_s), Some(rate_hz)) => Sampling::Rate {
+                duration_s,
+                rate_hz,
+            },
+            _ => {
+                return Err(InputError::invalid(
+                    "schedule",
+                    "give the samples as times, or as duration_s with rate_hz",
+                ))
+            }
+        };
+        sampling.times().map_err(|e| prefix("schedule", e))?;
+        Ok((voltage, sampling))
+    }
+}
+
+fn prefix(parent: &str, e: InputError) -> InputError {
+    match e {
+        InputError::Invalid { field, message } => {
+            InputError::invalid(format!("{parent}.{field}"), message)
+        }
+        other => other,
+    }
+}
+
+/// A new actuator.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActuatorSpec {
+    /// The lab's name for it.
+    pub name: String,
+    /// Length L, mm.
+    pub length_mm: f64,
+    /// Width, mm.
+    pub width_mm: f64,
+    /// Thickness, mm.
+    pub thickness_mm: f64,
+    /// Links of its chain model (default 16).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub links: Option<usize>,
+    /// Default method.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub method: Option<String>,
+    /// Default AngleOPT options.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub angleopt: Option<AngleOptOptions>,
+    /// Default baseline options.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub baseline: Option<BaselineOptions>,
+}
+
+impl ActuatorSpec {
+    /// Checks the geometry and options; the default options it implies.
+    pub fn validate(&self) -> Result<SolveOptions, InputError> {
+        if self.name.trim().is_empty() {
+            return Err(InputError::invalid("name", "must not be empty"));
+        }
+        for (field, v) in [
+            ("length_mm", self.length_mm),
+            ("width_mm", self.width_mm),
+            ("thickness_mm", self.thickness_mm),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(InputError::invalid(
+                    field,
+                    format!("must be a positive finite size in mm, got {v}"),
+                ));
+            }
+        }
+        let chain = Chain::uniform(self.links.unwrap_or(DEFAULT_LINKS), self.length_mm)?;
+        let options = options_from(
+            self.method.as_deref(),
+            self.angleopt.clone(),
+            self.baseline.clone(),
+            None,
+        )?;
+        options.validate(&chain)?;
+        Ok(options)
+    }
+}
+
+/// A calibration request: step responses and their voltages.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationSpec {
+    /// One step response per voltage.
+    pub calibrations: Vec<CalibrationTrack>,
+    /// Pin every fit to the neutral tip at t = 0.
+    #[serde(default)]
+    pub start_at_neutral: bool,
+}
+
+/// One step response.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationTrack {
+    /// The step voltage, V.
+    pub voltage: f64,
+    /// Its tip track.
+    pub track: TipTrackJson,
+}
+
+/// Solve options from a method name and option blocks, over `base`.
+pub fn options_from(
+    method: Option<&str>,
+    angleopt: Option<AngleOptOptions>,
+    baseline: Option<BaselineOptions>,
+    base: Option<&SolveOptions>,
+) -> Result<SolveOptions, InputError> {
+    let mut options = base.cloned().unwrap_or_default();
+    if let Some(m) = method {
+        options.method = m.parse()?;
+    }
+    if let Some(a) = angleopt {
+        options.angleopt = a;
+    }
+    if let Some(b) = baseline {
+        options.baseline = b;
+    }
+    Ok(options)
+}
+
+/// `track` or `schedule`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobKind {
+    /// A measured tip track.
+    Track,
+    /// A voltage step predicted by the actuator's model.
+    Schedule,
+}
+
+impl JobKind {
+    /// The stored name.
+    pub fn name(self) -> &'static str {
+        match self {
+            JobKind::Track => "track",
+            JobKind::Schedule => "schedule",
+        }
+    }
+}
+
+/// A job as stored and solved: everything resolved, nothing left to look up.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResolvedJob {
+    /// What was asked for.
+    pub kind: JobKind,
+    /// The actuator, if any.
+    pub actuator_id: Option<String>,
+    /// The chain's link lengths, mm.
+    pub link_lengths_mm: Vec<f64>,
+    /// The method and its options.
+    pub options: SolveOptions,
+    /// The track to solve (measured, or predicted).
+    pub track: TipTrackJson,
+    /// Analytic tip rates of a predicted track.
+    pub tip_rates: Option<StoredTipRates>,
+    /// The step voltage of a prediction.
+    pub voltage: Option<f64>,
+    /// Whether a prediction extrapolated.
+    pub extrapolated: bool,
+}
+
+/// Tip rates as stored in a resolved job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StoredTipRates {
+    /// mm/s per frame.
+    pub velocity: Vec<[f64; 2]>,
+    /// mm/s² per frame.
+    pub acceleration: Vec<[f64; 2]>,
+}
+
+impl ResolvedJob {
+    /// The chain, the track and the tip rates, ready to solve.
+    pub fn parts(&self) -> Result<(Chain, TipTrack, Option<TipRates>), InputError> {
+        let chain = Chain::from_lengths(self.link_lengths_mm.clone())?;
+        let track = TipTrack::try_from(self.track.clone())?;
+        let points = |v: &[[f64; 2]]| v.iter().map(|p| Point::new(p[0], p[1])).collect();
+        let rates = self.tip_rates.as_ref().map(|r| TipRates {
+            velocity: points(&r.velocity),
+            acceleration: points(&r.acceleration),
+        });
+        Ok((chain, track, rates))
+    }
+
+    /// Number of frames.
+    pub fn frames(&self) -> usize {
+        self.track.t.len()
+    }
+}
+
+/// The geometry and defaults of a job's actuator, as the resolver needs them.
+#[derive(Debug, Clone)]
+pub struct ActuatorDefaults {
+    /// Its id.
+    pub id: String,
+    /// Length L, mm.
+    pub length_mm: f64,
+    /// Links.
+    pub links: usize,
+    /// Default solve options.
+    pub options: SolveOptions,
+}
+
+/// Resolves a spec against its actuator (if any) and that actuator's
+/// model (needed for a schedule).
+pub fn resolve(
+    spec: &JobSpec,
+    actuator: Option<&ActuatorDefaults>,
+    model: Option<&VoltageModel>,
+) -> Result<ResolvedJob, InputError> {
+    if let Some(a) = actuator {
+        if spec.length_mm.is_some() || spec.link_lengths_mm.is_some() {
+            return Err(InputError::invalid(
+                if spec.length_mm.is_some() {
+                    "length_mm"
+                } else {
+                    "link_lengths_mm"
+                },
+                format!(
+                    "the geometry comes from actuator {}; leave it out or drop actuator_id",
+                    a.id
+                ),
+            ));
+        }
+    }
+    let chain = match (&spec.link_lengths_mm, actuator) {
+        (Some(lengths), _) => Chain::from_lengths(lengths.clone())?,
+        (None, Some(a)) => Chain::uniform(spec.links.unwrap_or(a.links), a.length_mm)?,
+        (None, None) => Chain::uniform(
+            spec.links.unwrap_or(DEFAULT_LINKS),
+            spec.length_mm.unwrap_or(DEFAULT_LENGTH_MM),
+        )?,
+    };
+    let options = options_from(
+        spec.method.as_deref(),
+        spec.angleopt.clone(),
+        spec.baseline.clone(),
+        actuator.map(|a| &a.options),
+    )?;
+    options.validate(&chain)?;
+    let base = |kind, track: TipTrackJson| ResolvedJob {
+        kind,
+        actuator_id: actuator.map(|a| a.id.clone()),
+        link_lengths_mm: chain.lengths_mm().to_vec(),
+        options: options.clone(),
+        track,
+        tip_rates: None,
+        voltage: None,
+        extrapolated: false,
+    };
+    match (&spec.track, &spec.schedule) {
+        (Some(track), None) => {
+            let track = TipTrack::try_from(track.clone()).map_err(|e| prefix("track", e))?;
+            Ok(base(JobKind::Track, to_json(&track)))
+        }
+        (None, Some(schedule)) => {
+            let (voltage, sampling) = schedule.resolve()?;
+            let model = model.ok_or_else(|| {
+                InputError::invalid(
+                    "schedule",
+                    "a voltage schedule needs an actuator with a fitted model",
+                )
+            })?;
+            let p = model
+                .predict(voltage, &sampling, schedule.allow_extrapolation)
+                .map_err(|e| prefix("schedule", e))?;
+            let pair = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| [*x, *y]).collect();
+            let mut job = base(JobKind::Schedule, to_json(&p.track()));
+            job.tip_rates = Some(StoredTipRates {
+                velocity: pair(&p.vx, &p.vy),
+                acceleration: pair(&p.ax, &p.ay),
+            });
+            job.voltage = Some(voltage);
+            job.extrapolated = p.extrapolated;
+            Ok(job)
+        }
+        (Some(_), Some(_)) => Err(InputError::invalid(
+            "track",
+            "give either a track or a schedule, not both",
+        )),
+        (None, None) => Err(InputError::invalid(
+            "track",
+            "a job needs a track or a schedule",
+        )),
+    }
+}
+
+fn to_json(track: &TipTrack) -> TipTrackJson {
+    TipTrackJson {
+        t: track.times().to_vec(),
+        x: track.xs().to_vec(),
+        y: track.ys().to_vec(),
+    }
+}

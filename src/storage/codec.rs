@@ -1,0 +1,103 @@
+//! How results are stored.
+//!
+//! A result is stored as the protobuf `eapshape.v1.StoredSolution`: the
+//! track, the solved angles and each frame's iterations and status, and
+//! nothing derived. A 9,000-frame, 16-link job is 9,000 × (16 + 3) doubles
+//! plus a few bytes a frame, about 1.4 MB, where the full JSON report is
+//! about 25 MB; encoding and decoding are memcpy-like (packed doubles), and
+//! rebuilding the report on load is a few milliseconds of arithmetic. The
+//! report's tips, residuals, joints, curvatures and rates are recomputed from
+//! the stored angles by the same code that computed them at solve time, so a
+//! stored result can never disagree with itself. Doubles round-trip exactly.
+
+use prost::Message;
+
+use super::StoreError;
+use crate::kinematics::{Chain, Point};
+use crate::proto;
+use crate::report::{ShapeReport, TipRates};
+use crate::solver::{FrameSolution, Method};
+use crate::track::TipTrack;
+
+/// The `format` column value of results written by this module.
+pub const FORMAT: &str = "eapshape.v1.StoredSolution";
+
+/// Encodes a solved track.
+pub fn encode(
+    method: Method,
+    chain: &Chain,
+    track: &TipTrack,
+    frames: &[FrameSolution],
+    tip_rates: Option<&TipRates>,
+) -> Vec<u8> {
+    let flat = |points: &[Point]| points.iter().flat_map(|p| [p.x, p.y]).collect::<Vec<_>>();
+    let stored = proto::StoredSolution {
+        method: method.name().to_string(),
+        link_lengths_mm: chain.lengths_mm().to_vec(),
+        t: track.times().to_vec(),
+        x: track.xs().to_vec(),
+        y: track.ys().to_vec(),
+        angles: frames
+            .iter()
+            .flat_map(|f| f.angles.iter().copied())
+            .collect(),
+        iterations: frames.iter().map(|f| f.iterations).collect(),
+        status: frames
+            .iter()
+            .map(|f| proto::FrameStatus::from(f.status) as i32)
+            .collect(),
+        tip_velocity: tip_rates.map(|r| flat(&r.velocity)).unwrap_or_default(),
+        tip_acceleration: tip_rates.map(|r| flat(&r.acceleration)).unwrap_or_default(),
+    };
+    stored.encode_to_vec()
+}
+
+/// Decodes a stored result and rebuilds its report.
+pub fn decode(bytes: &[u8]) -> Result<ShapeReport, StoreError> {
+    let corrupt = |m: &str| StoreError::Corrupt(format!("stored solution: {m}"));
+    let s = proto::StoredSolution::decode(bytes).map_err(|e| corrupt(&e.to_string()))?;
+    let method: Method = s.method.parse().map_err(|_| corrupt("unknown method"))?;
+    let chain = Chain::from_lengths(s.link_lengths_mm).map_err(|e| corrupt(&e.to_string()))?;
+    let n = chain.links();
+    let frames = s.iterations.len();
+    if s.angles.len() != frames * n || s.status.len() != frames || s.t.len() < frames {
+        return Err(corrupt("inconsistent lengths"));
+    }
+    let targets: Vec<Point> =
+        s.x.iter()
+            .zip(&s.y)
+            .map(|(x, y)| Point::new(*x, *y))
+            .collect();
+    let solutions = (0..frames)
+        .map(|k| {
+            let status = proto::FrameStatus::try_from(s.status[k])
+                .ok()
+                .and_then(proto::FrameStatus::to_status)
+                .ok_or_else(|| corrupt("unknown frame status"))?;
+            Ok(FrameSolution::new(
+                &chain,
+                s.angles[k * n..(k + 1) * n].to_vec(),
+                targets[k],
+                s.iterations[k],
+                status,
+            ))
+        })
+        .collect::<Result<Vec<_>, StoreError>>()?;
+    let points = |flat: &[f64]| {
+        flat.chunks_exact(2)
+            .map(|c| Point::new(c[0], c[1]))
+            .collect::<Vec<_>>()
+    };
+    let tip_rates = (!s.tip_velocity.is_empty()).then(|| TipRates {
+        velocity: points(&s.tip_velocity),
+        acceleration: points(&s.tip_acceleration),
+    });
+    Ok(ShapeReport::build(
+        &chain,
+        method,
+        &s.t,
+        &targets,
+        &solutions,
+        tip_rates.as_ref(),
+    ))
+}
