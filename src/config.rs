@@ -27,7 +27,11 @@ pub struct ServeConfig {
     #[arg(long, env = "EAPSHAPE_MAX_BODY_BYTES", default_value_t = 64 << 20)]
     pub max_body_bytes: usize,
     /// Frames a job may have.
-    #[arg(long, env = "EAPSHAPE_MAX_FRAMES", default_value_t = 1_000_000)]
+    #[arg(
+        long = "max-frames",
+        env = "EAPSHAPE_MAX_FRAMES",
+        default_value_t = 1_000_000
+    )]
     pub max_frames_per_job: usize,
     /// Frames `POST /v1/solve` takes (larger: 413, submit a job).
     #[arg(long, env = "EAPSHAPE_MAX_SYNC_FRAMES", default_value_t = 2_000)]

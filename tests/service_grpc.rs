@@ -1,0 +1,432 @@
+//! The gRPC API against a real server process: the generated tonic client
+//! over a real socket, health and reflection, streaming, and error codes.
+
+mod common;
+mod support;
+
+use eapshape::proto::shape_service_client::ShapeServiceClient;
+use eapshape::proto::{self, job_spec::Input};
+use support::{client, example_csv, Scratch, Server};
+use tokio_stream::StreamExt;
+use tonic::transport::Channel;
+use tonic::Code;
+
+async fn connect(server: &Server) -> ShapeServiceClient<Channel> {
+    ShapeServiceClient::connect(server.grpc.clone())
+        .await
+        .unwrap()
+        .max_decoding_message_size(256 << 20)
+}
+
+fn example_track() -> proto::TipTrack {
+    let t = eapshape::TipTrack::parse(&example_csv()).unwrap();
+    proto::TipTrack {
+        t: t.times().to_vec(),
+        x: t.xs().to_vec(),
+        y: t.ys().to_vec(),
+    }
+}
+
+fn spec(track: proto::TipTrack) -> Option<proto::JobSpec> {
+    Some(proto::JobSpec {
+        input: Some(Input::Track(track)),
+        ..Default::default()
+    })
+}
+
+#[tokio::test]
+async fn grpc_and_http_give_the_same_shapes() {
+    let scratch = Scratch::new("grpc-solve");
+    let server = Server::start(&scratch, &[]);
+    let mut grpc = connect(&server).await;
+    let report = grpc
+        .solve(proto::SolveRequest {
+            spec: spec(example_track()),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let http: eapshape::ShapeReport = client()
+        .post(server.url("/v1/solve"))
+        .header("content-type", "text/csv")
+        .body(example_csv())
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(report, proto::ShapeReport::from(&http));
+    assert_eq!(report.frames.len(), 81);
+}
+
+#[tokio::test]
+async fn jobs_can_be_submitted_watched_streamed_and_fetched() {
+    let scratch = Scratch::new("grpc-jobs");
+    let server = Server::start(&scratch, &["--workers", "1"]);
+    let mut grpc = connect(&server).await;
+    let job = grpc
+        .submit_job(proto::SubmitJobRequest {
+            spec: spec(example_track()),
+            idempotency_key: "k1".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    // WatchJob: progress until the end.
+    let mut watch = grpc
+        .watch_job(proto::WatchJobRequest { id: job.id.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut seen = Vec::new();
+    while let Some(update) = watch.next().await {
+        seen.push(update.unwrap());
+    }
+    let last = seen.last().unwrap();
+    assert_eq!(last.status, "succeeded");
+    assert_eq!(last.progress.unwrap().done, 81);
+    // The same key again: the same job.
+    let again = grpc
+        .submit_job(proto::SubmitJobRequest {
+            spec: spec(example_track()),
+            idempotency_key: "k1".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(again.id, job.id);
+    // A finished job streams all its frames, with rates.
+    let frames: Vec<proto::Frame> = grpc
+        .stream_shapes(proto::StreamShapesRequest { id: job.id.clone() })
+        .await
+        .unwrap()
+        .into_inner()
+        .map(|f| f.unwrap())
+        .collect()
+        .await;
+    let result = grpc
+        .get_result(proto::GetResultRequest { id: job.id.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(frames, result.frames);
+    let listed = grpc
+        .list_jobs(proto::ListJobsRequest {
+            status: "succeeded".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(listed.jobs.len(), 1);
+}
+
+#[tokio::test]
+async fn a_running_job_streams_its_frames_as_they_are_solved() {
+    let scratch = Scratch::new("grpc-live");
+    let server = Server::start(&scratch, &["--workers", "1"]);
+    let mut grpc = connect(&server).await;
+    let long = support::long_track(400);
+    let track = proto::TipTrack {
+        t: serde_json::from_value(long["t"].clone()).unwrap(),
+        x: serde_json::from_value(long["x"].clone()).unwrap(),
+        y: serde_json::from_value(long["y"].clone()).unwrap(),
+    };
+    let job = grpc
+        .submit_job(proto::SubmitJobRequest {
+            spec: Some(proto::JobSpec {
+                input: Some(Input::Track(track)),
+                options_json: r#"{"angleopt": {"fast_path": false}}"#.into(),
+                ..Default::default()
+            }),
+            idempotency_key: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut stream = grpc
+        .stream_shapes(proto::StreamShapesRequest { id: job.id.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut frames = Vec::new();
+    let mut live_frames = 0;
+    while let Some(f) = stream.next().await {
+        let f = f.unwrap();
+        assert_eq!(
+            f.index as usize,
+            frames.len(),
+            "frames arrive in order, once each"
+        );
+        if f.angular_velocity.is_empty() {
+            live_frames += 1;
+            assert_eq!(f.angles.len(), 16);
+            assert_eq!(f.joints.len(), 17);
+        }
+        frames.push(f);
+    }
+    assert_eq!(frames.len(), 400);
+    assert!(live_frames > 0, "no frame was streamed while the job ran");
+    // Live frames carry the same shapes as the final result.
+    let result = grpc
+        .get_result(proto::GetResultRequest { id: job.id })
+        .await
+        .unwrap()
+        .into_inner();
+    for (a, b) in frames.iter().zip(&result.frames) {
+        assert_eq!(a.angles, b.angles);
+        assert_eq!(a.joints, b.joints);
+    }
+}
+
+#[tokio::test]
+async fn actuators_calibrations_and_errors_map_to_grpc_codes() {
+    let scratch = Scratch::new("grpc-model");
+    let server = Server::start(&scratch, &["--max-sync-frames", "100"]);
+    let mut grpc = connect(&server).await;
+    let actuator = grpc
+        .create_actuator(proto::CreateActuatorRequest {
+            name: "PPy #3".into(),
+            length_mm: 20.0,
+            width_mm: 3.0,
+            thickness_mm: 0.17,
+            links: Some(16),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let got = grpc
+        .get_actuator(proto::GetActuatorRequest {
+            id: actuator.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(got, actuator);
+    let t: Vec<f64> = (0..81).map(|k| k as f64 * 0.5).collect();
+    let calibrations = [0.25, 0.5, 1.0]
+        .iter()
+        .map(|v| {
+            let track = common::step_response(*v, &t, 20.0);
+            proto::Calibration {
+                voltage: *v,
+                track: Some(proto::TipTrack {
+                    t: track.times().to_vec(),
+                    x: track.xs().to_vec(),
+                    y: track.ys().to_vec(),
+                }),
+            }
+        })
+        .collect();
+    let schedule = proto::JobSpec {
+        input: Some(Input::Schedule(proto::VoltageSchedule {
+            steps: vec![proto::VoltageStep {
+                t_s: 0.0,
+                voltage: 0.6,
+            }],
+            duration_s: Some(20.0),
+            rate_hz: Some(2.0),
+            ..Default::default()
+        })),
+        actuator_id: actuator.id.clone(),
+        ..Default::default()
+    };
+    let e = grpc
+        .solve(proto::SolveRequest {
+            spec: Some(schedule.clone()),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition, "{e}");
+    let model = grpc
+        .calibrate(proto::CalibrateRequest {
+            actuator_id: actuator.id.clone(),
+            calibrations,
+            start_at_neutral: true,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(model.version, 1);
+    assert_eq!(model.steps.len(), 3);
+    assert_eq!(
+        grpc.get_model(proto::GetModelRequest {
+            actuator_id: actuator.id.clone()
+        })
+        .await
+        .unwrap()
+        .into_inner(),
+        model
+    );
+    let predicted = grpc
+        .solve(proto::SolveRequest {
+            spec: Some(schedule),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(predicted.frames.len(), 41);
+
+    let code =
+        |r: Result<tonic::Response<proto::ShapeReport>, tonic::Status>| r.unwrap_err().code();
+    let bad_track = proto::TipTrack {
+        t: vec![0.0, 1.0],
+        x: vec![0.0],
+        y: vec![20.0, 20.0],
+    };
+    assert_eq!(
+        code(
+            grpc.solve(proto::SolveRequest {
+                spec: spec(bad_track)
+            })
+            .await
+        ),
+        Code::InvalidArgument
+    );
+    let e = grpc
+        .solve(proto::SolveRequest {
+            spec: Some(proto::JobSpec {
+                method: "magic".into(),
+                ..spec(example_track()).unwrap()
+            }),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("method: unknown method"), "{e}");
+    let long = support::long_track(101);
+    let long = proto::TipTrack {
+        t: serde_json::from_value(long["t"].clone()).unwrap(),
+        x: serde_json::from_value(long["x"].clone()).unwrap(),
+        y: serde_json::from_value(long["y"].clone()).unwrap(),
+    };
+    assert_eq!(
+        code(grpc.solve(proto::SolveRequest { spec: spec(long) }).await),
+        Code::ResourceExhausted
+    );
+    assert_eq!(
+        grpc.get_job(proto::GetJobRequest { id: "nope".into() })
+            .await
+            .unwrap_err()
+            .code(),
+        Code::NotFound
+    );
+    assert_eq!(
+        grpc.get_model(proto::GetModelRequest {
+            actuator_id: "nope".into()
+        })
+        .await
+        .unwrap_err()
+        .code(),
+        Code::NotFound
+    );
+    let e = grpc
+        .solve(proto::SolveRequest {
+            spec: Some(proto::JobSpec {
+                options_json: "{not json".into(),
+                ..spec(example_track()).unwrap()
+            }),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().starts_with("options_json:"), "{e}");
+}
+
+#[tokio::test]
+async fn a_result_not_ready_is_a_failed_precondition() {
+    let scratch = Scratch::new("grpc-pending");
+    let server = Server::start(&scratch, &["--workers", "1"]);
+    let mut grpc = connect(&server).await;
+    let long = support::long_track(3000);
+    let track = proto::TipTrack {
+        t: serde_json::from_value(long["t"].clone()).unwrap(),
+        x: serde_json::from_value(long["x"].clone()).unwrap(),
+        y: serde_json::from_value(long["y"].clone()).unwrap(),
+    };
+    let job = grpc
+        .submit_job(proto::SubmitJobRequest {
+            spec: Some(proto::JobSpec {
+                input: Some(Input::Track(track)),
+                options_json: r#"{"angleopt": {"fast_path": false}}"#.into(),
+                ..Default::default()
+            }),
+            idempotency_key: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let e = grpc
+        .get_result(proto::GetResultRequest { id: job.id.clone() })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition, "{e}");
+    let cancelled = grpc
+        .cancel_job(proto::CancelJobRequest { id: job.id.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(cancelled.status, "cancelled");
+    assert_eq!(
+        grpc.cancel_job(proto::CancelJobRequest { id: job.id })
+            .await
+            .unwrap_err()
+            .code(),
+        Code::FailedPrecondition
+    );
+}
+
+#[tokio::test]
+async fn health_and_reflection_answer() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    use tonic_health::pb::health_client::HealthClient;
+    use tonic_health::pb::HealthCheckRequest;
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+
+    let scratch = Scratch::new("grpc-health");
+    let server = Server::start(&scratch, &[]);
+    let channel = Channel::from_shared(server.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = HealthClient::new(channel.clone());
+    for service in ["", "eapshape.v1.ShapeService"] {
+        let r = health
+            .check(HealthCheckRequest {
+                service: service.into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(r.status, ServingStatus::Serving as i32, "{service:?}");
+    }
+    let mut reflection = ServerReflectionClient::new(channel);
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut responses = reflection
+        .server_reflection_info(tokio_stream::iter(vec![request]))
+        .await
+        .unwrap()
+        .into_inner();
+    let response = responses.next().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = response.message_response else {
+        panic!("unexpected reflection answer: {response:?}");
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(
+        names.contains(&"eapshape.v1.ShapeService".to_string()),
+        "{names:?}"
+    );
+    assert!(
+        names.contains(&"grpc.health.v1.Health".to_string()),
+        "{names:?}"
+    );
+}

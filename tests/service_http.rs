@@ -1,0 +1,924 @@
+//! The HTTP API against a real server process over a real socket, with a
+//! temporary SQLite file.
+
+mod common;
+mod support;
+
+use std::time::Duration;
+
+use eapshape::proto;
+use prost::Message;
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+use support::{client, example_csv, slow_job, wait_final, wait_until, Scratch, Server};
+
+fn track_json(csv: &str) -> Value {
+    let t = eapshape::TipTrack::parse(csv).unwrap();
+    json!({"t": t.times(), "x": t.xs(), "y": t.ys()})
+}
+
+async fn error_of(response: reqwest::Response) -> (StatusCode, Value) {
+    let status = response.status();
+    let body: Value = response.json().await.unwrap();
+    (status, body["error"].clone())
+}
+
+#[tokio::test]
+async fn jobs_run_from_json_and_csv_to_the_same_result_as_the_cli() {
+    let scratch = Scratch::new("lifecycle");
+    let server = Server::start(&scratch, &[]);
+    let http = client();
+
+    // JSON body.
+    let r = http
+        .post(server.url("/v1/jobs"))
+        .json(&json!({"track": track_json(&example_csv()), "links": 16, "length_mm": 20, "method": "angleopt"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::ACCEPTED);
+    let location = r.headers()["location"].to_str().unwrap().to_string();
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(
+        location,
+        format!("/v1/jobs/{}", body["id"].as_str().unwrap())
+    );
+    assert!(["queued", "running", "succeeded"].contains(&body["status"].as_str().unwrap()));
+    let job = wait_final(&http, &server, body["id"].as_str().unwrap()).await;
+    assert_eq!(job["status"], "succeeded");
+    assert_eq!(job["progress"], json!({"done": 81, "total": 81}));
+    let from_json: Value = http
+        .get(server.url(&format!("{location}/result")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+
+    // CSV body, parameters in the query.
+    let r = http
+        .post(server.url("/v1/jobs?links=16&length_mm=20&method=angleopt"))
+        .header("content-type", "text/csv")
+        .body(example_csv())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::ACCEPTED);
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(wait_final(&http, &server, &id).await["status"], "succeeded");
+    let from_csv: Value = http
+        .get(server.url(&format!("/v1/jobs/{id}/result")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(from_json, from_csv);
+
+    // The stored result, rebuilt from the database, is the CLI's report.
+    let path = common::data_dir().join("track.csv");
+    let cli = std::process::Command::new(env!("CARGO_BIN_EXE_eapshape"))
+        .arg("solve")
+        .arg(&path)
+        .output()
+        .unwrap();
+    let cli: Value = serde_json::from_slice(&cli.stdout).unwrap();
+    assert_eq!(from_json, cli);
+
+    // A CSV job on another geometry.
+    let r = http
+        .post(server.url("/v1/jobs?links=8"))
+        .header("content-type", "text/csv; charset=utf-8")
+        .body(example_csv())
+        .send()
+        .await
+        .unwrap();
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    wait_final(&http, &server, &id).await;
+    let eight: Value = http
+        .get(server.url(&format!("/v1/jobs/{id}/result")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(eight["links"], 8);
+
+    // Listing with a status filter and paging.
+    let page: Value = http
+        .get(server.url("/v1/jobs?status=succeeded&limit=2"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(page["jobs"].as_array().unwrap().len(), 2);
+    let next = page["next"].as_str().unwrap();
+    let rest: Value = http
+        .get(server.url(&format!("/v1/jobs?status=succeeded&limit=2&after={next}")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(rest["jobs"].as_array().unwrap().len(), 1);
+    assert!(rest["next"].is_null());
+}
+
+#[tokio::test]
+async fn json_and_protobuf_results_carry_identical_numbers() {
+    let scratch = Scratch::new("protobuf");
+    let server = Server::start(&scratch, &[]);
+    let http = client();
+    let id = http
+        .post(server.url("/v1/jobs"))
+        .header("content-type", "text/csv")
+        .body(example_csv())
+        .send()
+        .await
+        .unwrap()
+        .json::<Value>()
+        .await
+        .unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    wait_final(&http, &server, &id).await;
+    let url = server.url(&format!("/v1/jobs/{id}/result"));
+    let json: eapshape::ShapeReport = http.get(&url).send().await.unwrap().json().await.unwrap();
+    let r = http
+        .get(&url)
+        .header("accept", "application/x-protobuf")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.headers()["content-type"], "application/x-protobuf");
+    let pb = proto::ShapeReport::decode(r.bytes().await.unwrap()).unwrap();
+    assert_eq!(pb, proto::ShapeReport::from(&json));
+    assert_eq!(pb.frames.len(), 81);
+    assert_eq!(pb.frames[80].angles, json.frames[80].angles);
+    assert_eq!(pb.rms.unwrap().x, json.rms.x);
+}
+
+#[tokio::test]
+async fn synchronous_solves_answer_directly_up_to_the_limit() {
+    let scratch = Scratch::new("solve");
+    let server = Server::start(&scratch, &["--max-sync-frames", "100"]);
+    let http = client();
+    let r = http
+        .post(server.url("/v1/solve"))
+        .json(&json!({"track": track_json(&example_csv()), "method": "angleopt"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    let report: Value = r.json().await.unwrap();
+    assert_eq!(report["frames"].as_array().unwrap().len(), 81);
+    let r = http
+        .post(server.url("/v1/solve"))
+        .json(&json!({"track": support::long_track(101)}))
+        .send()
+        .await
+        .unwrap();
+    let (status, e) = error_of(r).await;
+    assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE);
+    assert!(
+        e["message"]
+            .as_str()
+            .unwrap()
+            .contains("submit it as a job (POST /v1/jobs)"),
+        "{e}"
+    );
+}
+
+fn step_calibrations() -> Value {
+    let t: Vec<f64> = (0..81).map(|k| k as f64 * 0.5).collect();
+    let cal: Vec<Value> = [0.25, 0.5, 0.75, 1.0]
+        .iter()
+        .map(|v| {
+            let track = common::step_response(*v, &t, 20.0);
+            json!({"voltage": v, "track": {"t": track.times(), "x": track.xs(), "y": track.ys()}})
+        })
+        .collect();
+    json!({ "calibrations": cal, "start_at_neutral": true })
+}
+
+#[tokio::test]
+async fn calibrate_an_actuator_then_predict_its_shapes() {
+    let scratch = Scratch::new("calibrate");
+    let server = Server::start(&scratch, &[]);
+    let http = client();
+    let r = http
+        .post(server.url("/v1/actuators"))
+        .json(&json!({"name": "PPy tri-layer #7", "length_mm": 20, "width_mm": 3, "thickness_mm": 0.17, "links": 16, "method": "angleopt"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::CREATED);
+    let actuator: Value = r.json().await.unwrap();
+    let aid = actuator["id"].as_str().unwrap().to_string();
+    let got: Value = http
+        .get(server.url(&format!("/v1/actuators/{aid}")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(got, actuator);
+    let list: Value = http
+        .get(server.url("/v1/actuators"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(list["actuators"][0]["id"], aid.as_str());
+
+    // A schedule before any calibration: 409.
+    let schedule =
+        json!({"actuator_id": aid, "schedule": {"voltage": 0.6, "duration_s": 40, "rate_hz": 2}});
+    let (status, e) = error_of(
+        http.post(server.url("/v1/jobs"))
+            .json(&schedule)
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::CONFLICT, "{e}");
+    let (status, _) = error_of(
+        http.get(server.url(&format!("/v1/actuators/{aid}/model")))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+
+    let r = http
+        .post(server.url(&format!("/v1/actuators/{aid}/calibrations")))
+        .json(&step_calibrations())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::CREATED);
+    let stored: Value = r.json().await.unwrap();
+    assert_eq!(stored["version"], 1);
+    assert_eq!(stored["model"]["steps"].as_array().unwrap().len(), 4);
+    let model: Value = http
+        .get(server.url(&format!("/v1/actuators/{aid}/model")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(model["model"], stored["model"]);
+
+    // A refit replaces the model; the history is kept.
+    let r = http
+        .post(server.url(&format!("/v1/actuators/{aid}/calibrations")))
+        .json(&step_calibrations())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.json::<Value>().await.unwrap()["version"], 2);
+
+    // Predict: a schedule job, solved into shapes with analytic tip rates.
+    let r = http
+        .post(server.url("/v1/jobs"))
+        .json(&schedule)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::ACCEPTED);
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let job = wait_final(&http, &server, &id).await;
+    assert_eq!(job["status"], "succeeded");
+    assert_eq!(job["kind"], "schedule");
+    let report: Value = http
+        .get(server.url(&format!("/v1/jobs/{id}/result")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(report["frames"].as_array().unwrap().len(), 81);
+    eprintln!("predicted 0.6 V: {}", report["status_counts"]);
+    assert_eq!(report["status_counts"]["ok"], 81);
+    // The same prediction through the library: the same tips.
+    let m = eapshape::model::VoltageModel::from_json(&model["model"].to_string()).unwrap();
+    let p = m
+        .predict(
+            0.6,
+            &eapshape::model::Sampling::Rate {
+                duration_s: 40.0,
+                rate_hz: 2.0,
+            },
+            false,
+        )
+        .unwrap();
+    assert_eq!(report["frames"][40]["target"], json!([p.x[40], p.y[40]]));
+    assert_eq!(
+        report["frames"][40]["tip_velocity"],
+        json!([p.vx[40], p.vy[40]])
+    );
+
+    // A change of voltage mid-way cannot be predicted by the step model.
+    let midway = json!({"actuator_id": aid, "schedule": {"steps": [{"t_s": 0, "voltage": 0.5}, {"t_s": 10, "voltage": 0.8}], "duration_s": 40, "rate_hz": 2}});
+    let (status, e) = error_of(
+        http.post(server.url("/v1/jobs"))
+            .json(&midway)
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert!(
+        e["message"]
+            .as_str()
+            .unwrap()
+            .contains("change of voltage mid-way"),
+        "{e}"
+    );
+    // Extrapolation only when asked.
+    let high =
+        json!({"actuator_id": aid, "schedule": {"voltage": 1.4, "duration_s": 40, "rate_hz": 2}});
+    let (status, e) = error_of(
+        http.post(server.url("/v1/solve"))
+            .json(&high)
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert_eq!(e["field"], "schedule.voltage");
+    let allowed = json!({"actuator_id": aid, "schedule": {"voltage": 1.4, "duration_s": 40, "rate_hz": 2, "allow_extrapolation": true}});
+    assert_eq!(
+        http.post(server.url("/v1/solve"))
+            .json(&allowed)
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        StatusCode::OK
+    );
+}
+
+#[tokio::test]
+async fn a_retried_post_with_its_idempotency_key_returns_the_same_job() {
+    let scratch = Scratch::new("idempotent");
+    let server = Server::start(&scratch, &[]);
+    let http = client();
+    let post = |key: &'static str, links: u32| {
+        http.post(server.url("/v1/jobs"))
+            .header("idempotency-key", key)
+            .json(&json!({"track": track_json(&example_csv()), "links": links}))
+            .send()
+    };
+    let a: Value = post("lab-run-42", 16).await.unwrap().json().await.unwrap();
+    let b: Value = post("lab-run-42", 16).await.unwrap().json().await.unwrap();
+    assert_eq!(a["id"], b["id"]);
+    let (status, e) = error_of(post("lab-run-42", 8).await.unwrap()).await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(e["message"].as_str().unwrap().contains("different request"));
+    let all: Value = http
+        .get(server.url("/v1/jobs"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(all["jobs"].as_array().unwrap().len(), 1);
+}
+
+#[tokio::test]
+async fn a_cancelled_job_stops_between_frames() {
+    let scratch = Scratch::new("cancel");
+    let server = Server::start(&scratch, &["--workers", "1"]);
+    let http = client();
+    let id = http
+        .post(server.url("/v1/jobs"))
+        .json(&slow_job(20_000))
+        .send()
+        .await
+        .unwrap()
+        .json::<Value>()
+        .await
+        .unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    wait_until(&http, &server, &id, |j| {
+        j["progress"]["done"].as_u64().unwrap() > 0
+    })
+    .await;
+    let r = http
+        .delete(server.url(&format!("/v1/jobs/{id}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    assert_eq!(r.json::<Value>().await.unwrap()["status"], "cancelled");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let job: Value = http
+        .get(server.url(&format!("/v1/jobs/{id}")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(job["status"], "cancelled");
+    assert!(job["progress"]["done"].as_u64().unwrap() < 20_000);
+    let (status, e) = error_of(
+        http.get(server.url(&format!("/v1/jobs/{id}/result")))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(e["message"].as_str().unwrap().contains("cancelled"));
+    // Cancelling again: it is over already.
+    assert_eq!(
+        http.delete(server.url(&format!("/v1/jobs/{id}")))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        StatusCode::CONFLICT
+    );
+    // The worker is free again.
+    let quick = http
+        .post(server.url("/v1/jobs"))
+        .header("content-type", "text/csv")
+        .body(example_csv())
+        .send()
+        .await
+        .unwrap()
+        .json::<Value>()
+        .await
+        .unwrap();
+    assert_eq!(
+        wait_final(&http, &server, quick["id"].as_str().unwrap()).await["status"],
+        "succeeded"
+    );
+    assert!(server.log().contains("job cancelled"));
+}
+
+#[tokio::test]
+async fn a_full_queue_answers_429_with_retry_after() {
+    let scratch = Scratch::new("queue");
+    let server = Server::start(&scratch, &["--workers", "1", "--queue-limit", "2"]);
+    let http = client();
+    let submit = || {
+        http.post(server.url("/v1/jobs"))
+            .json(&slow_job(20_000))
+            .send()
+    };
+    let first: Value = submit().await.unwrap().json().await.unwrap();
+    wait_until(&http, &server, first["id"].as_str().unwrap(), |j| {
+        j["status"] == "running"
+    })
+    .await;
+    assert_eq!(submit().await.unwrap().status(), StatusCode::ACCEPTED);
+    assert_eq!(submit().await.unwrap().status(), StatusCode::ACCEPTED);
+    let r = submit().await.unwrap();
+    assert_eq!(r.status(), StatusCode::TOO_MANY_REQUESTS);
+    assert!(r.headers().contains_key("retry-after"));
+    let (_, e) = error_of(r).await;
+    assert_eq!(e["code"], "resource_exhausted");
+}
+
+#[tokio::test]
+async fn a_killed_server_resumes_every_job_exactly_once_on_restart() {
+    let scratch = Scratch::new("restart");
+    let mut server = Server::start(&scratch, &["--workers", "1", "--lease-s", "1"]);
+    let http = client();
+    let slow: Value = http
+        .post(server.url("/v1/jobs"))
+        .json(&slow_job(1_500))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let slow_id = slow["id"].as_str().unwrap().to_string();
+    let mut quick = Vec::new();
+    for _ in 0..3 {
+        let r: Value = http
+            .post(server.url("/v1/jobs"))
+            .header("content-type", "text/csv")
+            .body(example_csv())
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        quick.push(r["id"].as_str().unwrap().to_string());
+    }
+    wait_until(&http, &server, &slow_id, |j| {
+        j["status"] == "running" && j["progress"]["done"].as_u64().unwrap() > 0
+    })
+    .await;
+    server.kill();
+
+    let server = Server::start(&scratch, &["--workers", "1", "--lease-s", "1"]);
+    for id in std::iter::once(&slow_id).chain(&quick) {
+        let job = wait_final(&http, &server, id).await;
+        assert_eq!(job["status"], "succeeded", "{id}");
+        assert_eq!(job["progress"]["done"], job["progress"]["total"]);
+        let r = http
+            .get(server.url(&format!("/v1/jobs/{id}/result")))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::OK);
+    }
+    let metrics = http
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.contains("eapshape_jobs{status=\"succeeded\"} 4"),
+        "{metrics}"
+    );
+    assert!(metrics.contains("eapshape_jobs{status=\"running\"} 0"));
+    // The interrupted job ran again under a new lease, once to completion.
+    let log = server.log();
+    assert!(log.contains(&format!("id={slow_id} attempt=2")), "{log}");
+}
+
+#[tokio::test]
+async fn sigterm_lets_the_running_job_finish_and_keeps_the_queue() {
+    let scratch = Scratch::new("sigterm");
+    let mut server = Server::start(&scratch, &["--workers", "1", "--grace-s", "60"]);
+    let http = client();
+    let running: Value = http
+        .post(server.url("/v1/jobs"))
+        .json(&slow_job(600))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let running_id = running["id"].as_str().unwrap().to_string();
+    let waiting: Value = http
+        .post(server.url("/v1/jobs"))
+        .json(&slow_job(600))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let waiting_id = waiting["id"].as_str().unwrap().to_string();
+    wait_until(&http, &server, &running_id, |j| j["status"] == "running").await;
+    let status = server.terminate();
+    assert!(status.success(), "exit {status:?}");
+
+    let server = Server::start(&scratch, &["--workers", "1"]);
+    let first: Value = http
+        .get(server.url(&format!("/v1/jobs/{running_id}")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        first["status"], "succeeded",
+        "the running job finished within the grace period"
+    );
+    let second = wait_final(&http, &server, &waiting_id).await;
+    assert_eq!(
+        second["status"], "succeeded",
+        "the queued job ran after the restart"
+    );
+}
+
+#[tokio::test]
+async fn operations_endpoints_and_the_openapi_document_match_the_routes() {
+    let scratch = Scratch::new("ops");
+    let server = Server::start(&scratch, &[]);
+    let http = client();
+    assert_eq!(
+        http.get(server.url("/healthz"))
+            .send()
+            .await
+            .unwrap()
+            .json::<Value>()
+            .await
+            .unwrap()["status"],
+        "ok"
+    );
+    assert_eq!(
+        http.get(server.url("/readyz"))
+            .send()
+            .await
+            .unwrap()
+            .json::<Value>()
+            .await
+            .unwrap()["status"],
+        "ready"
+    );
+    let doc: Value = http
+        .get(server.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(doc["openapi"], "3.0.3");
+    let paths = doc["paths"].as_object().unwrap();
+    let mut documented: Vec<(String, Vec<String>)> = paths
+        .iter()
+        .map(|(p, ops)| {
+            (
+                p.clone(),
+                ops.as_object().unwrap().keys().cloned().collect(),
+            )
+        })
+        .collect();
+    documented.sort();
+    let mut routed: Vec<(String, Vec<String>)> = eapshape::http::ROUTES
+        .iter()
+        .map(|(p, m)| {
+            (p.to_string(), {
+                let mut m: Vec<String> = m.iter().map(|s| s.to_string()).collect();
+                m.sort();
+                m
+            })
+        })
+        .collect();
+    routed.sort();
+    assert_eq!(documented, routed);
+    // Every documented route is served (never the "no route" fallback).
+    for (path, methods) in &documented {
+        let concrete = path.replace("{id}", "00000000-0000-0000-0000-000000000000");
+        for m in methods {
+            let method = reqwest::Method::from_bytes(m.to_uppercase().as_bytes()).unwrap();
+            let r = http
+                .request(method, server.url(&concrete))
+                .header("content-type", "application/json")
+                .body("{}")
+                .send()
+                .await
+                .unwrap();
+            if r.status() == StatusCode::NOT_FOUND {
+                let (_, e) = error_of(r).await;
+                assert_ne!(e["code"], "no_route", "{m} {path}");
+            }
+        }
+    }
+    let (status, e) = error_of(http.get(server.url("/v1/nothing")).send().await.unwrap()).await;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+    assert_eq!(e["code"], "no_route");
+    let metrics = http
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    for needle in [
+        "eapshape_queue_depth 0",
+        "eapshape_job_solve_seconds_bucket",
+        "eapshape_requests_total{route=\"/healthz\",method=\"GET\",status=\"200\"} 2",
+    ] {
+        assert!(metrics.contains(needle), "{needle} missing in {metrics}");
+    }
+}
+
+#[tokio::test]
+async fn bad_requests_get_4xx_that_say_what_and_where() {
+    let scratch = Scratch::new("bad");
+    let server = Server::start(
+        &scratch,
+        &["--max-frames", "500", "--max-body-bytes", "200000"],
+    );
+    let http = client();
+    let good = track_json(&example_csv());
+    let json_cases: Vec<(Value, StatusCode, &str, &str)> = vec![
+        (
+            json!({"track": good, "method": "magic"}),
+            StatusCode::BAD_REQUEST,
+            "method",
+            "unknown method \"magic\"",
+        ),
+        (
+            json!({"track": good, "links": 1}),
+            StatusCode::BAD_REQUEST,
+            "links",
+            "must be between 2 and 256",
+        ),
+        (
+            json!({"track": good, "length_mm": -20}),
+            StatusCode::BAD_REQUEST,
+            "length_mm",
+            "positive",
+        ),
+        (
+            json!({"track": {"t": [0, 1, 0.5], "x": [0, 0, 0], "y": [20, 20, 20]}}),
+            StatusCode::BAD_REQUEST,
+            "track.t[2]",
+            "strictly increasing",
+        ),
+        (
+            json!({"track": {"t": [0, 1], "x": [0], "y": [20, 20]}}),
+            StatusCode::BAD_REQUEST,
+            "track.x",
+            "has 1 values",
+        ),
+        (
+            json!({"track": support::long_track(501)}),
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "",
+            "limit of 500 frames",
+        ),
+        (
+            json!({"track": good, "actuator_id": "nope"}),
+            StatusCode::NOT_FOUND,
+            "",
+            "actuator nope not found",
+        ),
+        (
+            json!({}),
+            StatusCode::BAD_REQUEST,
+            "track",
+            "needs a track or a schedule",
+        ),
+        (
+            json!({"track": good, "colour": "red"}),
+            StatusCode::BAD_REQUEST,
+            "",
+            "unknown field `colour`",
+        ),
+    ];
+    for (body, status, field, message) in json_cases {
+        let (got, e) = error_of(
+            http.post(server.url("/v1/jobs"))
+                .json(&body)
+                .send()
+                .await
+                .unwrap(),
+        )
+        .await;
+        assert_eq!(got, status, "{body}: {e}");
+        assert!(e["message"].as_str().unwrap().contains(message), "{e}");
+        if !field.is_empty() {
+            assert_eq!(e["field"], field, "{e}");
+        }
+    }
+    let csv_cases: Vec<(&str, &str, i64)> = vec![
+        (
+            "t,x,y\n0,0,20\n0.5,abc,19.9\n",
+            "column \"x\": not a number: \"abc\"",
+            3,
+        ),
+        ("t,x,y\n0,0,20\n0.5,NaN,19.9\n", "must be finite", 3),
+        (
+            "t,x,y\n0,0,20\n1,0,20\n0.5,0,20\n",
+            "times must be strictly increasing",
+            4,
+        ),
+        ("t,x\n0,0\n", "expected the header `t,x,y`", 1),
+    ];
+    for (csv, message, line) in csv_cases {
+        let r = http
+            .post(server.url("/v1/solve"))
+            .header("content-type", "text/csv")
+            .body(csv)
+            .send()
+            .await
+            .unwrap();
+        let (status, e) = error_of(r).await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{csv}");
+        assert!(e["message"].as_str().unwrap().contains(message), "{e}");
+        assert_eq!(e["line"], line, "{e}");
+    }
+    let (status, e) = error_of(
+        http.post(server.url("/v1/jobs?links=abc"))
+            .header("content-type", "text/csv")
+            .body(example_csv())
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert!(e["message"].as_str().unwrap().contains("links"), "{e}");
+    let (status, _) = error_of(
+        http.post(server.url("/v1/jobs"))
+            .header("content-type", "text/plain")
+            .body("hello")
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    let (status, _) = error_of(
+        http.post(server.url("/v1/jobs"))
+            .body("{}")
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    let (status, e) = error_of(
+        http.post(server.url("/v1/jobs"))
+            .header("content-type", "application/json")
+            .body("{\"track\": [1,")
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert!(
+        e["message"].as_str().unwrap().contains("invalid JSON body"),
+        "{e}"
+    );
+    let huge = format!("t,x,y\n{}", "0.5,0.4,19.9\n".repeat(20_000));
+    let (status, _) = error_of(
+        http.post(server.url("/v1/jobs"))
+            .header("content-type", "text/csv")
+            .body(huge)
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE);
+    for path in [
+        "/v1/jobs/nope",
+        "/v1/jobs/nope/result",
+        "/v1/actuators/nope",
+        "/v1/actuators/nope/model",
+    ] {
+        let (status, e) = error_of(http.get(server.url(path)).send().await.unwrap()).await;
+        assert_eq!(status, StatusCode::NOT_FOUND, "{path}");
+        assert_eq!(e["code"], "not_found");
+    }
+    let (status, e) = error_of(
+        http.get(server.url("/v1/jobs?status=done"))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert_eq!(e["field"], "status");
+    let (status, e) = error_of(
+        http.post(server.url("/v1/actuators"))
+            .json(&json!({"name": "x", "length_mm": 20, "width_mm": 0, "thickness_mm": 0.17}))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert_eq!(e["field"], "width_mm");
+    // Nothing above was a server error, and the server is still ready.
+    assert!(!server.log().contains("panicked"));
+    assert_eq!(
+        http.get(server.url("/readyz"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        StatusCode::OK
+    );
+}
