@@ -1,25 +1,37 @@
 # eapshape: a two-stage build. The builder needs only the Rust toolchain and
-# crates.io (no protoc, no system libraries); the runtime image holds the
-# binary and runs it as a non-root user.
+# crates.io (the protobuf schema is compiled by a pure-Rust compiler, SQLite
+# is bundled); the runtime image holds the binary and runs it as a non-root
+# user, storing in the volume /data.
 FROM rust:1.95-slim-bookworm AS build
 WORKDIR /src
-# Fetch and build dependencies first, so source edits reuse the layer.
-COPY Cargo.toml Cargo.lock ./
+# Build the dependencies first, so source edits reuse this layer.
+COPY Cargo.toml Cargo.lock build.rs ./
+COPY proto ./proto
 RUN mkdir -p src benches \
     && echo 'fn main() {}' > src/main.rs \
     && touch src/lib.rs \
     && echo 'fn main() {}' > benches/solver.rs \
-    && cargo build --release --locked \
+    && echo 'fn main() {}' > benches/service_load.rs \
+    && cargo build --release --locked --bin eapshape \
     && rm -rf src benches
 COPY src ./src
+COPY migrations ./migrations
 COPY benches ./benches
-RUN touch src/main.rs src/lib.rs && cargo build --release --locked
+RUN touch src/main.rs src/lib.rs && cargo build --release --locked --bin eapshape
 
 FROM debian:bookworm-slim
-RUN useradd --system --uid 10001 --home-dir /work eapshape \
-    && mkdir -p /work && chown eapshape /work
+RUN useradd --system --uid 10001 --home-dir /data eapshape \
+    && mkdir -p /data && chown eapshape /data
 COPY --from=build /src/target/release/eapshape /usr/local/bin/eapshape
 USER eapshape
-WORKDIR /work
+WORKDIR /data
+VOLUME ["/data"]
+ENV EAPSHAPE_HTTP_ADDR=0.0.0.0:8080 \
+    EAPSHAPE_GRPC_ADDR=0.0.0.0:50051 \
+    DATABASE_URL=sqlite:///data/eapshape.db \
+    RUST_LOG=info
+EXPOSE 8080 50051
+# SIGTERM (docker stop) drains: running jobs get EAPSHAPE_GRACE_S to finish.
+STOPSIGNAL SIGTERM
 ENTRYPOINT ["eapshape"]
-CMD ["--help"]
+CMD ["serve"]

@@ -7,13 +7,15 @@
 //!   actuator at 30 fps), for the cost per frame and its growth with frames;
 //! - `links/N`: the 81-frame example on chains of 8..128 links;
 //! - `frame/angleopt-16-general`: the same warm frame on the general SQP
-//!   path, for the fast path's speed-up as a ratio in one run.
+//!   path, for the fast path's speed-up as a ratio in one run;
+//! - `result-9000/*`: storing and loading a 9,000-frame job's result.
 
 use std::hint::black_box;
 use std::ops::ControlFlow;
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
 use eapshape::solver::{solve_track, AngleOpt, AngleOptOptions, SolveOptions};
+use eapshape::storage::codec;
 use eapshape::{Chain, TipTrack};
 
 fn example() -> TipTrack {
@@ -114,9 +116,28 @@ fn links(c: &mut Criterion) {
     group.finish();
 }
 
+/// Storing and loading a 9,000-frame result: encode the stored form,
+/// decode it and rebuild the full report.
+fn results(c: &mut Criterion) {
+    let chain = Chain::uniform(16, 20.0).unwrap();
+    let track = periodic_track(9000);
+    let options = SolveOptions::default();
+    let frames = solve_track(&chain, &track, &options, |_, _| ControlFlow::Continue(())).unwrap();
+    let bytes = codec::encode(options.method, &chain, &track, &frames, None);
+    let mut group = c.benchmark_group("result-9000");
+    group.sample_size(20);
+    group.bench_function("encode", |b| {
+        b.iter(|| codec::encode(options.method, &chain, black_box(&track), &frames, None))
+    });
+    group.bench_function("decode+report", |b| {
+        b.iter(|| codec::decode(black_box(&bytes)).unwrap())
+    });
+    group.finish();
+}
+
 criterion_group! {
     name = benches;
     config = Criterion::default();
-    targets = frame, tracks, links
+    targets = frame, tracks, links, results
 }
 criterion_main!(benches);

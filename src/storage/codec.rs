@@ -4,7 +4,7 @@
 //! track, the solved angles and each frame's iterations and status, and
 //! nothing derived. A 9,000-frame, 16-link job is 9,000 × (16 + 3) doubles
 //! plus a few bytes a frame, about 1.4 MB, where the full JSON report is
-//! about 25 MB; encoding and decoding are memcpy-like (packed doubles), and
+//! about 31 MB; encoding and decoding are memcpy-like (packed doubles), and
 //! rebuilding the report on load is a few milliseconds of arithmetic. The
 //! report's tips, residuals, joints, curvatures and rates are recomputed from
 //! the stored angles by the same code that computed them at solve time, so a
