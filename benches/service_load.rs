@@ -4,12 +4,14 @@
 //! Starts the real server in this process (SQLite in a temporary file, the
 //! HTTP front end on an ephemeral port), then drives it over loopback with
 //! 1, 16 and 64 concurrent keep-alive clients for a fixed time each and
-//! reports requests/s and p50/p99 latency. In the same run it measures the
-//! raw throughput of the same work without HTTP — parse the same JSON body,
-//! solve, build the report, encode it as JSON — on as many threads as the
-//! server solves with, and prints the service's throughput as a ratio of it.
-//! The load generator shares the machine's cores with the server, so the
-//! ratio is a lower bound of what a remote client would see.
+//! reports requests/s and p50/p99 latency, for JSON answers and for
+//! protobuf answers (`Accept: application/x-protobuf`). In the same run it
+//! measures the raw throughput of the same work without HTTP — parse the
+//! same JSON body, solve, build the report, encode it (JSON, or protobuf) —
+//! on as many threads as the server solves with, and prints the service's
+//! throughput as a ratio of it. The load generator shares the machine's
+//! cores with the server, so the ratio is a lower bound of what a remote
+//! client would see.
 #![allow(missing_docs)]
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -35,7 +37,7 @@ fn body() -> String {
 }
 
 /// Requests/s of the raw work on `threads` threads.
-fn raw(body: &str, threads: usize) -> f64 {
+fn raw(body: &str, threads: usize, protobuf: bool) -> f64 {
     let stop = Arc::new(AtomicBool::new(false));
     let started = Instant::now();
     let handles: Vec<_> = (0..threads)
@@ -47,7 +49,13 @@ fn raw(body: &str, threads: usize) -> f64 {
                     let spec: JobSpec = serde_json::from_str(&body).unwrap();
                     let job = resolve(&spec, None, None).unwrap();
                     let report = solve_resolved(&job).unwrap();
-                    std::hint::black_box(serde_json::to_vec(&report).unwrap());
+                    if protobuf {
+                        std::hint::black_box(prost::Message::encode_to_vec(
+                            &eapshape::proto::ShapeReport::from(&report),
+                        ));
+                    } else {
+                        std::hint::black_box(serde_json::to_vec(&report).unwrap());
+                    }
                     n += 1;
                 }
                 n
@@ -60,7 +68,12 @@ fn raw(body: &str, threads: usize) -> f64 {
     total as f64 / started.elapsed().as_secs_f64()
 }
 
-async fn load(url: &str, body: &str, clients: usize) -> (f64, Duration, Duration) {
+async fn load(
+    url: &str,
+    body: &str,
+    clients: usize,
+    accept: &'static str,
+) -> (f64, Duration, Duration) {
     let http = reqwest::Client::builder()
         .pool_max_idle_per_host(clients)
         .build()
@@ -77,6 +90,7 @@ async fn load(url: &str, body: &str, clients: usize) -> (f64, Duration, Duration
                     let r = http
                         .post(&url)
                         .header("content-type", "application/json")
+                        .header("accept", accept)
                         .body(body.clone())
                         .send()
                         .await
@@ -120,7 +134,7 @@ fn main() {
             queue_limit: 100,
             max_frames_per_job: 1_000_000,
             max_sync_frames: 2_000,
-            sync_solvers: threads,
+            sync_solvers: 2 * threads,
         };
         let service = Arc::new(Service::new(
             store,
@@ -138,17 +152,22 @@ fn main() {
         });
         (addr, server)
     });
-    let raw_rps = raw(&body, threads);
-    println!("raw (parse, solve, report, encode JSON) on {threads} threads: {raw_rps:.0} solves/s");
     let solve_url = format!("http://{addr}/v1/solve");
-    for clients in [1, 16, 64] {
-        let (rps, p50, p99) = runtime.block_on(load(&solve_url, &body, clients));
-        println!(
-            "POST /v1/solve, {clients:>2} clients: {rps:>6.0} req/s ({:>3.0} % of raw), p50 {:.2} ms, p99 {:.2} ms",
-            100.0 * rps / raw_rps,
-            p50.as_secs_f64() * 1e3,
-            p99.as_secs_f64() * 1e3
-        );
+    for (format, accept, protobuf) in [
+        ("JSON", "application/json", false),
+        ("protobuf", "application/x-protobuf", true),
+    ] {
+        let raw_rps = raw(&body, threads, protobuf);
+        println!("{format}: raw (parse, solve, report, encode) on {threads} threads: {raw_rps:.0} solves/s");
+        for clients in [1, 16, 64] {
+            let (rps, p50, p99) = runtime.block_on(load(&solve_url, &body, clients, accept));
+            println!(
+                "{format}: POST /v1/solve, {clients:>2} clients: {rps:>6.0} req/s ({:>3.0} % of raw), p50 {:.2} ms, p99 {:.2} ms",
+                100.0 * rps / raw_rps,
+                p50.as_secs_f64() * 1e3,
+                p99.as_secs_f64() * 1e3
+            );
+        }
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

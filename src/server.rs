@@ -77,7 +77,7 @@ pub async fn run(config: ServeConfig) -> Result<(), ServerError> {
         queue_limit: config.queue_limit,
         max_frames_per_job: config.max_frames_per_job,
         max_sync_frames: config.max_sync_frames,
-        sync_solvers: workers,
+        sync_solvers: 2 * workers,
     };
     let service = Arc::new(
         Service::new(store, limits, doorbell, live, telemetry).with_liveness(pool.liveness()),

@@ -398,10 +398,10 @@ impl ShapeService for GrpcApi {
         r: Request<proto::SolveRequest>,
     ) -> Result<Response<proto::ShapeReport>, Status> {
         let spec = job_spec(r.into_inner().spec)?;
-        let report = self.service.solve(spec).await?;
-        let message = tokio::task::spawn_blocking(move || proto::ShapeReport::from(&report))
-            .await
-            .map_err(|e| Status::internal(e.to_string()))?;
+        let message = self
+            .service
+            .solve(spec, |report| proto::ShapeReport::from(&report))
+            .await?;
         Ok(Response::new(message))
     }
 

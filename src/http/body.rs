@@ -160,24 +160,56 @@ pub fn wants_protobuf(headers: &HeaderMap) -> bool {
         .is_some_and(|v| v.split(',').any(|t| t.trim().starts_with(PROTOBUF)))
 }
 
-/// A report as JSON, or as the protobuf `ShapeReport` when asked for.
-/// Encoding a long report takes milliseconds, so it runs on a blocking
-/// thread, not on the async runtime's.
-pub async fn report(headers: &HeaderMap, report: ShapeReport) -> Result<Response, ApiError> {
-    let protobuf = wants_protobuf(headers);
-    let encoded = tokio::task::spawn_blocking(move || {
-        if protobuf {
-            proto::ShapeReport::from(&report).encode_to_vec()
-        } else {
-            serde_json::to_vec(&report).expect("reports serialise")
+/// The encoding of a report the client asked for (by `Accept`).
+#[derive(Debug, Clone, Copy)]
+pub struct ReportFormat {
+    protobuf: bool,
+}
+
+impl ReportFormat {
+    /// JSON, or protobuf when the client accepts it.
+    pub fn of(headers: &HeaderMap) -> Self {
+        Self {
+            protobuf: wants_protobuf(headers),
         }
-    })
-    .await
-    .map_err(|e| ServiceError::Internal(e.to_string()))?;
-    let media = if protobuf {
-        PROTOBUF
-    } else {
-        "application/json"
-    };
-    Ok(([(header::CONTENT_TYPE, media)], encoded).into_response())
+    }
+
+    /// The encoded report: CPU work for a blocking thread on long reports.
+    pub fn encode(self, report: &ShapeReport) -> EncodedReport {
+        EncodedReport {
+            protobuf: self.protobuf,
+            bytes: if self.protobuf {
+                proto::ShapeReport::from(report).encode_to_vec()
+            } else {
+                serde_json::to_vec(report).expect("reports serialise")
+            },
+        }
+    }
+}
+
+/// An encoded report, ready to send.
+#[derive(Debug)]
+pub struct EncodedReport {
+    protobuf: bool,
+    bytes: Vec<u8>,
+}
+
+impl IntoResponse for EncodedReport {
+    fn into_response(self) -> Response {
+        let media = if self.protobuf {
+            PROTOBUF
+        } else {
+            "application/json"
+        };
+        ([(header::CONTENT_TYPE, media)], self.bytes).into_response()
+    }
+}
+
+/// A stored report, encoded on a blocking thread (not on the runtime's).
+pub async fn report(headers: &HeaderMap, report: ShapeReport) -> Result<Response, ApiError> {
+    let format = ReportFormat::of(headers);
+    let encoded = tokio::task::spawn_blocking(move || format.encode(&report))
+        .await
+        .map_err(|e| ServiceError::Internal(e.to_string()))?;
+    Ok(encoded.into_response())
 }

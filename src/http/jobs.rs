@@ -103,6 +103,10 @@ pub async fn solve(
 ) -> Result<Response, ApiError> {
     let bytes = body::bytes(raw)?;
     let spec = body::job_spec(&headers, query.as_deref(), &bytes)?;
-    let report = state.service.solve(spec).await?;
-    body::report(&headers, report).await
+    let format = body::ReportFormat::of(&headers);
+    let encoded = state
+        .service
+        .solve(spec, move |report| format.encode(&report))
+        .await?;
+    Ok(encoded.into_response())
 }

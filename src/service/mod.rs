@@ -36,7 +36,8 @@ pub struct Limits {
     pub max_frames_per_job: usize,
     /// Frames a synchronous solve may have.
     pub max_sync_frames: usize,
-    /// Concurrent synchronous solves (each on a blocking thread).
+    /// Concurrent synchronous solves (each on a blocking thread). Twice the
+    /// cores keeps them busy while other requests parse, encode and write.
     pub sync_solvers: usize,
 }
 
@@ -426,8 +427,16 @@ impl Service {
             .map_err(|e| ServiceError::Internal(e.to_string()))??)
     }
 
-    /// Solves a short track directly, on a blocking thread.
-    pub async fn solve(&self, spec: JobSpec) -> Result<ShapeReport, ServiceError> {
+    /// Solves a short track directly, on a blocking thread, and hands the
+    /// report to `encode` on that same thread: the front end's encoding
+    /// (JSON, protobuf) of a long report is work for a blocking thread too,
+    /// and doing both in one task saves a hop and bounds the encoders by
+    /// the same limit as the solvers.
+    pub async fn solve<T, F>(&self, spec: JobSpec, encode: F) -> Result<T, ServiceError>
+    where
+        T: Send + 'static,
+        F: FnOnce(ShapeReport) -> T + Send + 'static,
+    {
         self.check_accepting()?;
         let resolved = self.resolve(&spec).await?;
         if resolved.frames() > self.limits.max_sync_frames {
@@ -444,13 +453,13 @@ impl Service {
             .await
             .map_err(|_| ServiceError::Unavailable)?;
         let started = Instant::now();
-        let report = tokio::task::spawn_blocking(move || solve_resolved(&resolved))
+        let encoded = tokio::task::spawn_blocking(move || solve_resolved(&resolved).map(encode))
             .await
             .map_err(|e| ServiceError::Internal(e.to_string()))??;
         self.telemetry
             .sync_solve_seconds
             .observe(started.elapsed().as_secs_f64());
-        Ok(report)
+        Ok(encoded)
     }
 
     /// Fits and stores a voltage model for an actuator.
