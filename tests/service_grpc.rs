@@ -127,12 +127,7 @@ async fn a_running_job_streams_its_frames_as_they_are_solved() {
     let scratch = Scratch::new("grpc-live");
     let server = Server::start(&scratch, &["--workers", "1"]);
     let mut grpc = connect(&server).await;
-    let long = support::long_track(400);
-    let track = proto::TipTrack {
-        t: serde_json::from_value(long["t"].clone()).unwrap(),
-        x: serde_json::from_value(long["x"].clone()).unwrap(),
-        y: serde_json::from_value(long["y"].clone()).unwrap(),
-    };
+    let track = support::long_proto_track(400);
     let job = grpc
         .submit_job(proto::SubmitJobRequest {
             spec: Some(proto::JobSpec {
@@ -296,12 +291,7 @@ async fn actuators_calibrations_and_errors_map_to_grpc_codes() {
         .unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument);
     assert!(e.message().contains("method: unknown method"), "{e}");
-    let long = support::long_track(101);
-    let long = proto::TipTrack {
-        t: serde_json::from_value(long["t"].clone()).unwrap(),
-        x: serde_json::from_value(long["x"].clone()).unwrap(),
-        y: serde_json::from_value(long["y"].clone()).unwrap(),
-    };
+    let long = support::long_proto_track(101);
     assert_eq!(
         code(grpc.solve(proto::SolveRequest { spec: spec(long) }).await),
         Code::ResourceExhausted
@@ -340,12 +330,7 @@ async fn a_result_not_ready_is_a_failed_precondition() {
     let scratch = Scratch::new("grpc-pending");
     let server = Server::start(&scratch, &["--workers", "1"]);
     let mut grpc = connect(&server).await;
-    let long = support::long_track(3000);
-    let track = proto::TipTrack {
-        t: serde_json::from_value(long["t"].clone()).unwrap(),
-        x: serde_json::from_value(long["x"].clone()).unwrap(),
-        y: serde_json::from_value(long["y"].clone()).unwrap(),
-    };
+    let track = support::long_proto_track(3000);
     let job = grpc
         .submit_job(proto::SubmitJobRequest {
             spec: Some(proto::JobSpec {

@@ -10,7 +10,10 @@ use eapshape::proto;
 use prost::Message;
 use reqwest::StatusCode;
 use serde_json::{json, Value};
-use support::{client, example_csv, slow_job, wait_final, wait_until, Scratch, Server};
+use support::{
+    client, example_csv, slow_job, submit_example_csv, submit_json, wait_final, wait_until,
+    Scratch, Server,
+};
 
 fn track_json(csv: &str) -> Value {
     let t = eapshape::TipTrack::parse(csv).unwrap();
@@ -141,19 +144,7 @@ async fn json_and_protobuf_results_carry_identical_numbers() {
     let scratch = Scratch::new("protobuf");
     let server = Server::start(&scratch, &[]);
     let http = client();
-    let id = http
-        .post(server.url("/v1/jobs"))
-        .header("content-type", "text/csv")
-        .body(example_csv())
-        .send()
-        .await
-        .unwrap()
-        .json::<Value>()
-        .await
-        .unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = submit_example_csv(&http, &server).await;
     wait_final(&http, &server, &id).await;
     let url = server.url(&format!("/v1/jobs/{id}/result"));
     let json: eapshape::ShapeReport = http.get(&url).send().await.unwrap().json().await.unwrap();
@@ -417,18 +408,7 @@ async fn a_cancelled_job_stops_between_frames() {
     let scratch = Scratch::new("cancel");
     let server = Server::start(&scratch, &["--workers", "1"]);
     let http = client();
-    let id = http
-        .post(server.url("/v1/jobs"))
-        .json(&slow_job(20_000))
-        .send()
-        .await
-        .unwrap()
-        .json::<Value>()
-        .await
-        .unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = submit_json(&http, &server, &slow_job(20_000)).await;
     wait_until(&http, &server, &id, |j| {
         j["progress"]["done"].as_u64().unwrap() > 0
     })
@@ -470,18 +450,9 @@ async fn a_cancelled_job_stops_between_frames() {
         StatusCode::CONFLICT
     );
     // The worker is free again.
-    let quick = http
-        .post(server.url("/v1/jobs"))
-        .header("content-type", "text/csv")
-        .body(example_csv())
-        .send()
-        .await
-        .unwrap()
-        .json::<Value>()
-        .await
-        .unwrap();
+    let quick = submit_example_csv(&http, &server).await;
     assert_eq!(
-        wait_final(&http, &server, quick["id"].as_str().unwrap()).await["status"],
+        wait_final(&http, &server, &quick).await["status"],
         "succeeded"
     );
     assert!(server.log().contains("job cancelled"));
@@ -516,29 +487,10 @@ async fn a_killed_server_resumes_every_job_exactly_once_on_restart() {
     let scratch = Scratch::new("restart");
     let mut server = Server::start(&scratch, &["--workers", "1", "--lease-s", "1"]);
     let http = client();
-    let slow: Value = http
-        .post(server.url("/v1/jobs"))
-        .json(&slow_job(1_500))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let slow_id = slow["id"].as_str().unwrap().to_string();
+    let slow_id = submit_json(&http, &server, &slow_job(1_500)).await;
     let mut quick = Vec::new();
     for _ in 0..3 {
-        let r: Value = http
-            .post(server.url("/v1/jobs"))
-            .header("content-type", "text/csv")
-            .body(example_csv())
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        quick.push(r["id"].as_str().unwrap().to_string());
+        quick.push(submit_example_csv(&http, &server).await);
     }
     wait_until(&http, &server, &slow_id, |j| {
         j["status"] == "running" && j["progress"]["done"].as_u64().unwrap() > 0
@@ -581,26 +533,8 @@ async fn sigterm_lets_the_running_job_finish_and_keeps_the_queue() {
     let scratch = Scratch::new("sigterm");
     let mut server = Server::start(&scratch, &["--workers", "1", "--grace-s", "60"]);
     let http = client();
-    let running: Value = http
-        .post(server.url("/v1/jobs"))
-        .json(&slow_job(600))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let running_id = running["id"].as_str().unwrap().to_string();
-    let waiting: Value = http
-        .post(server.url("/v1/jobs"))
-        .json(&slow_job(600))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let waiting_id = waiting["id"].as_str().unwrap().to_string();
+    let running_id = submit_json(&http, &server, &slow_job(600)).await;
+    let waiting_id = submit_json(&http, &server, &slow_job(600)).await;
     wait_until(&http, &server, &running_id, |j| j["status"] == "running").await;
     let status = server.terminate();
     assert!(status.success(), "exit {status:?}");

@@ -221,3 +221,46 @@ pub fn example_csv() -> String {
     )
     .unwrap()
 }
+
+/// Submits the example track as a CSV job; its id.
+pub async fn submit_example_csv(http: &reqwest::Client, server: &Server) -> String {
+    let r = http
+        .post(server.url("/v1/jobs"))
+        .header("content-type", "text/csv")
+        .body(example_csv())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), reqwest::StatusCode::ACCEPTED);
+    job_id(r).await
+}
+
+/// Submits a JSON job body; its id.
+pub async fn submit_json(http: &reqwest::Client, server: &Server, body: &Value) -> String {
+    let r = http
+        .post(server.url("/v1/jobs"))
+        .json(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), reqwest::StatusCode::ACCEPTED);
+    job_id(r).await
+}
+
+async fn job_id(r: reqwest::Response) -> String {
+    r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+/// `long_track(frames)` as a protobuf track.
+pub fn long_proto_track(frames: usize) -> eapshape::proto::TipTrack {
+    let long = long_track(frames);
+    let column = |k: &str| serde_json::from_value(long[k].clone()).unwrap();
+    eapshape::proto::TipTrack {
+        t: column("t"),
+        x: column("x"),
+        y: column("y"),
+    }
+}
