@@ -11,8 +11,8 @@ use prost::Message;
 use reqwest::StatusCode;
 use serde_json::{json, Value};
 use support::{
-    client, example_csv, slow_job, submit_example_csv, submit_json, wait_final, wait_until,
-    Scratch, Server,
+    client, example_csv, get_json, post_json, slow_job, submit_example_csv, submit_json,
+    wait_final, wait_until, Scratch, Server,
 };
 
 fn track_json(csv: &str) -> Value {
@@ -50,14 +50,7 @@ async fn jobs_run_from_json_and_csv_to_the_same_result_as_the_cli() {
     let job = wait_final(&http, &server, body["id"].as_str().unwrap()).await;
     assert_eq!(job["status"], "succeeded");
     assert_eq!(job["progress"], json!({"done": 81, "total": 81}));
-    let from_json: Value = http
-        .get(server.url(&format!("{location}/result")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let from_json: Value = get_json(&http, &server, &format!("{location}/result")).await;
 
     // CSV body, parameters in the query.
     let r = http
@@ -73,14 +66,7 @@ async fn jobs_run_from_json_and_csv_to_the_same_result_as_the_cli() {
         .unwrap()
         .to_string();
     assert_eq!(wait_final(&http, &server, &id).await["status"], "succeeded");
-    let from_csv: Value = http
-        .get(server.url(&format!("/v1/jobs/{id}/result")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let from_csv: Value = get_json(&http, &server, &format!("/v1/jobs/{id}/result")).await;
     assert_eq!(from_json, from_csv);
 
     // The stored result, rebuilt from the database, is the CLI's report.
@@ -106,35 +92,19 @@ async fn jobs_run_from_json_and_csv_to_the_same_result_as_the_cli() {
         .unwrap()
         .to_string();
     wait_final(&http, &server, &id).await;
-    let eight: Value = http
-        .get(server.url(&format!("/v1/jobs/{id}/result")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let eight: Value = get_json(&http, &server, &format!("/v1/jobs/{id}/result")).await;
     assert_eq!(eight["links"], 8);
 
     // Listing with a status filter and paging.
-    let page: Value = http
-        .get(server.url("/v1/jobs?status=succeeded&limit=2"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let page: Value = get_json(&http, &server, "/v1/jobs?status=succeeded&limit=2").await;
     assert_eq!(page["jobs"].as_array().unwrap().len(), 2);
     let next = page["next"].as_str().unwrap();
-    let rest: Value = http
-        .get(server.url(&format!("/v1/jobs?status=succeeded&limit=2&after={next}")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let rest: Value = get_json(
+        &http,
+        &server,
+        &format!("/v1/jobs?status=succeeded&limit=2&after={next}"),
+    )
+    .await;
     assert_eq!(rest["jobs"].as_array().unwrap().len(), 1);
     assert!(rest["next"].is_null());
 }
@@ -210,45 +180,19 @@ async fn calibrate_an_actuator_then_predict_its_shapes() {
     let scratch = Scratch::new("calibrate");
     let server = Server::start(&scratch, &[]);
     let http = client();
-    let r = http
-        .post(server.url("/v1/actuators"))
-        .json(&json!({"name": "PPy tri-layer #7", "length_mm": 20, "width_mm": 3, "thickness_mm": 0.17, "links": 16, "method": "angleopt"}))
-        .send()
-        .await
-        .unwrap();
+    let r = post_json(&http, &server, "/v1/actuators", &json!({"name": "PPy tri-layer #7", "length_mm": 20, "width_mm": 3, "thickness_mm": 0.17, "links": 16, "method": "angleopt"})).await;
     assert_eq!(r.status(), StatusCode::CREATED);
     let actuator: Value = r.json().await.unwrap();
     let aid = actuator["id"].as_str().unwrap().to_string();
-    let got: Value = http
-        .get(server.url(&format!("/v1/actuators/{aid}")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let got: Value = get_json(&http, &server, &format!("/v1/actuators/{aid}")).await;
     assert_eq!(got, actuator);
-    let list: Value = http
-        .get(server.url("/v1/actuators"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let list: Value = get_json(&http, &server, "/v1/actuators").await;
     assert_eq!(list["actuators"][0]["id"], aid.as_str());
 
     // A schedule before any calibration: 409.
     let schedule =
         json!({"actuator_id": aid, "schedule": {"voltage": 0.6, "duration_s": 40, "rate_hz": 2}});
-    let (status, e) = error_of(
-        http.post(server.url("/v1/jobs"))
-            .json(&schedule)
-            .send()
-            .await
-            .unwrap(),
-    )
-    .await;
+    let (status, e) = error_of(post_json(&http, &server, "/v1/jobs", &schedule).await).await;
     assert_eq!(status, StatusCode::CONFLICT, "{e}");
     let (status, _) = error_of(
         http.get(server.url(&format!("/v1/actuators/{aid}/model")))
@@ -259,42 +203,32 @@ async fn calibrate_an_actuator_then_predict_its_shapes() {
     .await;
     assert_eq!(status, StatusCode::NOT_FOUND);
 
-    let r = http
-        .post(server.url(&format!("/v1/actuators/{aid}/calibrations")))
-        .json(&step_calibrations())
-        .send()
-        .await
-        .unwrap();
+    let r = post_json(
+        &http,
+        &server,
+        &format!("/v1/actuators/{aid}/calibrations"),
+        &step_calibrations(),
+    )
+    .await;
     assert_eq!(r.status(), StatusCode::CREATED);
     let stored: Value = r.json().await.unwrap();
     assert_eq!(stored["version"], 1);
     assert_eq!(stored["model"]["steps"].as_array().unwrap().len(), 4);
-    let model: Value = http
-        .get(server.url(&format!("/v1/actuators/{aid}/model")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let model: Value = get_json(&http, &server, &format!("/v1/actuators/{aid}/model")).await;
     assert_eq!(model["model"], stored["model"]);
 
     // A refit replaces the model; the history is kept.
-    let r = http
-        .post(server.url(&format!("/v1/actuators/{aid}/calibrations")))
-        .json(&step_calibrations())
-        .send()
-        .await
-        .unwrap();
+    let r = post_json(
+        &http,
+        &server,
+        &format!("/v1/actuators/{aid}/calibrations"),
+        &step_calibrations(),
+    )
+    .await;
     assert_eq!(r.json::<Value>().await.unwrap()["version"], 2);
 
     // Predict: a schedule job, solved into shapes with analytic tip rates.
-    let r = http
-        .post(server.url("/v1/jobs"))
-        .json(&schedule)
-        .send()
-        .await
-        .unwrap();
+    let r = post_json(&http, &server, "/v1/jobs", &schedule).await;
     assert_eq!(r.status(), StatusCode::ACCEPTED);
     let id = r.json::<Value>().await.unwrap()["id"]
         .as_str()
@@ -303,14 +237,7 @@ async fn calibrate_an_actuator_then_predict_its_shapes() {
     let job = wait_final(&http, &server, &id).await;
     assert_eq!(job["status"], "succeeded");
     assert_eq!(job["kind"], "schedule");
-    let report: Value = http
-        .get(server.url(&format!("/v1/jobs/{id}/result")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let report: Value = get_json(&http, &server, &format!("/v1/jobs/{id}/result")).await;
     assert_eq!(report["frames"].as_array().unwrap().len(), 81);
     eprintln!("predicted 0.6 V: {}", report["status_counts"]);
     assert_eq!(report["status_counts"]["ok"], 81);
@@ -334,14 +261,7 @@ async fn calibrate_an_actuator_then_predict_its_shapes() {
 
     // A change of voltage mid-way cannot be predicted by the step model.
     let midway = json!({"actuator_id": aid, "schedule": {"steps": [{"t_s": 0, "voltage": 0.5}, {"t_s": 10, "voltage": 0.8}], "duration_s": 40, "rate_hz": 2}});
-    let (status, e) = error_of(
-        http.post(server.url("/v1/jobs"))
-            .json(&midway)
-            .send()
-            .await
-            .unwrap(),
-    )
-    .await;
+    let (status, e) = error_of(post_json(&http, &server, "/v1/jobs", &midway).await).await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
     assert!(
         e["message"]
@@ -353,23 +273,13 @@ async fn calibrate_an_actuator_then_predict_its_shapes() {
     // Extrapolation only when asked.
     let high =
         json!({"actuator_id": aid, "schedule": {"voltage": 1.4, "duration_s": 40, "rate_hz": 2}});
-    let (status, e) = error_of(
-        http.post(server.url("/v1/solve"))
-            .json(&high)
-            .send()
-            .await
-            .unwrap(),
-    )
-    .await;
+    let (status, e) = error_of(post_json(&http, &server, "/v1/solve", &high).await).await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
     assert_eq!(e["field"], "schedule.voltage");
     let allowed = json!({"actuator_id": aid, "schedule": {"voltage": 1.4, "duration_s": 40, "rate_hz": 2, "allow_extrapolation": true}});
     assert_eq!(
-        http.post(server.url("/v1/solve"))
-            .json(&allowed)
-            .send()
+        post_json(&http, &server, "/v1/solve", &allowed)
             .await
-            .unwrap()
             .status(),
         StatusCode::OK
     );
@@ -392,14 +302,7 @@ async fn a_retried_post_with_its_idempotency_key_returns_the_same_job() {
     let (status, e) = error_of(post("lab-run-42", 8).await.unwrap()).await;
     assert_eq!(status, StatusCode::CONFLICT);
     assert!(e["message"].as_str().unwrap().contains("different request"));
-    let all: Value = http
-        .get(server.url("/v1/jobs"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let all: Value = get_json(&http, &server, "/v1/jobs").await;
     assert_eq!(all["jobs"].as_array().unwrap().len(), 1);
 }
 
@@ -421,14 +324,7 @@ async fn a_cancelled_job_stops_between_frames() {
     assert_eq!(r.status(), StatusCode::OK);
     assert_eq!(r.json::<Value>().await.unwrap()["status"], "cancelled");
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let job: Value = http
-        .get(server.url(&format!("/v1/jobs/{id}")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let job: Value = get_json(&http, &server, &format!("/v1/jobs/{id}")).await;
     assert_eq!(job["status"], "cancelled");
     assert!(job["progress"]["done"].as_u64().unwrap() < 20_000);
     let (status, e) = error_of(
@@ -540,14 +436,7 @@ async fn sigterm_lets_the_running_job_finish_and_keeps_the_queue() {
     assert!(status.success(), "exit {status:?}");
 
     let server = Server::start(&scratch, &["--workers", "1"]);
-    let first: Value = http
-        .get(server.url(&format!("/v1/jobs/{running_id}")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let first: Value = get_json(&http, &server, &format!("/v1/jobs/{running_id}")).await;
     assert_eq!(
         first["status"], "succeeded",
         "the running job finished within the grace period"
@@ -564,34 +453,9 @@ async fn operations_endpoints_and_the_openapi_document_match_the_routes() {
     let scratch = Scratch::new("ops");
     let server = Server::start(&scratch, &[]);
     let http = client();
-    assert_eq!(
-        http.get(server.url("/healthz"))
-            .send()
-            .await
-            .unwrap()
-            .json::<Value>()
-            .await
-            .unwrap()["status"],
-        "ok"
-    );
-    assert_eq!(
-        http.get(server.url("/readyz"))
-            .send()
-            .await
-            .unwrap()
-            .json::<Value>()
-            .await
-            .unwrap()["status"],
-        "ready"
-    );
-    let doc: Value = http
-        .get(server.url("/openapi.json"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    assert_eq!(get_json(&http, &server, "/healthz").await["status"], "ok");
+    assert_eq!(get_json(&http, &server, "/readyz").await["status"], "ready");
+    let doc: Value = get_json(&http, &server, "/openapi.json").await;
     assert_eq!(doc["openapi"], "3.0.3");
     let paths = doc["paths"].as_object().unwrap();
     let mut documented: Vec<(String, Vec<String>)> = paths
@@ -720,14 +584,7 @@ async fn bad_requests_get_4xx_that_say_what_and_where() {
         ),
     ];
     for (body, status, field, message) in json_cases {
-        let (got, e) = error_of(
-            http.post(server.url("/v1/jobs"))
-                .json(&body)
-                .send()
-                .await
-                .unwrap(),
-        )
-        .await;
+        let (got, e) = error_of(post_json(&http, &server, "/v1/jobs", &body).await).await;
         assert_eq!(got, status, "{body}: {e}");
         assert!(e["message"].as_str().unwrap().contains(message), "{e}");
         if !field.is_empty() {
@@ -836,11 +693,13 @@ async fn bad_requests_get_4xx_that_say_what_and_where() {
     assert_eq!(status, StatusCode::BAD_REQUEST);
     assert_eq!(e["field"], "status");
     let (status, e) = error_of(
-        http.post(server.url("/v1/actuators"))
-            .json(&json!({"name": "x", "length_mm": 20, "width_mm": 0, "thickness_mm": 0.17}))
-            .send()
-            .await
-            .unwrap(),
+        post_json(
+            &http,
+            &server,
+            "/v1/actuators",
+            &json!({"name": "x", "length_mm": 20, "width_mm": 0, "thickness_mm": 0.17}),
+        )
+        .await,
     )
     .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);

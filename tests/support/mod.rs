@@ -264,3 +264,24 @@ pub fn long_proto_track(frames: usize) -> eapshape::proto::TipTrack {
         y: column("y"),
     }
 }
+
+/// `GET path`, its JSON body.
+pub async fn get_json(http: &reqwest::Client, server: &Server, path: &str) -> Value {
+    http.get(server.url(path))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
+}
+
+/// `POST path` with a JSON body.
+pub async fn post_json(
+    http: &reqwest::Client,
+    server: &Server,
+    path: &str,
+    body: &Value,
+) -> reqwest::Response {
+    http.post(server.url(path)).json(body).send().await.unwrap()
+}
