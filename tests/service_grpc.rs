@@ -27,6 +27,22 @@ fn example_track() -> proto::TipTrack {
     }
 }
 
+/// Submits a job that takes a while: the general SQP path on every frame.
+async fn submit_slow(grpc: &mut ShapeServiceClient<Channel>, frames: usize) -> proto::Job {
+    let spec = proto::JobSpec {
+        input: Some(Input::Track(support::long_proto_track(frames))),
+        options_json: r#"{"angleopt": {"fast_path": false}}"#.into(),
+        ..Default::default()
+    };
+    grpc.submit_job(proto::SubmitJobRequest {
+        spec: Some(spec),
+        idempotency_key: String::new(),
+    })
+    .await
+    .unwrap()
+    .into_inner()
+}
+
 fn spec(track: proto::TipTrack) -> Option<proto::JobSpec> {
     Some(proto::JobSpec {
         input: Some(Input::Track(track)),
@@ -127,19 +143,7 @@ async fn a_running_job_streams_its_frames_as_they_are_solved() {
     let scratch = Scratch::new("grpc-live");
     let server = Server::start(&scratch, &["--workers", "1"]);
     let mut grpc = connect(&server).await;
-    let track = support::long_proto_track(400);
-    let job = grpc
-        .submit_job(proto::SubmitJobRequest {
-            spec: Some(proto::JobSpec {
-                input: Some(Input::Track(track)),
-                options_json: r#"{"angleopt": {"fast_path": false}}"#.into(),
-                ..Default::default()
-            }),
-            idempotency_key: String::new(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let job = submit_slow(&mut grpc, 400).await;
     let mut stream = grpc
         .stream_shapes(proto::StreamShapesRequest { id: job.id.clone() })
         .await
@@ -330,19 +334,7 @@ async fn a_result_not_ready_is_a_failed_precondition() {
     let scratch = Scratch::new("grpc-pending");
     let server = Server::start(&scratch, &["--workers", "1"]);
     let mut grpc = connect(&server).await;
-    let track = support::long_proto_track(3000);
-    let job = grpc
-        .submit_job(proto::SubmitJobRequest {
-            spec: Some(proto::JobSpec {
-                input: Some(Input::Track(track)),
-                options_json: r#"{"angleopt": {"fast_path": false}}"#.into(),
-                ..Default::default()
-            }),
-            idempotency_key: String::new(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let job = submit_slow(&mut grpc, 3000).await;
     let e = grpc
         .get_result(proto::GetResultRequest { id: job.id.clone() })
         .await
