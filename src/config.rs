@@ -14,7 +14,9 @@ pub struct ServeConfig {
     /// gRPC listen address (port 0: any free port).
     #[arg(long, env = "EAPSHAPE_GRPC_ADDR", default_value = "127.0.0.1:50051")]
     pub grpc_addr: SocketAddr,
-    /// The database: `sqlite://FILE` (created with its schema on first start).
+    /// The database: `sqlite://FILE` (created with its schema on first
+    /// start) or `postgres://USER@HOST:PORT/DATABASE` (several replicas may
+    /// share one).
     #[arg(long, env = "DATABASE_URL", default_value = "sqlite://eapshape.db")]
     pub database_url: String,
     /// Solver threads of the job pool (default: the machine's cores).

@@ -15,6 +15,7 @@ use crate::config::ServeConfig;
 use crate::grpc::GrpcApi;
 use crate::proto;
 use crate::service::{Limits, Service};
+use crate::storage::postgres::PostgresStore;
 use crate::storage::sqlite::SqliteStore;
 use crate::storage::Store;
 use crate::telemetry::Telemetry;
@@ -46,9 +47,12 @@ pub enum ServerError {
 pub async fn open_store(url: &str) -> Result<Arc<dyn Store>, ServerError> {
     if url.starts_with("sqlite:") {
         Ok(Arc::new(SqliteStore::open(url).await?))
+    } else if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+        Ok(Arc::new(PostgresStore::open(url).await?))
     } else {
         Err(ServerError::Url(format!(
-            "unsupported database URL {url:?}: this build stores in SQLite (sqlite://FILE)"
+            "unsupported database URL {:?}: use sqlite://FILE or postgres://USER@HOST:PORT/DATABASE",
+            redact(url)
         )))
     }
 }

@@ -49,41 +49,7 @@ impl SqliteStore {
     }
 }
 
-fn job_from_row(row: &SqliteRow) -> Result<JobRecord, StoreError> {
-    let status: String = row.try_get("status")?;
-    Ok(JobRecord {
-        id: row.try_get("id")?,
-        status: JobStatus::from_str(&status).map_err(StoreError::Corrupt)?,
-        kind: row.try_get("kind")?,
-        actuator_id: row.try_get("actuator_id")?,
-        frames_done: row.try_get::<i64, _>("frames_done")? as u64,
-        frames_total: row.try_get::<i64, _>("frames_total")? as u64,
-        error: row.try_get("error")?,
-        created_at_ms: row.try_get("created_at_ms")?,
-        updated_at_ms: row.try_get("updated_at_ms")?,
-    })
-}
-
-fn actuator_from_row(row: &SqliteRow) -> Result<ActuatorRecord, StoreError> {
-    Ok(ActuatorRecord {
-        id: row.try_get("id")?,
-        name: row.try_get("name")?,
-        length_mm: row.try_get("length_mm")?,
-        width_mm: row.try_get("width_mm")?,
-        thickness_mm: row.try_get("thickness_mm")?,
-        links: row.try_get::<i64, _>("links")? as u32,
-        options: row.try_get("options")?,
-        created_at_ms: row.try_get("created_at_ms")?,
-    })
-}
-
-fn model_from_row(row: &SqliteRow) -> Result<ModelRecord, StoreError> {
-    Ok(ModelRecord {
-        version: row.try_get::<i64, _>("version")? as u32,
-        model: row.try_get("model")?,
-        created_at_ms: row.try_get("created_at_ms")?,
-    })
-}
+super::row_mappers!(SqliteRow);
 
 #[async_trait]
 impl Store for SqliteStore {

@@ -49,8 +49,13 @@ pub struct Server {
 }
 
 impl Server {
-    /// Starts the server on `database_url` with extra flags.
+    /// Starts the server on the scratch folder's SQLite file.
     pub fn start(scratch: &Scratch, extra: &[&str]) -> Self {
+        Self::start_on(scratch, &scratch.database_url(), extra)
+    }
+
+    /// Starts the server on `database_url`, logging into the scratch folder.
+    pub fn start_on(scratch: &Scratch, database_url: &str, extra: &[&str]) -> Self {
         let log = scratch.0.join(format!(
             "server-{}.log",
             Instant::now().elapsed().as_nanos()
@@ -61,7 +66,7 @@ impl Server {
             .open(&log)
             .unwrap();
         let mut child = Command::new(env!("CARGO_BIN_EXE_eapshape"))
-            .args(["serve", "--database-url", &scratch.database_url()])
+            .args(["serve", "--database-url", database_url])
             .args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"])
             .args(extra)
             .env("RUST_LOG", "info")
@@ -284,4 +289,61 @@ pub async fn post_json(
     body: &Value,
 ) -> reqwest::Response {
     http.post(server.url(path)).json(body).send().await.unwrap()
+}
+
+/// A fresh database on the machine's PostgreSQL server, for one test.
+pub struct PostgresDatabase {
+    admin: String,
+    name: String,
+    /// Its URL.
+    pub url: String,
+}
+
+impl PostgresDatabase {
+    /// The server's admin URL: `EAPSHAPE_TEST_POSTGRES`, by default the
+    /// local trust-auth server's `test` database.
+    pub fn admin_url() -> String {
+        std::env::var("EAPSHAPE_TEST_POSTGRES")
+            .unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".to_string())
+    }
+
+    /// Creates `eapshape_<tag>_<unique>`.
+    pub async fn create(tag: &str) -> Self {
+        let admin = Self::admin_url();
+        let unique = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .as_nanos();
+        let name = format!("eapshape_{tag}_{}_{unique}", std::process::id());
+        let pool = sqlx::PgPool::connect(&admin)
+            .await
+            .unwrap_or_else(|e| panic!("PostgreSQL at {admin} (set EAPSHAPE_TEST_POSTGRES): {e}"));
+        sqlx::raw_sql(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}")))
+            .execute(&pool)
+            .await
+            .unwrap();
+        pool.close().await;
+        let base = admin
+            .rsplit_once('/')
+            .map_or(admin.as_str(), |(b, _)| b)
+            .to_string();
+        Self {
+            url: format!("{base}/{name}"),
+            admin,
+            name,
+        }
+    }
+
+    /// Drops the database (its connections are closed by force).
+    pub async fn drop(self) {
+        if let Ok(pool) = sqlx::PgPool::connect(&self.admin).await {
+            let _ = sqlx::raw_sql(sqlx::AssertSqlSafe(format!(
+                "DROP DATABASE IF EXISTS {} WITH (FORCE)",
+                self.name
+            )))
+            .execute(&pool)
+            .await;
+            pool.close().await;
+        }
+    }
 }
