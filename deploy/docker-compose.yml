@@ -1,26 +1,53 @@
-# One eapshape replica with its SQLite database in a named volume.
+# Two eapshape replicas sharing one PostgreSQL database.
 #   docker compose -f deploy/docker-compose.yml up --build
+x-eapshape: &eapshape
+  build: ..
+  image: eapshape:latest
+  depends_on:
+    db:
+      condition: service_healthy
+  environment: &env
+    DATABASE_URL: postgres://eapshape:eapshape@db:5432/eapshape
+    EAPSHAPE_WORKERS: "2"
+    EAPSHAPE_QUEUE_LIMIT: "10000"
+    EAPSHAPE_GRACE_S: "30"
+    EAPSHAPE_LEASE_S: "15"
+    RUST_LOG: info
+  # Longer than EAPSHAPE_GRACE_S, so running jobs can finish on shutdown.
+  stop_grace_period: 40s
+  healthcheck:
+    # The slim image has no curl: ask /readyz through bash's /dev/tcp.
+    test: ["CMD", "bash", "-c", "exec 3<>/dev/tcp/127.0.0.1/8080 && printf 'GET /readyz HTTP/1.0\\r\\n\\r\\n' >&3 && grep -q '200 OK' <&3"]
+    interval: 10s
+    timeout: 3s
+    retries: 3
+
 services:
-  eapshape:
-    build: ..
-    image: eapshape:latest
-    ports:
-      - "8080:8080"     # HTTP API
-      - "50051:50051"   # gRPC API
+  db:
+    image: postgres:15
     environment:
-      EAPSHAPE_WORKERS: "2"
-      EAPSHAPE_QUEUE_LIMIT: "10000"
-      EAPSHAPE_GRACE_S: "30"
-      RUST_LOG: info
+      POSTGRES_USER: eapshape
+      POSTGRES_PASSWORD: eapshape
+      POSTGRES_DB: eapshape
     volumes:
-      - eapshape-data:/data
-    # Longer than EAPSHAPE_GRACE_S, so running jobs can finish on shutdown.
-    stop_grace_period: 40s
+      - eapshape-db:/var/lib/postgresql/data
     healthcheck:
-      # The slim image has no curl: ask /readyz through bash's /dev/tcp.
-      test: ["CMD", "bash", "-c", "exec 3<>/dev/tcp/127.0.0.1/8080 && printf 'GET /readyz HTTP/1.0\\r\\n\\r\\n' >&3 && grep -q '200 OK' <&3"]
-      interval: 10s
+      test: ["CMD", "pg_isready", "-U", "eapshape", "-d", "eapshape"]
+      interval: 5s
       timeout: 3s
-      retries: 3
+      retries: 10
+
+  eapshape-1:
+    <<: *eapshape
+    ports:
+      - "8081:8080"     # HTTP API
+      - "50052:50051"   # gRPC API
+
+  eapshape-2:
+    <<: *eapshape
+    ports:
+      - "8082:8080"
+      - "50053:50051"
+
 volumes:
-  eapshape-data:
+  eapshape-db:
