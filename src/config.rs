@@ -19,7 +19,8 @@ pub struct ServeConfig {
     /// share one).
     #[arg(long, env = "DATABASE_URL", default_value = "sqlite://eapshape.db")]
     pub database_url: String,
-    /// Solver threads of the job pool (default: the machine's cores).
+    /// Solver threads of the job pool (default: the machine's cores; 0 makes
+    /// an API-only replica that queues jobs for others to solve).
     #[arg(long, env = "EAPSHAPE_WORKERS")]
     pub workers: Option<usize>,
     /// Queued jobs at most; beyond, submissions get 429 / RESOURCE_EXHAUSTED.
@@ -53,7 +54,6 @@ impl ServeConfig {
     pub fn worker_count(&self) -> usize {
         self.workers
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()))
-            .max(1)
     }
 
     /// The lease as a duration.

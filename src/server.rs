@@ -21,6 +21,10 @@ use crate::storage::Store;
 use crate::telemetry::Telemetry;
 use crate::workers::{Doorbell, LiveJobs, WorkerPool, WorkerSettings};
 
+/// The longest the front ends may take to finish what is in flight after
+/// a shutdown signal (less if the grace period is shorter).
+const FRONT_END_DRAIN: Duration = Duration::from_secs(10);
+
 /// Why the server could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
@@ -81,7 +85,7 @@ pub async fn run(config: ServeConfig) -> Result<(), ServerError> {
         queue_limit: config.queue_limit,
         max_frames_per_job: config.max_frames_per_job,
         max_sync_frames: config.max_sync_frames,
-        sync_solvers: 2 * workers,
+        sync_solvers: 2 * workers.max(1),
     };
     let service = Arc::new(
         Service::new(store, limits, doorbell, live, telemetry).with_liveness(pool.liveness()),
@@ -133,19 +137,44 @@ pub async fn run(config: ServeConfig) -> Result<(), ServerError> {
     // A line for scripts and tests that started us on port 0.
     println!("eapshape listening http={http_addr} grpc={grpc_addr}");
 
+    let (draining, drainer) = (service.clone(), pool.drainer());
     let signals = tokio::spawn(async move {
         wait_for_signal().await;
-        tracing::info!("shutdown requested: no new requests; running jobs get the grace period");
+        tracing::info!(
+            "shutdown requested: no new requests or claims; running jobs get the grace period"
+        );
+        draining.stop_accepting();
+        drainer.drain();
         let _ = stop_tx.send(true);
     });
+    // After the signal, each front end gets `drain` to finish the requests
+    // and streams in flight; a client holding a connection open past that
+    // must not hold the shutdown (and the running jobs' grace) hostage.
+    let drain = config.grace().min(FRONT_END_DRAIN);
+    let bounded = |name: &'static str, rx: watch::Receiver<bool>| async move {
+        stopped(rx).await;
+        tokio::time::sleep(drain).await;
+        tracing::warn!(
+            front_end = name,
+            "connections still open after the drain period; closing them"
+        );
+    };
     let (h, g) = tokio::join!(
         async {
-            http.await
-                .map_err(|e| ServerError::Serve(format!("HTTP: {e}")))
+            let r = tokio::select! {
+                r = http => r.map_err(|e| ServerError::Serve(format!("HTTP: {e}"))),
+                _ = bounded("HTTP", stop_rx.clone()) => Ok(()),
+            };
+            tracing::info!("HTTP front end stopped");
+            r
         },
         async {
-            grpc.await
-                .map_err(|e| ServerError::Serve(format!("gRPC: {e}")))
+            let r = tokio::select! {
+                r = grpc => r.map_err(|e| ServerError::Serve(format!("gRPC: {e}"))),
+                _ = bounded("gRPC", stop_rx.clone()) => Ok(()),
+            };
+            tracing::info!("gRPC front end stopped");
+            r
         }
     );
     signals.abort();

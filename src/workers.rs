@@ -194,6 +194,14 @@ impl WorkerPool {
         Self { shared, threads }
     }
 
+    /// A handle that stops the pool from claiming new jobs, for the signal
+    /// handler: from SIGTERM on, queued jobs stay queued for the next start.
+    pub fn drainer(&self) -> Drainer {
+        Drainer {
+            shared: self.shared.clone(),
+        }
+    }
+
     /// A handle to ask how many workers are alive.
     pub fn liveness(&self) -> Liveness {
         Liveness {
@@ -205,8 +213,7 @@ impl WorkerPool {
     /// Stops the pool: no new claims; running jobs get `grace` to finish,
     /// then are handed back to the queue. Blocks until every thread ended.
     pub fn shutdown(self, grace: Duration) {
-        self.shared.draining.store(true, Ordering::SeqCst);
-        self.shared.doorbell.ring();
+        self.drainer().drain();
         let deadline = Instant::now() + grace;
         while self.shared.alive.load(Ordering::SeqCst) > 0 && Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(20));
@@ -215,6 +222,20 @@ impl WorkerPool {
         for t in self.threads {
             let _ = t.join();
         }
+    }
+}
+
+/// Stops the pool from claiming new jobs.
+#[derive(Clone)]
+pub struct Drainer {
+    shared: Arc<Shared>,
+}
+
+impl Drainer {
+    /// No new claims from now on; the jobs in hand run on.
+    pub fn drain(&self) {
+        self.shared.draining.store(true, Ordering::SeqCst);
+        self.shared.doorbell.ring();
     }
 }
 

@@ -407,3 +407,70 @@ async fn health_and_reflection_answer() {
         "{names:?}"
     );
 }
+
+#[tokio::test]
+async fn shutdown_ends_open_watches_instead_of_waiting_on_them() {
+    let scratch = Scratch::new("grpc-shutdown");
+    let mut server = Server::start(&scratch, &["--workers", "1", "--grace-s", "60"]);
+    let mut grpc = connect(&server).await;
+    let running = submit_slow(&mut grpc, 300).await;
+    let queued = submit_slow(&mut grpc, 300).await;
+    // Watch the queued job: it will not run before the restart.
+    let mut watch = grpc
+        .watch_job(proto::WatchJobRequest {
+            id: queued.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(watch.next().await.unwrap().unwrap().status, "queued");
+    // Wait for the exit on a blocking thread: the client's connection is
+    // driven by this test's runtime and must keep running meanwhile.
+    let (mut server, status) = tokio::task::spawn_blocking(move || {
+        let status = server.terminate();
+        (server, status)
+    })
+    .await
+    .unwrap();
+    assert!(status.success(), "exit {status:?}");
+    let mut ended = None;
+    while let Some(item) = watch.next().await {
+        if let Err(e) = item {
+            ended = Some(e.code());
+            break;
+        }
+    }
+    assert!(matches!(ended, None | Some(Code::Unavailable)), "{ended:?}");
+    // The running job finished within the grace period; the queued one
+    // stayed queued (an API-only replica shows it), then runs on restart.
+    drop(server.child_for_restart());
+    let api_only = Server::start(&scratch, &["--workers", "0"]);
+    let mut grpc = connect(&api_only).await;
+    let waiting = grpc
+        .get_job(proto::GetJobRequest {
+            id: queued.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(waiting.status, "queued");
+    drop(api_only);
+    let server = Server::start(&scratch, &["--workers", "1"]);
+    let mut grpc = connect(&server).await;
+    let first = grpc
+        .get_job(proto::GetJobRequest { id: running.id })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(first.status, "succeeded");
+    let mut watch = grpc
+        .watch_job(proto::WatchJobRequest { id: queued.id })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut last = None;
+    while let Some(j) = watch.next().await {
+        last = Some(j.unwrap());
+    }
+    assert_eq!(last.unwrap().status, "succeeded");
+}

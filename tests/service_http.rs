@@ -365,10 +365,21 @@ async fn a_full_queue_answers_429_with_retry_after() {
             .send()
     };
     let first: Value = submit().await.unwrap().json().await.unwrap();
-    wait_until(&http, &server, first["id"].as_str().unwrap(), |j| {
-        j["status"] == "running"
-    })
+    let first_id = first["id"].as_str().unwrap();
+    wait_until(&http, &server, first_id, |j| j["status"] == "running").await;
+    // Its result is not ready: 409, saying how far it is.
+    let (status, e) = error_of(
+        http.get(server.url(&format!("/v1/jobs/{first_id}/result")))
+            .send()
+            .await
+            .unwrap(),
+    )
     .await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(
+        e["message"].as_str().unwrap().contains("is running ("),
+        "{e}"
+    );
     assert_eq!(submit().await.unwrap().status(), StatusCode::ACCEPTED);
     assert_eq!(submit().await.unwrap().status(), StatusCode::ACCEPTED);
     let r = submit().await.unwrap();
@@ -435,6 +446,15 @@ async fn sigterm_lets_the_running_job_finish_and_keeps_the_queue() {
     let status = server.terminate();
     assert!(status.success(), "exit {status:?}");
 
+    // An API-only replica (no workers) shows what the database holds: the
+    // queued job was not claimed after SIGTERM.
+    let api_only = Server::start(&scratch, &["--workers", "0"]);
+    let waiting = get_json(&http, &api_only, &format!("/v1/jobs/{waiting_id}")).await;
+    assert_eq!(
+        waiting["status"], "queued",
+        "a job was claimed after SIGTERM"
+    );
+    drop(api_only);
     let server = Server::start(&scratch, &["--workers", "1"]);
     let first: Value = get_json(&http, &server, &format!("/v1/jobs/{running_id}")).await;
     assert_eq!(

@@ -332,6 +332,10 @@ impl ShapeService for GrpcApi {
         tokio::spawn(async move {
             let mut sent = 0usize;
             loop {
+                if !service.is_accepting() {
+                    let _ = tx.send(Err(Status::from(ServiceError::Unavailable))).await;
+                    return;
+                }
                 if let Some(live) = service.live().get(&id) {
                     // Frames as the worker solves them.
                     loop {
@@ -343,7 +347,7 @@ impl ShapeService for GrpcApi {
                             }
                             sent += 1;
                         }
-                        if finished {
+                        if finished || !service.is_accepting() {
                             break;
                         }
                         let _ =

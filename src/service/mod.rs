@@ -205,9 +205,16 @@ impl Service {
         &self.live
     }
 
-    /// Refuses new work from now on (shutdown).
+    /// Refuses new work from now on, and ends open watches and streams
+    /// (shutdown): a client watching a job that will only run after the
+    /// restart must not hold the server up.
     pub fn stop_accepting(&self) {
         self.accepting.store(false, Ordering::SeqCst);
+    }
+
+    /// False once the server is shutting down.
+    pub fn is_accepting(&self) -> bool {
+        self.accepting.load(Ordering::SeqCst)
     }
 
     fn check_accepting(&self) -> Result<(), ServiceError> {
@@ -542,13 +549,15 @@ impl Service {
     }
 
     /// Waits for the next change of a job (progress or status) after
-    /// `last`, polling the database so it works across replicas.
+    /// `last`, polling the database so it works across replicas; ends with
+    /// `Unavailable` when the server shuts down.
     pub async fn next_change(
         &self,
         id: &str,
         last: Option<&JobInfo>,
     ) -> Result<JobInfo, ServiceError> {
         loop {
+            self.check_accepting()?;
             let now: JobInfo = self.job(id).await?;
             let changed = match last {
                 None => true,

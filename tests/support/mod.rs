@@ -127,6 +127,11 @@ impl Server {
         c.wait().unwrap()
     }
 
+    /// Marks the server as gone (after `terminate`), so it can be replaced.
+    pub fn child_for_restart(&mut self) -> Option<Child> {
+        self.child.take()
+    }
+
     pub fn log(&self) -> String {
         std::fs::read_to_string(&self.log).unwrap_or_default()
     }
