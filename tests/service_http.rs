@@ -11,7 +11,7 @@ use prost::Message;
 use reqwest::StatusCode;
 use serde_json::{json, Value};
 use support::{
-    client, example_csv, get_json, post_json, slow_job, submit_example_csv, submit_json,
+    client, example_csv, get_json, post_body, post_json, slow_job, submit_example_csv, submit_json,
     wait_final, wait_until, Scratch, Server,
 };
 
@@ -53,13 +53,14 @@ async fn jobs_run_from_json_and_csv_to_the_same_result_as_the_cli() {
     let from_json: Value = get_json(&http, &server, &format!("{location}/result")).await;
 
     // CSV body, parameters in the query.
-    let r = http
-        .post(server.url("/v1/jobs?links=16&length_mm=20&method=angleopt"))
-        .header("content-type", "text/csv")
-        .body(example_csv())
-        .send()
-        .await
-        .unwrap();
+    let r = post_body(
+        &http,
+        &server,
+        "/v1/jobs?links=16&length_mm=20&method=angleopt",
+        Some("text/csv"),
+        example_csv(),
+    )
+    .await;
     assert_eq!(r.status(), StatusCode::ACCEPTED);
     let id = r.json::<Value>().await.unwrap()["id"]
         .as_str()
@@ -80,13 +81,14 @@ async fn jobs_run_from_json_and_csv_to_the_same_result_as_the_cli() {
     assert_eq!(from_json, cli);
 
     // A CSV job on another geometry.
-    let r = http
-        .post(server.url("/v1/jobs?links=8"))
-        .header("content-type", "text/csv; charset=utf-8")
-        .body(example_csv())
-        .send()
-        .await
-        .unwrap();
+    let r = post_body(
+        &http,
+        &server,
+        "/v1/jobs?links=8",
+        Some("text/csv; charset=utf-8"),
+        example_csv(),
+    )
+    .await;
     let id = r.json::<Value>().await.unwrap()["id"]
         .as_str()
         .unwrap()
@@ -626,55 +628,39 @@ async fn bad_requests_get_4xx_that_say_what_and_where() {
         ("t,x\n0,0\n", "expected the header `t,x,y`", 1),
     ];
     for (csv, message, line) in csv_cases {
-        let r = http
-            .post(server.url("/v1/solve"))
-            .header("content-type", "text/csv")
-            .body(csv)
-            .send()
-            .await
-            .unwrap();
+        let r = post_body(&http, &server, "/v1/solve", Some("text/csv"), csv).await;
         let (status, e) = error_of(r).await;
         assert_eq!(status, StatusCode::BAD_REQUEST, "{csv}");
         assert!(e["message"].as_str().unwrap().contains(message), "{e}");
         assert_eq!(e["line"], line, "{e}");
     }
     let (status, e) = error_of(
-        http.post(server.url("/v1/jobs?links=abc"))
-            .header("content-type", "text/csv")
-            .body(example_csv())
-            .send()
-            .await
-            .unwrap(),
+        post_body(
+            &http,
+            &server,
+            "/v1/jobs?links=abc",
+            Some("text/csv"),
+            example_csv(),
+        )
+        .await,
     )
     .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
     assert!(e["message"].as_str().unwrap().contains("links"), "{e}");
-    let (status, _) = error_of(
-        http.post(server.url("/v1/jobs"))
-            .header("content-type", "text/plain")
-            .body("hello")
-            .send()
-            .await
-            .unwrap(),
-    )
-    .await;
+    let (status, _) =
+        error_of(post_body(&http, &server, "/v1/jobs", Some("text/plain"), "hello").await).await;
     assert_eq!(status, StatusCode::UNSUPPORTED_MEDIA_TYPE);
-    let (status, _) = error_of(
-        http.post(server.url("/v1/jobs"))
-            .body("{}")
-            .send()
-            .await
-            .unwrap(),
-    )
-    .await;
+    let (status, _) = error_of(post_body(&http, &server, "/v1/jobs", None, "{}").await).await;
     assert_eq!(status, StatusCode::UNSUPPORTED_MEDIA_TYPE);
     let (status, e) = error_of(
-        http.post(server.url("/v1/jobs"))
-            .header("content-type", "application/json")
-            .body("{\"track\": [1,")
-            .send()
-            .await
-            .unwrap(),
+        post_body(
+            &http,
+            &server,
+            "/v1/jobs",
+            Some("application/json"),
+            "{\"track\": [1,",
+        )
+        .await,
     )
     .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
@@ -683,15 +669,8 @@ async fn bad_requests_get_4xx_that_say_what_and_where() {
         "{e}"
     );
     let huge = format!("t,x,y\n{}", "0.5,0.4,19.9\n".repeat(20_000));
-    let (status, _) = error_of(
-        http.post(server.url("/v1/jobs"))
-            .header("content-type", "text/csv")
-            .body(huge)
-            .send()
-            .await
-            .unwrap(),
-    )
-    .await;
+    let (status, _) =
+        error_of(post_body(&http, &server, "/v1/jobs", Some("text/csv"), huge).await).await;
     assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE);
     for path in [
         "/v1/jobs/nope",

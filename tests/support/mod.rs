@@ -352,3 +352,18 @@ impl PostgresDatabase {
         }
     }
 }
+
+/// `POST path` with a raw body and, if given, its content type.
+pub async fn post_body(
+    http: &reqwest::Client,
+    server: &Server,
+    path: &str,
+    content_type: Option<&str>,
+    body: impl Into<reqwest::Body>,
+) -> reqwest::Response {
+    let mut request = http.post(server.url(path));
+    if let Some(ct) = content_type {
+        request = request.header("content-type", ct);
+    }
+    request.body(body).send().await.unwrap()
+}
