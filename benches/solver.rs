@@ -14,7 +14,7 @@ use std::hint::black_box;
 use std::ops::ControlFlow;
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
-use eapshape::solver::{solve_track, AngleOpt, AngleOptOptions, SolveOptions};
+use eapshape::solver::{solve_track, AngleOpt, AngleOptOptions, Method, SolveOptions};
 use eapshape::storage::codec;
 use eapshape::{Chain, TipTrack};
 
@@ -53,8 +53,9 @@ fn periodic_track(frames: usize) -> TipTrack {
 }
 
 fn solve(chain: &Chain, track: &TipTrack, options: &SolveOptions) -> usize {
-    solve_track(chain, track, options, |_, _| ControlFlow::Continue(()))
+    solve_track(chain, track, options, |_| ControlFlow::Continue(()))
         .unwrap()
+        .frames
         .len()
 }
 
@@ -86,25 +87,53 @@ fn frame(c: &mut Criterion) {
 
 fn tracks(c: &mut Criterion) {
     let chain = Chain::uniform(16, 20.0).unwrap();
-    let options = SolveOptions::default();
     let mut group = c.benchmark_group("track");
-    group.sample_size(20);
-    for (name, track) in [
-        ("81", example()),
-        ("900", periodic_track(900)),
-        ("9000", periodic_track(9000)),
-    ] {
-        group.throughput(Throughput::Elements(track.len() as u64));
-        group.bench_function(name, |b| {
-            b.iter(|| solve(&chain, black_box(&track), &options))
-        });
+    group.sample_size(10);
+    for method in [Method::AngleOpt, Method::Track] {
+        let options = SolveOptions {
+            method,
+            ..SolveOptions::default()
+        };
+        for (name, track) in [
+            ("81", example()),
+            ("900", periodic_track(900)),
+            ("9000", periodic_track(9000)),
+            ("9000-noisy", noisy(&periodic_track(9000))),
+        ] {
+            group.throughput(Throughput::Elements(track.len() as u64));
+            group.bench_function(format!("{method}-{name}"), |b| {
+                b.iter(|| solve(&chain, black_box(&track), &options))
+            });
+        }
     }
     group.finish();
 }
 
+/// The track with seeded Gaussian noise of 0.05 mm on x and y.
+fn noisy(track: &TipTrack) -> TipTrack {
+    let mut state = 7u64;
+    let mut normal = move || {
+        let mut u = || {
+            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (a, b) = (u().max(1e-300), u());
+        0.05 * (-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()
+    };
+    let x = track.xs().iter().map(|v| v + normal()).collect();
+    let y = track.ys().iter().map(|v| v + normal()).collect();
+    TipTrack::new(track.times().to_vec(), x, y).unwrap()
+}
+
 fn links(c: &mut Criterion) {
     let track = example();
-    let options = SolveOptions::default();
+    let options = SolveOptions {
+        method: Method::AngleOpt,
+        ..SolveOptions::default()
+    };
     let mut group = c.benchmark_group("links");
     for n in [8, 16, 32, 64, 128] {
         let chain = Chain::uniform(n, 20.0).unwrap();
@@ -122,12 +151,12 @@ fn results(c: &mut Criterion) {
     let chain = Chain::uniform(16, 20.0).unwrap();
     let track = periodic_track(9000);
     let options = SolveOptions::default();
-    let frames = solve_track(&chain, &track, &options, |_, _| ControlFlow::Continue(())).unwrap();
-    let bytes = codec::encode(options.method, &chain, &track, &frames, None);
+    let solution = solve_track(&chain, &track, &options, |_| ControlFlow::Continue(())).unwrap();
+    let bytes = codec::encode(&chain, &track, &solution, None);
     let mut group = c.benchmark_group("result-9000");
     group.sample_size(20);
     group.bench_function("encode", |b| {
-        b.iter(|| codec::encode(options.method, &chain, black_box(&track), &frames, None))
+        b.iter(|| codec::encode(&chain, black_box(&track), &solution, None))
     });
     group.bench_function("decode+report", |b| {
         b.iter(|| codec::decode(black_box(&bytes)).unwrap())

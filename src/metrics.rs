@@ -25,6 +25,9 @@ pub struct StatusCounts {
     pub unreachable: usize,
     /// Frames the method gave up on.
     pub not_converged: usize,
+    /// (`track`) Frames left out of the fit as tracking glitches.
+    #[serde(default)]
+    pub outlier: usize,
 }
 
 /// The tip-accuracy summary of a track.
@@ -53,6 +56,7 @@ impl TipMetrics {
                 FrameStatus::Ok => status_counts.ok += 1,
                 FrameStatus::Unreachable => status_counts.unreachable += 1,
                 FrameStatus::NotConverged => status_counts.not_converged += 1,
+                FrameStatus::Outlier => status_counts.outlier += 1,
             }
         }
         Self {

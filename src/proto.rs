@@ -15,6 +15,7 @@ pub const FILE_DESCRIPTOR_SET: &[u8] =
 
 use crate::model::{StepFit as ModelStepFit, VoltageModel as Model};
 use crate::report::{FrameReport, ShapeReport as Report};
+use crate::solver::track::{NoiseSource, TrackSummary};
 use crate::solver::FrameStatus as Status;
 
 impl From<Status> for FrameStatus {
@@ -23,6 +24,7 @@ impl From<Status> for FrameStatus {
             Status::Ok => FrameStatus::Ok,
             Status::Unreachable => FrameStatus::Unreachable,
             Status::NotConverged => FrameStatus::NotConverged,
+            Status::Outlier => FrameStatus::Outlier,
         }
     }
 }
@@ -34,6 +36,7 @@ impl FrameStatus {
             FrameStatus::Ok => Some(Status::Ok),
             FrameStatus::Unreachable => Some(Status::Unreachable),
             FrameStatus::NotConverged => Some(Status::NotConverged),
+            FrameStatus::Outlier => Some(Status::Outlier),
             FrameStatus::Unspecified => None,
         }
     }
@@ -64,6 +67,13 @@ impl Frame {
             angular_acceleration_jacobian: f.angular_acceleration_jacobian.clone(),
             tip_velocity: vec2(f.tip_velocity),
             tip_acceleration: vec2(f.tip_acceleration),
+            joints_sd_mm: f
+                .joints_sd_mm
+                .iter()
+                .flatten()
+                .map(|p| Vec2 { x: p[0], y: p[1] })
+                .collect(),
+            profile: f.profile.clone().unwrap_or_default(),
         }
     }
 }
@@ -84,13 +94,54 @@ impl From<&Report> for ShapeReport {
                 ok: r.status_counts.ok as u64,
                 unreachable: r.status_counts.unreachable as u64,
                 not_converged: r.status_counts.not_converged as u64,
+                outlier: r.status_counts.outlier as u64,
             }),
+            noise_mm: r.noise_mm,
+            track_fit: r.track_fit.as_ref().map(TrackFit::from),
             frames: r
                 .frames
                 .iter()
                 .enumerate()
                 .map(|(k, f)| Frame::from_report(k, f))
                 .collect(),
+        }
+    }
+}
+
+impl From<&TrackSummary> for TrackFit {
+    fn from(f: &TrackSummary) -> Self {
+        TrackFit {
+            noise_mm: f.noise_mm,
+            noise_estimated: f.noise_source == NoiseSource::Estimated,
+            fit_sigma_mm: f.fit_sigma_mm,
+            amplitude_smoothing: f.amplitude_smoothing,
+            profile_smoothing: f.profile_smoothing,
+            shape_smoothing: f.shape_smoothing,
+            profile_terms: f.profile_terms as u32,
+            outliers: f.outliers as u64,
+            projected: f.projected as u64,
+            iterations: f.iterations,
+        }
+    }
+}
+
+impl From<&TrackFit> for TrackSummary {
+    fn from(f: &TrackFit) -> Self {
+        TrackSummary {
+            noise_mm: f.noise_mm,
+            noise_source: if f.noise_estimated {
+                NoiseSource::Estimated
+            } else {
+                NoiseSource::Given
+            },
+            fit_sigma_mm: f.fit_sigma_mm,
+            amplitude_smoothing: f.amplitude_smoothing,
+            profile_smoothing: f.profile_smoothing,
+            shape_smoothing: f.shape_smoothing,
+            profile_terms: f.profile_terms as usize,
+            outliers: f.outliers as usize,
+            projected: f.projected as usize,
+            iterations: f.iterations,
         }
     }
 }

@@ -8,7 +8,8 @@ use serde::{Deserialize, Serialize};
 use crate::kinematics::{Chain, Point};
 use crate::metrics::{Rms, StatusCounts, TipMetrics};
 use crate::rates;
-use crate::solver::{FrameSolution, FrameStatus, Method};
+use crate::solver::track::TrackSummary;
+use crate::solver::{FrameStatus, Method, TrackSolution};
 
 /// One solved frame with its derived quantities.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -17,13 +18,15 @@ pub struct FrameReport {
     pub t: f64,
     /// Measured (or predicted) tip, mm.
     pub target: [f64; 2],
-    /// Tip regenerated from `angles`, mm.
+    /// Tip regenerated from `angles`, mm: for `track`, the fitted tip.
     pub tip: [f64; 2],
-    /// `|tip − target|`, mm.
+    /// `|tip − target|`, mm. For `track` on a noisy track this is mostly
+    /// the measurement's noise, not an error of the shape.
     pub residual: f64,
-    /// `ok`, `unreachable` or `not_converged`.
+    /// `ok`, `unreachable`, `not_converged` or (`track`) `outlier`.
     pub status: FrameStatus,
-    /// Iterations the method used.
+    /// Iterations the method used (for `track`: the whole fit's
+    /// Gauss-Newton iterations).
     pub iterations: u32,
     /// Absolute link angles θ_i from +x, rad (n values).
     pub angles: Vec<f64>,
@@ -46,6 +49,15 @@ pub struct FrameReport {
     pub tip_velocity: [f64; 2],
     /// Tip acceleration, mm/s².
     pub tip_acceleration: [f64; 2],
+    /// (`track`) Standard deviation of each joint's x and y, mm (n + 1
+    /// joints, as `joints`): how sure the shape is.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joints_sd_mm: Option<Vec<[f64; 2]>>,
+    /// (`track`) The identified profile `[b_1, .., b_p]`: curvature along
+    /// the actuator is proportional to `1 + Σ b_j P_j(2s/L − 1)` (Legendre
+    /// polynomials; all zero is a circular arc).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub profile: Option<Vec<f64>>,
 }
 
 /// A solved track.
@@ -65,6 +77,13 @@ pub struct ShapeReport {
     pub max_residual_mm: f64,
     /// Frames per status.
     pub status_counts: StatusCounts,
+    /// (`track`) Tip noise σ per coordinate, mm: estimated from the track
+    /// or given. The tip RMS of a good fit is about this.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_mm: Option<f64>,
+    /// (`track`) What the fit found about the track as a whole.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track_fit: Option<TrackSummary>,
     /// The frames, in time order.
     pub frames: Vec<FrameReport>,
 }
@@ -80,17 +99,19 @@ pub struct TipRates {
 }
 
 impl ShapeReport {
-    /// Builds the report of solved `frames` of a track at `times` with
-    /// measured tips `targets`. Tip rates come from `tip_rates` when given,
-    /// else from finite differences of the targets.
+    /// Builds the report of a solved track at `times` with measured tips
+    /// `targets`. Tip rates come from `tip_rates` when given, else from
+    /// finite differences of the tips: the measured ones for the per-frame
+    /// methods, the fitted (smooth) ones for `track`, whose angular rates
+    /// are likewise derivatives of its fitted trajectory.
     pub fn build(
         chain: &Chain,
-        method: Method,
         times: &[f64],
         targets: &[Point],
-        frames: &[FrameSolution],
+        solution: &TrackSolution,
         tip_rates: Option<&TipRates>,
     ) -> Self {
+        let frames = &solution.frames;
         let times = &times[..frames.len()];
         let targets = &targets[..frames.len()];
         let angles: Vec<Vec<f64>> = frames.iter().map(|f| f.angles.clone()).collect();
@@ -99,7 +120,14 @@ impl ShapeReport {
         let tip = match tip_rates {
             Some(r) => r,
             None => {
-                let velocity = rates::derivative_points(times, targets);
+                let fitted: Vec<Point>;
+                let source = if solution.fit.is_some() {
+                    fitted = frames.iter().map(|f| f.tip).collect();
+                    &fitted
+                } else {
+                    targets
+                };
+                let velocity = rates::derivative_points(times, source);
                 let acceleration = rates::derivative_points(times, &velocity);
                 owned = TipRates {
                     velocity,
@@ -130,16 +158,23 @@ impl ShapeReport {
                 angular_acceleration_jacobian: jac.acceleration[k].clone(),
                 tip_velocity: xy(tip.velocity[k]),
                 tip_acceleration: xy(tip.acceleration[k]),
+                joints_sd_mm: f
+                    .fit
+                    .as_ref()
+                    .map(|fit| fit.joints_sd_mm.iter().copied().map(xy).collect()),
+                profile: f.fit.as_ref().map(|fit| fit.parameters[1..].to_vec()),
             })
             .collect();
         Self {
-            method,
+            method: solution.method,
             links: chain.links(),
             length_mm: chain.length_mm(),
             link_lengths_mm: chain.lengths_mm().to_vec(),
             rms: metrics.rms,
             max_residual_mm: metrics.max_residual_mm,
             status_counts: metrics.status_counts,
+            noise_mm: solution.fit.as_ref().map(|f| f.noise_mm),
+            track_fit: solution.fit.clone(),
             frames,
         }
     }

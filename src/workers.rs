@@ -21,7 +21,7 @@ use tokio::runtime::Handle;
 
 use crate::kinematics::Chain;
 use crate::service::spec::ResolvedJob;
-use crate::solver::{FrameSolution, TrackSolver};
+use crate::solver::{self, FrameSolution};
 use crate::storage::{codec, ClaimedJob, Store};
 use crate::telemetry::Telemetry;
 use crate::track::TipTrack;
@@ -253,6 +253,15 @@ impl Liveness {
     }
 }
 
+/// Why a job stopped before its end.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Stop {
+    /// The server is shutting down: the job goes back to the queue.
+    Shutdown,
+    /// The job was cancelled or its lease taken over by another worker.
+    LeaseLost,
+}
+
 fn work(shared: &Shared, worker: &str) {
     let lease_ms = shared.settings.lease.as_millis() as i64;
     while !shared.draining.load(Ordering::SeqCst) {
@@ -289,75 +298,73 @@ fn run(shared: &Shared, worker: &str, job: ClaimedJob) {
             return;
         }
     };
-    let mut solver = match TrackSolver::new(&chain, &resolved.options) {
-        Ok(s) => s,
-        Err(e) => {
-            let _ = shared
-                .runtime
-                .block_on(store.fail(&job.id, worker, &e.to_string()));
-            return;
-        }
-    };
     tracing::info!(frames = track.len(), method = %resolved.options.method, "solving");
     let live = shared.live.start(&job.id, chain.clone(), track.clone());
     let started = Instant::now();
     let lease_ms = shared.settings.lease.as_millis() as i64;
     let mut last_beat = Instant::now();
-    let mut frames = Vec::with_capacity(track.len());
-    let mut outcome = ControlFlow::Continue(());
-    for k in 0..track.len() {
-        let frame = solver.solve_frame(track.times()[k], track.point(k));
-        live.frames
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .push(frame.clone());
-        live.changed.notify_waiters();
-        frames.push(frame);
+    let mut streamed = 0;
+    let mut stop: Option<Stop> = None;
+    let solved = solver::solve_track(&chain, &track, &resolved.options, |p| {
+        // Live frames: one by one for the per-frame methods, all at once
+        // when `track`'s last pass ends.
+        if p.frames.len() > streamed {
+            live.frames
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .extend_from_slice(&p.frames[streamed..]);
+            streamed = p.frames.len();
+            live.changed.notify_waiters();
+        }
         if shared.abort.load(Ordering::SeqCst) {
-            outcome = ControlFlow::Break("shutdown");
-            break;
+            stop = Some(Stop::Shutdown);
+            return ControlFlow::Break(());
         }
         if last_beat.elapsed() >= shared.settings.heartbeat {
             last_beat = Instant::now();
-            match shared.runtime.block_on(store.heartbeat(
-                &job.id,
-                worker,
-                frames.len() as u64,
-                lease_ms,
-            )) {
+            match shared
+                .runtime
+                .block_on(store.heartbeat(&job.id, worker, p.done as u64, lease_ms))
+            {
                 Ok(true) => {}
                 Ok(false) => {
-                    outcome = ControlFlow::Break("lease lost");
-                    break;
+                    stop = Some(Stop::LeaseLost);
+                    return ControlFlow::Break(());
                 }
                 Err(e) => tracing::warn!(error = %e, "progress update failed; going on"),
             }
         }
-    }
+        ControlFlow::Continue(())
+    });
+    let solution = match solved {
+        Ok(s) => s,
+        Err(e) => {
+            let _ = shared
+                .runtime
+                .block_on(store.fail(&job.id, worker, &e.to_string()));
+            shared.live.finish(&job.id);
+            return;
+        }
+    };
+    let frames = &solution.frames;
     let elapsed = started.elapsed().as_secs_f64();
-    match outcome {
-        ControlFlow::Break("shutdown") => {
+    match stop {
+        Some(Stop::Shutdown) => {
             tracing::info!(
                 done = frames.len(),
                 "shutting down: job handed back to the queue"
             );
             let _ = shared.runtime.block_on(store.release(&job.id, worker));
         }
-        ControlFlow::Break(_) => {
+        Some(Stop::LeaseLost) => {
             tracing::info!(
                 done = frames.len(),
                 "job cancelled (or taken over); stopped"
             );
         }
-        ControlFlow::Continue(()) => {
+        None => {
             shared.telemetry.job_solve_seconds.observe(elapsed);
-            let bytes = codec::encode(
-                resolved.options.method,
-                &chain,
-                &track,
-                &frames,
-                tip_rates.as_ref(),
-            );
+            let bytes = codec::encode(&chain, &track, &solution, tip_rates.as_ref());
             match shared.runtime.block_on(store.complete(
                 &job.id,
                 worker,

@@ -100,13 +100,9 @@ fn the_open_loop_jacobian_drifts_where_closed_loop_methods_do_not() {
     let track = long_track();
     let chain = Chain::uniform(16, 20.0).unwrap();
     let run = |m| {
-        solve_track(
-            &chain,
-            &track,
-            &options(m),
-            |_, _| ControlFlow::Continue(()),
-        )
-        .unwrap()
+        solve_track(&chain, &track, &options(m), |_| ControlFlow::Continue(()))
+            .unwrap()
+            .frames
     };
     let open = run(Method::Jacobian);
     let dls = run(Method::JacobianDls);

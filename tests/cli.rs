@@ -40,7 +40,7 @@ fn fails_with(track: &str, extra: &[&str]) -> (i32, String) {
 
 #[test]
 fn solves_the_example_to_the_documented_json() {
-    let out = eapshape(&["solve", &example_track()], None);
+    let out = eapshape(&["solve", &example_track(), "--method", "angleopt"], None);
     assert!(
         out.status.success(),
         "{}",

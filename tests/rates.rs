@@ -144,9 +144,12 @@ fn solved_tracks_carry_the_true_rates() {
         tips.iter().map(|p| p.y).collect(),
     )
     .unwrap();
-    let options = SolveOptions::default();
-    let frames = solve_track(&m.chain, &track, &options, |_, _| ControlFlow::Continue(())).unwrap();
-    let report = ShapeReport::build(&m.chain, Method::AngleOpt, &t, &tips, &frames, None);
+    let options = SolveOptions {
+        method: Method::AngleOpt,
+        ..SolveOptions::default()
+    };
+    let solution = solve_track(&m.chain, &track, &options, |_| ControlFlow::Continue(())).unwrap();
+    let report = ShapeReport::build(&m.chain, &t, &tips, &solution, None);
     let fd: Vec<Vec<f64>> = report
         .frames
         .iter()

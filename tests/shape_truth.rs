@@ -43,7 +43,9 @@ fn whole_track_error_with(
     options.angleopt.tip_tolerance_mm = tip_tolerance;
     options.angleopt.temporal_weight = mu;
     options.angleopt.tip_weight = eps;
-    let frames = solve_track(&chain, track, &options, |_, _| ControlFlow::Continue(())).unwrap();
+    let frames = solve_track(&chain, track, &options, |_| ControlFlow::Continue(()))
+        .unwrap()
+        .frames;
     let sq: f64 = frames
         .iter()
         .zip(truth)
@@ -100,6 +102,7 @@ fn tip_loaded() -> Case {
                     steps: 4000,
                     kappa0: Box::new(|_| 0.0),
                     force: eapshape::Point::new(f, 0.0),
+                    distributed: eapshape::Point::zeros(),
                 }
                 .solve(),
             ) as Box<dyn Backbone>
@@ -129,6 +132,7 @@ fn actuated_and_loaded() -> Case {
                         -0.06 * a * (0.5 + 0.5 * s / L + 0.3 * (s / L).powi(2))
                     }),
                     force: eapshape::Point::new(-0.002 * a, -0.001 * a),
+                    distributed: eapshape::Point::zeros(),
                 }
                 .solve(),
             ) as Box<dyn Backbone>

@@ -127,13 +127,15 @@ async fn contract(store: Arc<dyn Store>) {
     assert!(store.cancel("nope").await.unwrap().is_none());
 
     // A lease that runs out lets another worker take the job over.
-    let c3 = store.claim("w3", 1).await.unwrap().unwrap();
+    // (A 500 ms lease: long enough that a loaded machine cannot let it
+    // lapse before the next claim, short enough to wait out.)
+    let c3 = store.claim("w3", 500).await.unwrap().unwrap();
     assert_eq!(c3.id, "j3");
     assert!(
         store.claim("w4", 60_000).await.unwrap().is_none(),
         "the lease still holds"
     );
-    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    tokio::time::sleep(std::time::Duration::from_millis(600)).await;
     let again = store.claim("w4", 60_000).await.unwrap().unwrap();
     assert_eq!((again.id.as_str(), again.attempts), ("j3", 2));
     assert!(

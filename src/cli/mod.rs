@@ -80,10 +80,18 @@ impl GeometryArgs {
 /// Method and solver options, shared by `solve` and (later) `predict`.
 #[derive(Debug, Clone, Args)]
 pub struct MethodArgs {
-    /// Inverse-kinematics method: angleopt, jacobian, jacobian-dls,
+    /// Inverse-kinematics method: track (default: all frames fitted at
+    /// once; short tracks run angleopt), angleopt, jacobian, jacobian-dls,
     /// analytic2, constant-curvature.
-    #[arg(long, default_value = "angleopt")]
+    #[arg(long, default_value = "track")]
     pub method: String,
+    /// track: the tip noise σ per coordinate, mm (default: estimated from
+    /// the track).
+    #[arg(long = "noise-mm", value_name = "MM", allow_negative_numbers = true)]
+    pub noise_mm: Option<f64>,
+    /// track: profile terms beyond the uniform bend (1 linear, 2 quadratic).
+    #[arg(long, value_name = "P", default_value_t = crate::solver::TrackOptions::default().profile_terms)]
+    pub profile_terms: usize,
     /// AngleOPT tip tolerance, mm (noise-aware; 0 matches the tip exactly).
     #[arg(
         long = "tip-tolerance",
@@ -154,6 +162,8 @@ impl MethodArgs {
             method: self.method.parse()?,
             ..SolveOptions::default()
         };
+        options.track.noise_mm = self.noise_mm;
+        options.track.profile_terms = self.profile_terms;
         let a = &mut options.angleopt;
         a.tip_tolerance_mm = self.tip_tolerance_mm;
         a.temporal_weight = self.temporal_weight;

@@ -53,8 +53,8 @@ pub(super) fn solve_report(
 ) -> Result<ShapeReport, CliError> {
     let mut progress = Progress::new(track.len());
     let started = Instant::now();
-    let frames = solver::solve_track(chain, track, options, |done, _| {
-        progress.update(done);
+    let solution = solver::solve_track(chain, track, options, |p| {
+        progress.update(p.done);
         ControlFlow::Continue(())
     })?;
     let elapsed = started.elapsed();
@@ -62,18 +62,17 @@ pub(super) fn solve_report(
     if timings {
         eprintln!(
             "solved {} frames in {:.3} ms ({:.3} µs/frame)",
-            frames.len(),
+            solution.frames.len(),
             elapsed.as_secs_f64() * 1e3,
-            elapsed.as_secs_f64() * 1e6 / frames.len() as f64
+            elapsed.as_secs_f64() * 1e6 / solution.frames.len() as f64
         );
     }
     let targets: Vec<_> = (0..track.len()).map(|k| track.point(k)).collect();
     Ok(ShapeReport::build(
         chain,
-        options.method,
         track.times(),
         &targets,
-        &frames,
+        &solution,
         tip_rates,
     ))
 }

@@ -598,16 +598,15 @@ impl Service {
 /// Solves a resolved job in the calling (blocking) thread.
 pub fn solve_resolved(job: &ResolvedJob) -> Result<ShapeReport, ServiceError> {
     let (chain, track, tip_rates) = job.parts()?;
-    let frames = solver::solve_track(&chain, &track, &job.options, |_, _| {
+    let solution = solver::solve_track(&chain, &track, &job.options, |_| {
         std::ops::ControlFlow::Continue(())
     })?;
     let targets: Vec<_> = (0..track.len()).map(|k| track.point(k)).collect();
     Ok(ShapeReport::build(
         &chain,
-        job.options.method,
         track.times(),
         &targets,
-        &frames,
+        &solution,
         tip_rates.as_ref(),
     ))
 }

@@ -7,6 +7,9 @@
 //! [`FrameStatus`] and the best shape the method could find.
 //!
 //! Methods (selectable by name, see [`Method`]):
+//! - [`Method::Track`], the default: every frame fitted at once, with the
+//!   noise, the prior's strength and the outliers taken from the track
+//!   itself ([`track`]); short tracks fall back to AngleOPT;
 //! - [`Method::AngleOpt`], the paper's constrained optimisation ([`angleopt`]);
 //! - [`Method::Jacobian`], the paper's open-loop pseudo-inverse (eqs. 19-21);
 //! - [`Method::JacobianDls`], closed-loop damped least squares;
@@ -14,11 +17,14 @@
 //! - [`Method::ConstantCurvature`], the arc of length L nearest the tip.
 
 pub mod angleopt;
+mod banded;
 pub mod closed_form;
 pub mod constraints;
 mod family;
 pub mod jacobian;
 mod qp;
+pub mod smoothing;
+pub mod track;
 
 use std::fmt;
 use std::ops::ControlFlow;
@@ -32,6 +38,7 @@ use crate::track::TipTrack;
 
 pub use angleopt::{AngleOpt, AngleOptOptions};
 pub use constraints::{AdaptiveBounds, BendDirection, ConstraintOptions, LinearConstraints};
+pub use track::TrackOptions;
 
 /// A tip residual at or below this (mm) counts as "the tip is reached".
 pub const REACHED_MM: f64 = 1e-6;
@@ -39,8 +46,13 @@ pub const REACHED_MM: f64 = 1e-6;
 /// An inverse-kinematics method, by its public name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub enum Method {
-    /// `angleopt`: constrained optimisation with adaptive bounds.
+    /// `track`: the whole track fitted at once (see [`track`]); tracks of
+    /// fewer than [`TrackOptions::min_frames`] frames run `angleopt`.
     #[default]
+    #[serde(rename = "track")]
+    Track,
+    /// `angleopt`: constrained optimisation with adaptive bounds, frame by
+    /// frame.
     #[serde(rename = "angleopt")]
     AngleOpt,
     /// `jacobian`: the paper's open-loop pseudo-inverse, drift and all.
@@ -59,7 +71,8 @@ pub enum Method {
 
 impl Method {
     /// Every method, in the order the docs list them.
-    pub const ALL: [Method; 5] = [
+    pub const ALL: [Method; 6] = [
+        Method::Track,
         Method::AngleOpt,
         Method::Jacobian,
         Method::JacobianDls,
@@ -70,6 +83,7 @@ impl Method {
     /// The public name (`angleopt`, `jacobian`, ...).
     pub fn name(self) -> &'static str {
         match self {
+            Method::Track => "track",
             Method::AngleOpt => "angleopt",
             Method::Jacobian => "jacobian",
             Method::JacobianDls => "jacobian-dls",
@@ -114,6 +128,10 @@ pub enum FrameStatus {
     Unreachable,
     /// The method stopped at its iteration limit before converging.
     NotConverged,
+    /// (`track`) The measured tip is not explained by a smooth motion plus
+    /// the track's noise (a tracking glitch): the frame was left out of the
+    /// fit and its shape comes from its neighbours through the model.
+    Outlier,
 }
 
 impl FrameStatus {
@@ -123,6 +141,7 @@ impl FrameStatus {
             FrameStatus::Ok => "ok",
             FrameStatus::Unreachable => "unreachable",
             FrameStatus::NotConverged => "not_converged",
+            FrameStatus::Outlier => "outlier",
         }
     }
 }
@@ -140,6 +159,44 @@ pub struct FrameSolution {
     pub iterations: u32,
     /// How the frame ended.
     pub status: FrameStatus,
+    /// What the `track` method knows beyond the shape; `None` for the
+    /// per-frame methods.
+    pub fit: Option<FrameFit>,
+}
+
+/// A `track` frame's fitted parameters and their uncertainty.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameFit {
+    /// `[α, b_1, .., b_p]`: the tip deflection (rad) and the profile
+    /// coefficients (see [`track`]).
+    pub parameters: Vec<f64>,
+    /// Standard deviation of each joint's x and y (n + 1 joints), mm.
+    pub joints_sd_mm: Vec<Point>,
+}
+
+/// A solved track: the method that ran, its frames, and (for `track`)
+/// what the fit found about the track as a whole.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackSolution {
+    /// The method that ran (`angleopt` when `track` fell back).
+    pub method: Method,
+    /// The frames, in time order (fewer than the track's when stopped).
+    pub frames: Vec<FrameSolution>,
+    /// The `track` method's summary.
+    pub fit: Option<track::TrackSummary>,
+}
+
+/// Where a solve is: `done` of `total` frames, and the frames solved so
+/// far (the per-frame methods add one a call; `track` gives them all at
+/// once when its last pass ends, and only progress before that).
+#[derive(Debug)]
+pub struct Progress<'a> {
+    /// Frames done (for `track`, the share of its passes done, in frames).
+    pub done: usize,
+    /// Frames in the track.
+    pub total: usize,
+    /// Every frame solved so far.
+    pub frames: &'a [FrameSolution],
 }
 
 impl FrameSolution {
@@ -159,6 +216,7 @@ impl FrameSolution {
             angles,
             iterations,
             status,
+            fit: None,
         }
     }
 }
@@ -193,6 +251,8 @@ pub struct SolveOptions {
     pub angleopt: AngleOptOptions,
     /// The baselines' options.
     pub baseline: BaselineOptions,
+    /// The `track` method's options (its constraints are AngleOPT's).
+    pub track: TrackOptions,
 }
 
 impl SolveOptions {
@@ -219,6 +279,7 @@ impl SolveOptions {
         if self.baseline.max_iterations == 0 {
             return Err(InputError::invalid("max_iterations", "must be at least 1"));
         }
+        self.track.validate()?;
         self.angleopt.validate(chain)
     }
 }
@@ -242,7 +303,10 @@ impl TrackSolver {
     pub fn new(chain: &Chain, options: &SolveOptions) -> Result<Self, InputError> {
         options.validate(chain)?;
         let inner = match options.method {
-            Method::AngleOpt => Inner::AngleOpt(Box::new(AngleOpt::new(chain, &options.angleopt)?)),
+            // `track` frame by frame is its fallback, AngleOPT.
+            Method::Track | Method::AngleOpt => {
+                Inner::AngleOpt(Box::new(AngleOpt::new(chain, &options.angleopt)?))
+            }
             Method::Jacobian => Inner::Jacobian(jacobian::OpenLoop::new(chain)),
             Method::JacobianDls => Inner::Dls(jacobian::DampedLeastSquares::new(
                 chain,
@@ -277,23 +341,41 @@ impl TrackSolver {
     }
 }
 
-/// Solves a whole track. `on_frame(done, total)` is called after every
-/// frame; returning `ControlFlow::Break(())` stops between frames (a
-/// cancelled job) and the frames solved so far are returned.
+/// Solves a whole track. `on_progress` is called as the solve goes on
+/// (after every frame for the per-frame methods, between passes for
+/// `track`); returning `ControlFlow::Break(())` stops it (a cancelled job)
+/// and the frames solved so far are returned.
 pub fn solve_track(
     chain: &Chain,
     track: &TipTrack,
     options: &SolveOptions,
-    mut on_frame: impl FnMut(usize, usize) -> ControlFlow<()>,
-) -> Result<Vec<FrameSolution>, InputError> {
+    mut on_progress: impl FnMut(Progress<'_>) -> ControlFlow<()>,
+) -> Result<TrackSolution, InputError> {
+    options.validate(chain)?;
+    if options.method == Method::Track && track.len() >= options.track.min_frames {
+        return Ok(track::solve(chain, track, options, on_progress));
+    }
+    let method = match options.method {
+        Method::Track => Method::AngleOpt,
+        m => m,
+    };
     let mut solver = TrackSolver::new(chain, options)?;
     let total = track.len();
     let mut frames = Vec::with_capacity(total);
     for k in 0..total {
         frames.push(solver.solve_frame(track.times()[k], track.point(k)));
-        if on_frame(k + 1, total).is_break() {
+        let progress = Progress {
+            done: k + 1,
+            total,
+            frames: &frames,
+        };
+        if on_progress(progress).is_break() {
             break;
         }
     }
-    Ok(frames)
+    Ok(TrackSolution {
+        method,
+        frames,
+        fit: None,
+    })
 }

@@ -16,7 +16,8 @@ use super::StoreError;
 use crate::kinematics::{Chain, Point};
 use crate::proto;
 use crate::report::{ShapeReport, TipRates};
-use crate::solver::{FrameSolution, Method};
+use crate::solver::track::TrackSummary;
+use crate::solver::{FrameFit, FrameSolution, Method, TrackSolution};
 use crate::track::TipTrack;
 
 /// The `format` column value of results written by this module.
@@ -24,15 +25,16 @@ pub const FORMAT: &str = "eapshape.v1.StoredSolution";
 
 /// Encodes a solved track.
 pub fn encode(
-    method: Method,
     chain: &Chain,
     track: &TipTrack,
-    frames: &[FrameSolution],
+    solution: &TrackSolution,
     tip_rates: Option<&TipRates>,
 ) -> Vec<u8> {
     let flat = |points: &[Point]| points.iter().flat_map(|p| [p.x, p.y]).collect::<Vec<_>>();
+    let frames = &solution.frames;
+    let fits = || frames.iter().filter_map(|f| f.fit.as_ref());
     let stored = proto::StoredSolution {
-        method: method.name().to_string(),
+        method: solution.method.name().to_string(),
         link_lengths_mm: chain.lengths_mm().to_vec(),
         t: track.times().to_vec(),
         x: track.xs().to_vec(),
@@ -48,6 +50,9 @@ pub fn encode(
             .collect(),
         tip_velocity: tip_rates.map(|r| flat(&r.velocity)).unwrap_or_default(),
         tip_acceleration: tip_rates.map(|r| flat(&r.acceleration)).unwrap_or_default(),
+        fit_parameters: fits().flat_map(|f| f.parameters.iter().copied()).collect(),
+        joints_sd_mm: fits().flat_map(|f| flat(&f.joints_sd_mm)).collect(),
+        track_fit: solution.fit.as_ref().map(proto::TrackFit::from),
     };
     stored.encode_to_vec()
 }
@@ -68,19 +73,34 @@ pub fn decode(bytes: &[u8]) -> Result<ShapeReport, StoreError> {
             .zip(&s.y)
             .map(|(x, y)| Point::new(*x, *y))
             .collect();
+    let summary = s.track_fit.as_ref().map(TrackSummary::from);
+    let per_frame = summary.as_ref().map(|f| (f.profile_terms + 1, 2 * (n + 1)));
+    if let Some((p, j)) = per_frame {
+        if s.fit_parameters.len() != frames * p || s.joints_sd_mm.len() != frames * j {
+            return Err(corrupt("inconsistent fit lengths"));
+        }
+    }
     let solutions = (0..frames)
         .map(|k| {
             let status = proto::FrameStatus::try_from(s.status[k])
                 .ok()
                 .and_then(proto::FrameStatus::to_status)
                 .ok_or_else(|| corrupt("unknown frame status"))?;
-            Ok(FrameSolution::new(
+            let mut solution = FrameSolution::new(
                 &chain,
                 s.angles[k * n..(k + 1) * n].to_vec(),
                 targets[k],
                 s.iterations[k],
                 status,
-            ))
+            );
+            solution.fit = per_frame.map(|(p, j)| FrameFit {
+                parameters: s.fit_parameters[k * p..(k + 1) * p].to_vec(),
+                joints_sd_mm: s.joints_sd_mm[k * j..(k + 1) * j]
+                    .chunks_exact(2)
+                    .map(|c| Point::new(c[0], c[1]))
+                    .collect(),
+            });
+            Ok(solution)
         })
         .collect::<Result<Vec<_>, StoreError>>()?;
     let points = |flat: &[f64]| {
@@ -92,12 +112,16 @@ pub fn decode(bytes: &[u8]) -> Result<ShapeReport, StoreError> {
         velocity: points(&s.tip_velocity),
         acceleration: points(&s.tip_acceleration),
     });
+    let solution = TrackSolution {
+        method,
+        frames: solutions,
+        fit: summary,
+    };
     Ok(ShapeReport::build(
         &chain,
-        method,
         &s.t,
         &targets,
-        &solutions,
+        &solution,
         tip_rates.as_ref(),
     ))
 }

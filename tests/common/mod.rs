@@ -49,17 +49,20 @@ impl Backbone for Tabulated {
 }
 
 /// An inextensible Kirchhoff elastica, clamped at the origin along +y, with
-/// rest curvature `kappa0(s)` and a constant force `force` (N·mm⁻²-scaled:
-/// force divided by EI, 1/mm²) at the free end. Solved by shooting on
-/// θ'(0) with RK4 on a fine grid:
+/// rest curvature `kappa0(s)`, a constant force `force` (N·mm⁻²-scaled:
+/// force divided by EI, 1/mm²) at the free end and a uniform distributed
+/// load `distributed` (per unit length, over EI: 1/mm³; gravity). Solved by
+/// shooting on the clamp moment with RK4 on a fine grid:
 ///
-/// `θ'(s) = κ0(s) + m(s)`, `m' = −(cos θ · f_y − sin θ · f_x)`, `m(L) = 0`,
-/// where `m` is the bending moment over EI.
+/// `θ'(s) = κ0(s) + m(s)`, `m' = −(cos θ · F_y(s) − sin θ · F_x(s))`,
+/// `m(L) = 0`, where `m` is the bending moment over EI and
+/// `F(s) = force + distributed · (L − s)` the load carried at `s`.
 pub struct Elastica {
     pub length: f64,
     pub steps: usize,
     pub kappa0: Box<dyn Fn(f64) -> f64>,
     pub force: Point,
+    pub distributed: Point,
 }
 
 impl Elastica {
@@ -67,10 +70,10 @@ impl Elastica {
     /// (points at every step, moment at the tip).
     fn shoot(&self, m0: f64) -> (Vec<Point>, f64) {
         let h = self.length / self.steps as f64;
-        let f = self.force;
         // state: x, y, θ, m
         let rhs = |s: f64, st: [f64; 4]| -> [f64; 4] {
             let (_, _, th, m) = (st[0], st[1], st[2], st[3]);
+            let f = self.force + self.distributed * (self.length - s);
             [
                 th.cos(),
                 th.sin(),

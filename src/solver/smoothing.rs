@@ -1,0 +1,393 @@
+//! The tip track seen as a noisy signal: a robust smoothing spline, the
+//! noise level it implies, and the frames it cannot explain.
+//!
+//! # The smoother
+//!
+//! Each tip coordinate `z_k` at time `t_k` (any spacing) is fitted by the
+//! sequence `f` that minimises
+//!
+//! ```text
+//! Σ_k w_k (z_k − f_k)²  +  λ Σ_m c_m (D²f)_m²
+//! ```
+//!
+//! where `(D²f)_m` is the second divided difference at interior frame `m`
+//! and `c_m` half the time span it covers: the discrete form of a cubic
+//! smoothing spline's `∫ f''(t)² dt`. x and y share `λ`, chosen by
+//! generalised cross-validation (GCV, Craven & Wahba 1979): the `λ` that
+//! minimises `RSS / (1 − tr H / K')²`, with `H` the influence matrix
+//! (its diagonal is read off the band of the inverse, never a dense matrix).
+//!
+//! # Noise and outliers
+//!
+//! The noise level is the classical estimate from the smoother's residuals,
+//! `σ̂² = RSS / (2 (K' − tr H))` over the `K'` frames in use (two coordinates
+//! each). A frame is an **outlier** when its standardised residual
+//! `‖r_k‖ / √(1 − H_kk)` exceeds `T σ̂` with `T = √(−2 ln p)`: the radius a
+//! 2-D Gaussian error exceeds with probability `p = 10⁻⁶` (T ≈ 5.26), so a
+//! 100,000-frame track of pure noise flags about one frame in ten. Outlier
+//! frames get weight 0 and the fit is repeated until the set is stable; a
+//! tracking glitch thus stops pulling on its neighbours, and during the
+//! robust passes `σ̂` comes from the median absolute residual, which the
+//! glitches themselves cannot inflate.
+
+use crate::kinematics::Point;
+
+use super::banded::SymBanded;
+
+/// Probability that a frame of pure Gaussian noise is flagged as an outlier.
+pub const OUTLIER_PROBABILITY: f64 = 1e-6;
+
+/// The outlier radius in units of σ (see the module docs).
+pub fn outlier_radius() -> f64 {
+    (-2.0 * OUTLIER_PROBABILITY.ln()).sqrt()
+}
+
+/// The smallest noise level reported (mm per mm of actuator): below it a
+/// track counts as noise-free and the fits interpolate it.
+pub const NOISE_FLOOR_PER_LENGTH: f64 = 1e-7;
+
+/// The smallest scale (per mm of actuator) an outlier is measured against:
+/// on a noise-free track a frame is a glitch only when it jumps by more
+/// than the outlier radius times 1e-4 L (about 0.01 mm on 20 mm), never for
+/// the micrometre misfits of a smoothing spline at a sharp start.
+pub const GLITCH_FLOOR_PER_LENGTH: f64 = 1e-4;
+
+/// The robust smoothing of a tip track.
+#[derive(Debug, Clone)]
+pub struct TipSmoothing {
+    /// Estimated (or given) tip noise σ per coordinate, mm.
+    pub sigma_mm: f64,
+    /// The smoothing weight chosen by GCV (time in units of the median
+    /// step, so it is dimensionless).
+    pub lambda: f64,
+    /// Effective degrees of freedom of the fit per coordinate, `tr H`.
+    pub effective_dof: f64,
+    /// The smoothed tips.
+    pub smoothed: Vec<Point>,
+    /// Frames the smoother flags as outliers.
+    pub outlier: Vec<bool>,
+}
+
+/// The second-difference penalty `Σ c_m (D²f)_m²` on a time grid, as a
+/// banded matrix (half-bandwidth 2), with time scaled by `unit`.
+pub(crate) fn curvature_penalty(t: &[f64], unit: f64) -> SymBanded {
+    let n = t.len();
+    let mut p = SymBanded::zeros(n, 2);
+    for_each_second_difference(t, unit, |m, row, c| {
+        for a in 0..3 {
+            for b in 0..=a {
+                p.add(m - 1 + a, m - 1 + b, c * row[a] * row[b]);
+            }
+        }
+    });
+    p
+}
+
+/// The first-difference penalty `Σ_m (f_{m+1} − f_m)² / h_m` (a random
+/// walk's precision: constant is free, any change costs), time scaled by
+/// `unit`, as a banded matrix of half-bandwidth 2.
+pub(crate) fn drift_penalty(t: &[f64], unit: f64) -> SymBanded {
+    let n = t.len();
+    let mut p = SymBanded::zeros(n, 2);
+    for m in 0..n.saturating_sub(1) {
+        let c = unit / (t[m + 1] - t[m]);
+        p.add(m, m, c);
+        p.add(m + 1, m + 1, c);
+        p.add(m + 1, m, -c);
+    }
+    p
+}
+
+/// Calls `f(m, [d_{m−1}, d_m, d_{m+1}], c_m)` for each interior frame `m`:
+/// the second divided difference's coefficients and its weight.
+pub(crate) fn for_each_second_difference(
+    t: &[f64],
+    unit: f64,
+    mut f: impl FnMut(usize, [f64; 3], f64),
+) {
+    for m in 1..t.len().saturating_sub(1) {
+        let h1 = (t[m] - t[m - 1]) / unit;
+        let h2 = (t[m + 1] - t[m]) / unit;
+        let row = [
+            2.0 / (h1 * (h1 + h2)),
+            -2.0 / (h1 * h2),
+            2.0 / (h2 * (h1 + h2)),
+        ];
+        f(m, row, 0.5 * (h1 + h2));
+    }
+}
+
+/// The median time step: the unit in which the smoothing weights are
+/// dimensionless.
+pub(crate) fn median_step(t: &[f64]) -> f64 {
+    let mut steps: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).collect();
+    if steps.is_empty() {
+        return 1.0;
+    }
+    steps.sort_by(f64::total_cmp);
+    steps[steps.len() / 2]
+}
+
+/// One weighted fit for a given λ.
+struct Fit {
+    fx: Vec<f64>,
+    fy: Vec<f64>,
+    /// Diagonal of the influence matrix.
+    leverage: Vec<f64>,
+    rss: f64,
+    used: f64,
+    trace: f64,
+}
+
+impl Fit {
+    fn gcv(&self) -> f64 {
+        let free = (1.0 - self.trace / self.used).max(1e-12);
+        self.rss / (self.used * free * free)
+    }
+}
+
+fn fit(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], lambda: f64) -> Option<Fit> {
+    let n = w.len();
+    let mut a = SymBanded::zeros(n, 2);
+    a.add_scaled(penalty, lambda);
+    for (k, wk) in w.iter().enumerate() {
+        a.add(k, k, *wk);
+    }
+    let factor = a.factor()?;
+    let wx: Vec<f64> = (0..n).map(|k| w[k] * x[k]).collect();
+    let wy: Vec<f64> = (0..n).map(|k| w[k] * y[k]).collect();
+    let fx = factor.solve(&wx);
+    let fy = factor.solve(&wy);
+    let inv = factor.inverse_band();
+    let leverage: Vec<f64> = (0..n).map(|k| w[k] * inv.get(k, k)).collect();
+    let rss = (0..n)
+        .map(|k| w[k] * ((x[k] - fx[k]).powi(2) + (y[k] - fy[k]).powi(2)))
+        .sum();
+    Some(Fit {
+        fx,
+        fy,
+        trace: leverage.iter().sum(),
+        leverage,
+        rss,
+        used: w.iter().sum(),
+    })
+}
+
+/// GCV's λ: a coarse scan over decades, then golden-section refinement in
+/// log λ around the best grid point.
+fn best_lambda(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64]) -> f64 {
+    let score =
+        |log_l: f64| fit(penalty, w, x, y, 10f64.powf(log_l)).map_or(f64::INFINITY, |f| f.gcv());
+    let grid: Vec<f64> = (-6..=10).map(f64::from).collect();
+    let scores: Vec<f64> = grid.iter().map(|&g| score(g)).collect();
+    let best = (0..grid.len())
+        .min_by(|&a, &b| scores[a].total_cmp(&scores[b]))
+        .unwrap_or(0);
+    let (mut lo, mut hi) = (grid[best] - 1.0, grid[best] + 1.0);
+    let g = 0.5 * (5f64.sqrt() - 1.0);
+    let (mut c, mut d) = (hi - g * (hi - lo), lo + g * (hi - lo));
+    let (mut fc, mut fd) = (score(c), score(d));
+    while hi - lo > 0.05 {
+        if fc < fd {
+            hi = d;
+            d = c;
+            fd = fc;
+            c = hi - g * (hi - lo);
+            fc = score(c);
+        } else {
+            lo = c;
+            c = d;
+            fc = fd;
+            d = lo + g * (hi - lo);
+            fd = score(d);
+        }
+    }
+    10f64.powf(0.5 * (lo + hi))
+}
+
+/// Whether frame `k` is farther than `threshold` (scaled by the prediction's
+/// own noise gain) from the cubic through its nearest two `kept`
+/// neighbours on each side (fewer on one side near the ends of the track).
+fn local_outlier(
+    t: &[f64],
+    x: &[f64],
+    y: &[f64],
+    kept: &[usize],
+    k: usize,
+    threshold: f64,
+) -> bool {
+    let at = kept.partition_point(|&j| j < k);
+    let mut picked: Vec<usize> = Vec::with_capacity(4);
+    let (mut left, mut right) = (at, at);
+    while picked.len() < 4 && (left > 0 || right < kept.len()) {
+        let take_left =
+            left > 0 && (right >= kept.len() || picked.iter().filter(|&&j| j < k).count() < 2);
+        if take_left {
+            left -= 1;
+            picked.push(kept[left]);
+        } else {
+            picked.push(kept[right]);
+            right += 1;
+        }
+    }
+    if picked.len() < 4 {
+        return true;
+    }
+    let weights: Vec<f64> = picked
+        .iter()
+        .map(|&j| {
+            picked
+                .iter()
+                .filter(|&&i| i != j)
+                .map(|&i| (t[k] - t[i]) / (t[j] - t[i]))
+                .product()
+        })
+        .collect();
+    let gain = (1.0 + weights.iter().map(|c| c * c).sum::<f64>()).sqrt();
+    let px: f64 = picked.iter().zip(&weights).map(|(&j, c)| c * x[j]).sum();
+    let py: f64 = picked.iter().zip(&weights).map(|(&j, c)| c * y[j]).sum();
+    Point::new(x[k] - px, y[k] - py).norm() > threshold * gain
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Smooths a track (times `t`, tips `x`, `y`, mm) robustly and estimates
+/// its noise; `given_sigma_mm` replaces the estimate when the user knows
+/// it. `length_mm` sets the noise floor. Needs at least 4 frames.
+pub fn smooth_tips(
+    t: &[f64],
+    x: &[f64],
+    y: &[f64],
+    length_mm: f64,
+    given_sigma_mm: Option<f64>,
+) -> TipSmoothing {
+    let n = t.len();
+    let floor = NOISE_FLOOR_PER_LENGTH * length_mm;
+    let penalty = curvature_penalty(t, median_step(t));
+    let radius = outlier_radius();
+    let mut w = vec![1.0; n];
+    let mut outlier = vec![false; n];
+    let mut lambda = 1.0;
+    let mut robust_sigma = floor;
+    for _ in 0..6 {
+        lambda = best_lambda(&penalty, &w, x, y);
+        let Some(f) = fit(&penalty, &w, x, y, lambda) else {
+            break;
+        };
+        // Standardised residual components of the frames in use.
+        let standardised = |k: usize| {
+            let s = (1.0 - f.leverage[k]).max(1e-6).sqrt();
+            Point::new((x[k] - f.fx[k]) / s, (y[k] - f.fy[k]) / s)
+        };
+        let components: Vec<f64> = (0..n)
+            .filter(|&k| w[k] > 0.0)
+            .flat_map(|k| {
+                let e = standardised(k);
+                [e.x.abs(), e.y.abs()]
+            })
+            .collect();
+        robust_sigma = (1.4826 * median(components)).max(floor);
+        let sigma = given_sigma_mm
+            .unwrap_or(robust_sigma)
+            .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
+        let flags: Vec<bool> = (0..n)
+            .map(|k| standardised(k).norm() > radius * sigma)
+            .collect();
+        // Never drop so many frames that the rest cannot be smoothed.
+        if flags.iter().filter(|o| !**o).count() < 4 || flags == outlier {
+            break;
+        }
+        outlier = flags;
+        for k in 0..n {
+            w[k] = if outlier[k] { 0.0 } else { 1.0 };
+        }
+    }
+    // A global λ may miss a sharp feature of the motion (the start of a
+    // step) by more than the noise; a glitch, unlike that, disagrees with
+    // its own neighbours. Keep a flag only where the frame is also far from
+    // the cubic through its nearest two unflagged neighbours on each side.
+    let sigma = given_sigma_mm
+        .unwrap_or(robust_sigma)
+        .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
+    let kept: Vec<usize> = (0..n).filter(|&k| !outlier[k]).collect();
+    for k in 0..n {
+        if outlier[k] && !local_outlier(t, x, y, &kept, k, radius * sigma) {
+            outlier[k] = false;
+            w[k] = 1.0;
+        }
+    }
+    let f = fit(&penalty, &w, x, y, lambda)
+        .expect("a smoothing system with ≥ 4 frames in use is positive definite");
+    let free = (f.used - f.trace).max(1.0);
+    let classical = (f.rss / (2.0 * free)).sqrt();
+    // The classical estimate is the efficient one; the robust one guards
+    // against a tail of near-outliers the flags let through.
+    let estimated = if classical.is_finite() {
+        classical.min(2.0 * robust_sigma).max(floor)
+    } else {
+        robust_sigma
+    };
+    TipSmoothing {
+        sigma_mm: given_sigma_mm.unwrap_or(estimated).max(floor),
+        lambda,
+        effective_dof: f.trace,
+        smoothed: (0..n).map(|k| Point::new(f.fx[k], f.fy[k])).collect(),
+        outlier,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A seeded normal source (SplitMix64 + Box-Muller).
+    fn noise(seed: &mut u64) -> f64 {
+        let mut u = || {
+            *seed = seed.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = *seed;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (a, b) = (u().max(1e-300), u());
+        (-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()
+    }
+
+    #[test]
+    fn noise_level_and_a_glitch_are_found_on_an_uneven_grid() {
+        let mut seed = 11;
+        let mut t: Vec<f64> = Vec::new();
+        let mut k = 0.0_f64;
+        while t.len() < 300 {
+            k += if t.len() % 7 == 3 { 0.5 } else { 0.25 };
+            t.push(k);
+        }
+        let sigma = 0.05;
+        let mut x: Vec<f64> = t.iter().map(|t| 5.0 * (t / 6.0).sin()).collect();
+        let mut y: Vec<f64> = t
+            .iter()
+            .map(|t| 20.0 - 0.5 * (t / 6.0).sin().powi(2))
+            .collect();
+        for k in 0..t.len() {
+            x[k] += sigma * noise(&mut seed);
+            y[k] += sigma * noise(&mut seed);
+        }
+        x[100] += 2.5;
+        let s = smooth_tips(&t, &x, &y, 20.0, None);
+        assert!(
+            (s.sigma_mm - sigma).abs() < 0.15 * sigma,
+            "σ̂ = {}",
+            s.sigma_mm
+        );
+        assert!(s.outlier[100]);
+        assert_eq!(s.outlier.iter().filter(|o| **o).count(), 1);
+        let given = smooth_tips(&t, &x, &y, 20.0, Some(0.07));
+        assert_eq!(given.sigma_mm, 0.07);
+    }
+}

@@ -1,0 +1,992 @@
+//! The `track` method: every frame of a noisy tip track fitted at once.
+//!
+//! # Why not frame by frame
+//!
+//! Per frame, two tip coordinates fix a two-parameter shape exactly, noise
+//! included: 0.05 mm of camera noise becomes 0.1-0.2 mm of shape error and
+//! angular velocities that are mostly noise. Across a track, though, the
+//! *profile* of the bend (how curvature is spread along the actuator)
+//! changes slowly while the noise is independent from frame to frame; so
+//! the profile is identified from the whole track and each frame's
+//! amplitude from its own tip and its neighbours.
+//!
+//! # The model
+//!
+//! Frame `k`'s curvature along `u = s / L` is
+//!
+//! ```text
+//! κ_k(s) = (α_k / L) · (1 + Σ_j b_kj P_j(2u − 1)),   j = 1..p
+//! ```
+//!
+//! with `P_j` the Legendre polynomials (`p = 2` by default: curvature
+//! quadratic in s, which holds arcs, tapers, tip loads and gravity). `α_k`
+//! is the tip's deflection (rad), the frame's **amplitude**; `b_k` is its
+//! **profile** (dimensionless: the `P_j` have zero mean, so `α / L` is the
+//! mean curvature). Link `i`'s angle is `θ_i = π/2 + ∫₀^{s_i} κ ds` at its
+//! midpoint, integrated exactly.
+//!
+//! Everything is fitted to all tips at once: the MAP estimate of
+//!
+//! ```text
+//! ½ Σ_k w_k ‖z_k − tip(α_k, b_k)‖² / σ²
+//!   + ½ λ_α Σ_m c_m (D²α)_m² + ½ λ_b Σ_m c_m ‖(D²b)_m‖² + ½ ε Σ_k ‖b_k‖²
+//! ```
+//!
+//! `D²` is the second divided difference over (any) time steps and `c_m` the
+//! time it covers, so both priors are discrete cubic-spline priors: the
+//! amplitude moves smoothly, the profile drifts smoothly (linear drift is
+//! free); `ε` (tiny) only defines the profile of a track that never bends.
+//! The unknowns couple neighbouring frames only, so Gauss-Newton's normal
+//! equations are banded (half-bandwidth `2 (p + 1)`): every solve is
+//! `O(frames)`, no `frames × frames` matrix exists.
+//!
+//! # Choosing the prior's strength from the data
+//!
+//! `σ` is the smoothing spline's noise estimate ([`super::smoothing`]) or the
+//! user's. `λ_α` and `λ_b` maximise the **marginal likelihood** of the
+//! tips (Laplace approximation at the MAP, the improper part of the priors
+//! handled as in REML):
+//!
+//! ```text
+//! log p(z | λ) ≈ −Φ(û) − ½ log det H(û) + ½ r_α log λ_α + ½ r_b log λ_b
+//! ```
+//!
+//! with `H` the Gauss-Newton matrix and `r` the priors' ranks, searched by
+//! golden sections in log λ, one coordinate at a time, on the linearised
+//! model (each evaluation is one banded factorisation). The priors are
+//! stated per unit of time, so their strength does not depend on the
+//! sampling: on a long track it is chosen on an evenly decimated copy of at
+//! most [`SELECTION_FRAMES`] frames and then used for the whole.
+//!
+//! # Outliers and uncertainty
+//!
+//! Frames whose residual exceeds the outlier radius (`≈ 5.26 σ`, see
+//! [`super::smoothing`]) get weight 0 and are refitted from the model: the
+//! prior interpolates them from their neighbours. The posterior covariance
+//! of each frame's parameters is a diagonal block of `H⁻¹`, read off the
+//! band of the inverse; mapped through the joints' Jacobian it gives each
+//! joint's standard deviation.
+
+use std::ops::ControlFlow;
+
+use nalgebra::DMatrix;
+use serde::{Deserialize, Serialize};
+
+use super::banded::{Factor, SymBanded};
+use super::constraints::{self, BendDirection, FrameConstraints};
+use super::qp::{self, Cone, Outcome};
+use super::smoothing::{self, TipSmoothing};
+use super::{FrameFit, FrameSolution, FrameStatus, Method, Progress, SolveOptions, TrackSolution};
+use crate::error::InputError;
+use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
+use crate::track::TipTrack;
+
+/// The `track` method's options.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrackOptions {
+    /// The tip noise σ per coordinate (mm), when known; `null` (default)
+    /// estimates it from the track (see [`super::smoothing`]).
+    pub noise_mm: Option<f64>,
+    /// Profile terms `p` beyond the uniform bend: 1 is a linear curvature
+    /// profile, 2 (default) a quadratic one, at most 4.
+    pub profile_terms: usize,
+    /// Tracks with fewer frames run per-frame `angleopt` instead (the noise
+    /// and the prior cannot be estimated from a handful of frames).
+    pub min_frames: usize,
+}
+
+impl Default for TrackOptions {
+    fn default() -> Self {
+        Self {
+            noise_mm: None,
+            profile_terms: 2,
+            min_frames: 12,
+        }
+    }
+}
+
+impl TrackOptions {
+    /// Checks the options.
+    pub fn validate(&self) -> Result<(), InputError> {
+        if let Some(s) = self.noise_mm {
+            if !(s.is_finite() && s >= 0.0) {
+                return Err(InputError::invalid(
+                    "track.noise_mm",
+                    format!("must be a finite noise level ≥ 0 mm, got {s}"),
+                ));
+            }
+        }
+        if !(1..=MAX_PROFILE_TERMS).contains(&self.profile_terms) {
+            return Err(InputError::invalid(
+                "track.profile_terms",
+                format!(
+                    "must be 1 to {MAX_PROFILE_TERMS}, got {}",
+                    self.profile_terms
+                ),
+            ));
+        }
+        if self.min_frames < 8 {
+            return Err(InputError::invalid(
+                "track.min_frames",
+                format!(
+                    "must be at least 8 (the noise needs frames to be estimated), got {}",
+                    self.min_frames
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What the `track` method found about a track as a whole.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrackSummary {
+    /// Tip noise σ per coordinate, mm (estimated, or the user's).
+    pub noise_mm: f64,
+    /// `estimated` or `given`.
+    pub noise_source: NoiseSource,
+    /// σ the shape fit used, mm: `noise_mm`, or the shape family's own
+    /// misfit where that is larger (noise-free tracks).
+    pub fit_sigma_mm: f64,
+    /// `λ_α`, the amplitude's smoothness (time in median steps).
+    pub amplitude_smoothing: f64,
+    /// `λ_b`, the profile's drift prior.
+    pub profile_smoothing: f64,
+    /// `λ_s`, the shrinkage of the profile terms beyond the linear one.
+    pub shape_smoothing: f64,
+    /// Profile terms `p`.
+    pub profile_terms: usize,
+    /// Frames left out as outliers.
+    pub outliers: usize,
+    /// Frames whose fitted shape broke a constraint and was moved onto the
+    /// nearest admissible one.
+    pub projected: usize,
+    /// Gauss-Newton iterations over all passes.
+    pub iterations: u32,
+}
+
+/// Where a track's noise level came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NoiseSource {
+    /// From the track's smoothing-spline residuals.
+    Estimated,
+    /// From the options.
+    Given,
+}
+
+/// Solves a track with the `track` method (options already validated,
+/// at least [`TrackOptions::min_frames`] frames).
+pub(crate) fn solve(
+    chain: &Chain,
+    track: &TipTrack,
+    options: &SolveOptions,
+    mut on_progress: impl FnMut(Progress<'_>) -> ControlFlow<()>,
+) -> TrackSolution {
+    let total = track.len();
+    let stopped = || TrackSolution {
+        method: Method::Track,
+        frames: Vec::new(),
+        fit: None,
+    };
+    let z: Vec<Point> = (0..total).map(|k| track.point(k)).collect();
+    let given = options.track.noise_mm;
+    let tips = smoothing::smooth_tips(
+        track.times(),
+        track.xs(),
+        track.ys(),
+        chain.length_mm(),
+        given,
+    );
+    let fit = fit_track(
+        chain,
+        track.times(),
+        &z,
+        &tips,
+        given.is_none(),
+        options.track.profile_terms,
+        |(done, passes)| {
+            on_progress(Progress {
+                done: done * total / passes,
+                total,
+                frames: &[],
+            })
+        },
+    );
+    let Some(fit) = fit else {
+        return stopped();
+    };
+
+    // Every AngleOPT constraint on every output frame: a fitted shape that
+    // breaks one is replaced by the nearest admissible shape.
+    let c = &options.angleopt.constraints;
+    let user_rows = constraints::user_rows(c);
+    let mut projected = 0;
+    let mut sign = -1.0;
+    let mut frames: Vec<FrameSolution> = Vec::with_capacity(total);
+    for (k, f) in fit.frames.iter().enumerate() {
+        sign = match c.bend {
+            BendDirection::Clockwise => -1.0,
+            BendDirection::CounterClockwise => 1.0,
+            BendDirection::Auto if f.parameters[0] < 0.0 => -1.0,
+            BendDirection::Auto if f.parameters[0] > 0.0 => 1.0,
+            BendDirection::Auto => sign,
+        };
+        let previous = frames
+            .last()
+            .map(|p| (p.angles.as_slice(), track.times()[k] - track.times()[k - 1]));
+        let set = FrameConstraints::for_frame(chain, c, sign, previous, user_rows.as_ref());
+        let mut angles = f.angles.clone();
+        if set.violation(&angles) > 1e-12 {
+            if let Some(a) = nearest_admissible(&angles, &set) {
+                angles = a;
+                projected += 1;
+            }
+        }
+        let status = if f.outlier {
+            FrameStatus::Outlier
+        } else {
+            FrameStatus::Ok
+        };
+        let mut solution = FrameSolution::new(chain, angles, z[k], fit.iterations, status);
+        solution.fit = Some(FrameFit {
+            parameters: f.parameters.clone(),
+            joints_sd_mm: f.joints_sd_mm.clone(),
+        });
+        frames.push(solution);
+    }
+    let progress = Progress {
+        done: total,
+        total,
+        frames: &frames,
+    };
+    if on_progress(progress).is_break() {
+        return stopped();
+    }
+    let summary = TrackSummary {
+        noise_mm: fit.noise_mm,
+        noise_source: if fit.noise_estimated {
+            NoiseSource::Estimated
+        } else {
+            NoiseSource::Given
+        },
+        fit_sigma_mm: fit.smoothing.sigma_mm,
+        amplitude_smoothing: fit.smoothing.amplitude,
+        profile_smoothing: fit.smoothing.profile,
+        shape_smoothing: fit.smoothing.shape,
+        profile_terms: fit.profile_terms,
+        outliers: fit.frames.iter().filter(|f| f.outlier).count(),
+        projected,
+        iterations: fit.iterations,
+    };
+    TrackSolution {
+        method: Method::Track,
+        frames,
+        fit: Some(summary),
+    }
+}
+
+/// The admissible shape nearest `angles` (least squares in θ): one convex
+/// QP. `None` if the solver fails (the fitted shape is kept then).
+fn nearest_admissible(angles: &[f64], set: &FrameConstraints) -> Option<Vec<f64>> {
+    let n = angles.len();
+    let p = DMatrix::identity(n, n);
+    let q: Vec<f64> = angles.iter().map(|a| -a).collect();
+    let (rows, rhs) = set.as_rows();
+    match qp::solve(&p, &q, &rows, &rhs, &[Cone::Inequalities(rows.len())]) {
+        Outcome::Solved { x, .. } => Some(x),
+        _ => None,
+    }
+}
+
+/// Largest number of frames the prior's strength is chosen on; longer
+/// tracks are decimated evenly for the choice (not for the fit).
+pub const SELECTION_FRAMES: usize = 1200;
+
+/// Largest number of profile terms (curvature up to degree 4 in s).
+pub const MAX_PROFILE_TERMS: usize = 4;
+
+/// Prior precision of each profile coefficient about 0 (the uniform
+/// bend): a unit standard deviation, the scale the default
+/// monotone-deflection constraint allows: curvature of one sign along the
+/// actuator, `1 + Σ_j b_j P_j ≥ 0` on `[0, 1]`, bounds `|b_1|` by 1 for a
+/// linear profile and by 1.5 with the quadratic term (a distributed load,
+/// `κ ∝ (1 − u)²`, has `b = (−1.5, 0.5)`). It also defines the profile
+/// where the actuator does not bend, and keeps `α → 0, b → ∞` (a zero-mean
+/// curvature reached through a vanishing amplitude) out of reach.
+const PROFILE_RIDGE: f64 = 1.0;
+
+/// Gauss-Newton iterations at most per fit.
+const MAX_ITERATIONS: u32 = 60;
+
+/// The shape family: link `i`'s angle is `π/2 + α (U_i + Σ_j b_j Φ_ij)`.
+#[derive(Debug, Clone)]
+pub struct ProfileFamily {
+    lengths: Vec<f64>,
+    /// Per link: `[U_i, Φ_i1, .., Φ_ip]`, the integrals of the basis from
+    /// the clamp to the link's midpoint.
+    integrals: Vec<Vec<f64>>,
+    terms: usize,
+}
+
+impl ProfileFamily {
+    /// The family of `terms` profile coefficients on `chain`.
+    pub fn new(chain: &Chain, terms: usize) -> Self {
+        let length = chain.length_mm();
+        let integrals = chain
+            .lengths_mm()
+            .iter()
+            .zip(chain.cumulative_mm())
+            .map(|(l, s)| {
+                let u = (s - 0.5 * l) / length;
+                (0..=terms).map(|j| legendre_integral(j, u)).collect()
+            })
+            .collect();
+        Self {
+            lengths: chain.lengths_mm().to_vec(),
+            integrals,
+            terms,
+        }
+    }
+
+    /// Parameters per frame: `1 + terms`.
+    pub fn parameters(&self) -> usize {
+        self.terms + 1
+    }
+
+    /// Link angles of parameters `q = [α, b_1, .., b_p]`.
+    pub fn angles(&self, q: &[f64]) -> Vec<f64> {
+        self.integrals
+            .iter()
+            .map(|g| NEUTRAL_ANGLE + q[0] * self.shape_factor(g, q))
+            .collect()
+    }
+
+    #[inline]
+    fn shape_factor(&self, g: &[f64], q: &[f64]) -> f64 {
+        let mut f = g[0];
+        for j in 1..=self.terms {
+            f += q[j] * g[j];
+        }
+        f
+    }
+
+    /// The tip and `∂tip/∂q` (2 rows, `parameters()` columns, row-major
+    /// into `jac`).
+    pub fn tip_and_jacobian(&self, q: &[f64], jac: &mut [f64]) -> Point {
+        let m = self.parameters();
+        jac[..2 * m].iter_mut().for_each(|v| *v = 0.0);
+        let (mut x, mut y) = (0.0, 0.0);
+        for (l, g) in self.lengths.iter().zip(&self.integrals) {
+            let f = self.shape_factor(g, q);
+            let (s, c) = (NEUTRAL_ANGLE + q[0] * f).sin_cos();
+            x += l * c;
+            y += l * s;
+            let (dx, dy) = (-l * s, l * c);
+            jac[0] += dx * f;
+            jac[m] += dy * f;
+            for j in 1..m {
+                jac[j] += dx * q[0] * g[j];
+                jac[m + j] += dy * q[0] * g[j];
+            }
+        }
+        Point::new(x, y)
+    }
+
+    /// The joints' positions and their Jacobians `∂p_j/∂q` (2 × m each).
+    fn joints_and_jacobians(&self, q: &[f64]) -> Vec<(Point, Vec<f64>)> {
+        let m = self.parameters();
+        let mut p = Point::zeros();
+        let mut jac = vec![0.0; 2 * m];
+        let mut out = Vec::with_capacity(self.lengths.len() + 1);
+        out.push((p, jac.clone()));
+        for (l, g) in self.lengths.iter().zip(&self.integrals) {
+            let f = self.shape_factor(g, q);
+            let (s, c) = (NEUTRAL_ANGLE + q[0] * f).sin_cos();
+            p += *l * Point::new(c, s);
+            jac[0] += -l * s * f;
+            jac[m] += l * c * f;
+            for j in 1..m {
+                jac[j] += -l * s * q[0] * g[j];
+                jac[m + j] += l * c * q[0] * g[j];
+            }
+            out.push((p, jac.clone()));
+        }
+        out
+    }
+}
+
+/// `∫₀^u P_j(2v − 1) dv` (shifted Legendre polynomials; `j = 0` gives `u`).
+fn legendre_integral(j: usize, u: f64) -> f64 {
+    match j {
+        0 => u,
+        1 => u * u - u,
+        2 => 2.0 * u.powi(3) - 3.0 * u * u + u,
+        3 => 5.0 * u.powi(4) - 10.0 * u.powi(3) + 6.0 * u * u - u,
+        4 => 14.0 * u.powi(5) - 35.0 * u.powi(4) + 30.0 * u.powi(3) - 10.0 * u * u + u,
+        _ => unreachable!("at most {MAX_PROFILE_TERMS} profile terms"),
+    }
+}
+
+/// The prior's strengths and the noise level of the fit, all chosen by
+/// the marginal likelihood.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Smoothing {
+    /// `λ_α`: of the amplitude's curvature in time (time in units of the
+    /// track's median step).
+    pub amplitude: f64,
+    /// `λ_b`: of the profile's drift in time.
+    pub profile: f64,
+    /// `λ_s`: of the profile's terms beyond the linear one (shrinks the
+    /// curvature towards a linear one unless the track says otherwise).
+    pub shape: f64,
+    /// `σ` the fit used, mm: the tip noise, or the family's own misfit
+    /// where that is larger (a noise-free track).
+    pub sigma_mm: f64,
+}
+
+/// One frame of the fit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FittedFrame {
+    /// `[α, b_1, .., b_p]`.
+    pub parameters: Vec<f64>,
+    /// Link angles of the fitted shape.
+    pub angles: Vec<f64>,
+    /// Standard deviation of each joint's x and y (n + 1 joints), mm.
+    pub joints_sd_mm: Vec<Point>,
+    /// Whether the frame was left out as an outlier.
+    pub outlier: bool,
+}
+
+/// The whole fit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackFit {
+    /// The frames, in time order.
+    pub frames: Vec<FittedFrame>,
+    /// Tip noise σ used (estimated or given), mm.
+    pub noise_mm: f64,
+    /// Whether `noise_mm` was estimated from the track.
+    pub noise_estimated: bool,
+    /// The prior strengths chosen.
+    pub smoothing: Smoothing,
+    /// Gauss-Newton iterations over all passes.
+    pub iterations: u32,
+    /// Profile terms `p`.
+    pub profile_terms: usize,
+}
+
+/// The problem on one time grid.
+struct Problem<'a> {
+    family: &'a ProfileFamily,
+    z: Vec<Point>,
+    w: Vec<f64>,
+    /// `Σ c_m (D²·)²` on the grid (the amplitude's prior).
+    curvature: SymBanded,
+    /// `Σ (Δ·)² / h` on the grid (the profile's prior).
+    drift: SymBanded,
+}
+
+/// The data term linearised at an iterate, for `σ = 1`.
+struct Linear {
+    /// `JᵀWJ`, banded over all parameters.
+    data: SymBanded,
+    /// Gradient of the data term.
+    grad: Vec<f64>,
+    /// Data term value `½ Σ w ‖r‖²`.
+    misfit: f64,
+}
+
+impl<'a> Problem<'a> {
+    fn new(family: &'a ProfileFamily, t: &[f64], z: Vec<Point>, w: Vec<f64>) -> Self {
+        Self {
+            family,
+            z,
+            w,
+            curvature: smoothing::curvature_penalty(t, 1.0),
+            drift: smoothing::drift_penalty(t, 1.0),
+        }
+    }
+
+    fn frames(&self) -> usize {
+        self.z.len()
+    }
+
+    fn m(&self) -> usize {
+        self.family.parameters()
+    }
+
+    fn used(&self) -> f64 {
+        self.w.iter().sum()
+    }
+
+    fn linearise(&self, u: &[f64]) -> Linear {
+        let m = self.m();
+        let n = self.frames();
+        let mut data = SymBanded::zeros(n * m, 2 * m);
+        let mut grad = vec![0.0; n * m];
+        let mut misfit = 0.0;
+        let mut jac = vec![0.0; 2 * m];
+        for k in 0..n {
+            let wk = self.w[k];
+            if wk == 0.0 {
+                continue;
+            }
+            let q = &u[k * m..(k + 1) * m];
+            let tip = self.family.tip_and_jacobian(q, &mut jac);
+            let r = self.z[k] - tip;
+            misfit += 0.5 * wk * r.norm_squared();
+            for a in 0..m {
+                grad[k * m + a] -= wk * (jac[a] * r.x + jac[m + a] * r.y);
+                for b in 0..=a {
+                    data.add(
+                        k * m + a,
+                        k * m + b,
+                        wk * (jac[a] * jac[b] + jac[m + a] * jac[m + b]),
+                    );
+                }
+            }
+        }
+        Linear { data, grad, misfit }
+    }
+
+    fn misfit(&self, u: &[f64]) -> f64 {
+        let m = self.m();
+        let mut jac = vec![0.0; 2 * m];
+        (0..self.frames())
+            .filter(|&k| self.w[k] > 0.0)
+            .map(|k| {
+                let tip = self
+                    .family
+                    .tip_and_jacobian(&u[k * m..(k + 1) * m], &mut jac);
+                0.5 * self.w[k] * (self.z[k] - tip).norm_squared()
+            })
+            .sum()
+    }
+
+    /// Component `c`'s prior precision over the frames.
+    fn component_prior(&self, c: usize, s: Smoothing) -> SymBanded {
+        let n = self.frames();
+        let mut p = SymBanded::zeros(n, 2);
+        if c == 0 {
+            p.add_scaled(&self.curvature, s.amplitude);
+        } else {
+            p.add_scaled(&self.drift, s.profile);
+            let ridge = PROFILE_RIDGE + if c >= 2 { s.shape } else { 0.0 };
+            for k in 0..n {
+                p.add(k, k, ridge);
+            }
+        }
+        p
+    }
+
+    /// The prior precision over all parameters (scaled by `σ²`, so that
+    /// the data term can be used at `σ = 1`).
+    fn prior(&self, s: Smoothing) -> SymBanded {
+        let m = self.m();
+        let n = self.frames();
+        let var = s.sigma_mm * s.sigma_mm;
+        let mut p = SymBanded::zeros(n * m, 2 * m);
+        for c in 0..m {
+            let pc = self.component_prior(c, s);
+            for k in 0..n {
+                for l in k.saturating_sub(2)..=k {
+                    let v = pc.get(k, l);
+                    if v != 0.0 {
+                        p.add(k * m + c, l * m + c, var * v);
+                    }
+                }
+            }
+        }
+        p
+    }
+
+    fn objective(&self, u: &[f64], prior: &SymBanded) -> f64 {
+        self.misfit(u) + 0.5 * dot(u, &prior.mul(u))
+    }
+
+    /// Gauss-Newton (Levenberg-Marquardt damped) to convergence at fixed
+    /// hyperparameters; `Err` when `stop` says so.
+    fn converge(
+        &self,
+        u: &mut [f64],
+        s: Smoothing,
+        mut stop: impl FnMut() -> ControlFlow<()>,
+    ) -> Result<u32, ()> {
+        let prior = self.prior(s);
+        let mut phi = self.objective(u, &prior);
+        let mut damping = 1e-9;
+        for it in 0..MAX_ITERATIONS {
+            if stop().is_break() {
+                return Err(());
+            }
+            let lin = self.linearise(u);
+            let pu = prior.mul(u);
+            let grad: Vec<f64> = lin.grad.iter().zip(&pu).map(|(a, b)| a + b).collect();
+            let mut h = lin.data;
+            h.add_scaled(&prior, 1.0);
+            loop {
+                let mut damped = h.clone();
+                for i in 0..damped.dim() {
+                    let d = damped.get(i, i);
+                    damped.add(i, i, damping * d.max(1e-300));
+                }
+                let Some(f) = damped.factor() else {
+                    damping *= 10.0;
+                    if damping > 1e12 {
+                        return Ok(it);
+                    }
+                    continue;
+                };
+                let step: Vec<f64> = f.solve(&grad).iter().map(|v| -v).collect();
+                let predicted = -0.5 * dot(&grad, &step);
+                let trial: Vec<f64> = u.iter().zip(&step).map(|(a, b)| a + b).collect();
+                let phi_trial = self.objective(&trial, &prior);
+                if phi_trial <= phi {
+                    u.copy_from_slice(&trial);
+                    let gain = phi - phi_trial;
+                    phi = phi_trial;
+                    damping = (damping * 0.1).max(1e-12);
+                    let small = step.iter().fold(0.0_f64, |a, b| a.max(b.abs())) < 1e-12;
+                    if small
+                        || (gain <= 1e-10 * phi.max(1e-300) && predicted <= 1e-9 * phi.max(1e-300))
+                    {
+                        return Ok(it + 1);
+                    }
+                    break;
+                }
+                damping *= 10.0;
+                if damping > 1e12 {
+                    return Ok(it + 1);
+                }
+            }
+        }
+        Ok(MAX_ITERATIONS)
+    }
+
+    /// Laplace log evidence of `s` on the model linearised at `u`.
+    fn log_evidence(&self, lin: &Linear, u: &[f64], s: Smoothing) -> f64 {
+        let prior = self.prior(s);
+        let pu = prior.mul(u);
+        let grad: Vec<f64> = lin.grad.iter().zip(&pu).map(|(a, b)| a + b).collect();
+        let mut h = lin.data.clone();
+        h.add_scaled(&prior, 1.0);
+        let Some(f) = h.factor() else {
+            return f64::NEG_INFINITY;
+        };
+        let step = f.solve(&grad);
+        // Everything at σ = 1 scaled by 1/σ²: the MAP objective, H = (·)/σ².
+        let var = s.sigma_mm * s.sigma_mm;
+        let phi = (lin.misfit + 0.5 * dot(u, &pu) - 0.5 * dot(&grad, &step)) / var;
+        let m = self.m();
+        let n = self.frames() as f64;
+        let log_det_h = f.log_det() - n * m as f64 * var.ln();
+        // The amplitude's prior is improper (rank n − 2): its log
+        // pseudo-determinant is (n − 2) log λ_α plus a constant.
+        let mut log_det_prior = (n - 2.0).max(0.0) * s.amplitude.ln();
+        for c in 1..m {
+            log_det_prior += self
+                .component_prior(c, s)
+                .factor()
+                .map_or(f64::NEG_INFINITY, |f| f.log_det());
+        }
+        -phi - 0.5 * log_det_h + 0.5 * log_det_prior - self.used() * 2.0 * s.sigma_mm.ln()
+    }
+
+    /// The hyperparameters of largest evidence near `start`: golden
+    /// sections in log space, one coordinate at a time, twice. σ stays at
+    /// or above `sigma_floor` (the tips' own noise).
+    fn select(&self, u: &[f64], start: Smoothing, sigma_floor: f64) -> Smoothing {
+        let lin = self.linearise(u);
+        let mut s = start;
+        let centre = [
+            start.amplitude.log10(),
+            start.profile.log10(),
+            start.shape.log10(),
+        ];
+        let m = self.m();
+        for _ in 0..2 {
+            s.amplitude = 10f64.powf(golden_max(centre[0] - 5.0, centre[0] + 5.0, |x| {
+                self.log_evidence(
+                    &lin,
+                    u,
+                    Smoothing {
+                        amplitude: 10f64.powf(x),
+                        ..s
+                    },
+                )
+            }));
+            if m > 1 {
+                s.profile = 10f64.powf(golden_max(centre[1] - 6.0, centre[1] + 6.0, |x| {
+                    self.log_evidence(
+                        &lin,
+                        u,
+                        Smoothing {
+                            profile: 10f64.powf(x),
+                            ..s
+                        },
+                    )
+                }));
+            }
+            if m > 2 {
+                s.shape = 10f64.powf(golden_max(centre[2] - 6.0, centre[2] + 6.0, |x| {
+                    self.log_evidence(
+                        &lin,
+                        u,
+                        Smoothing {
+                            shape: 10f64.powf(x),
+                            ..s
+                        },
+                    )
+                }));
+            }
+            let lo = sigma_floor.log10();
+            s.sigma_mm = 10f64.powf(golden_max(lo, lo + 4.0, |x| {
+                self.log_evidence(
+                    &lin,
+                    u,
+                    Smoothing {
+                        sigma_mm: 10f64.powf(x),
+                        ..s
+                    },
+                )
+            }));
+        }
+        s
+    }
+
+    /// The Gauss-Newton matrix at `u` (for `σ`), factored.
+    fn hessian_factor(&self, u: &[f64], s: Smoothing) -> Option<Factor> {
+        let mut h = self.linearise(u).data;
+        h.add_scaled(&self.prior(s), 1.0);
+        let var = s.sigma_mm * s.sigma_mm;
+        let mut scaled = SymBanded::zeros(h.dim(), 2 * self.m());
+        scaled.add_scaled(&h, 1.0 / var);
+        scaled.factor()
+    }
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// Maximises a unimodal-enough `f` on `[lo, hi]` to 0.1 in the argument:
+/// a coarse scan picks the bracket, golden sections refine it.
+fn golden_max(lo: f64, hi: f64, mut f: impl FnMut(f64) -> f64) -> f64 {
+    let steps = 6;
+    let grid: Vec<f64> = (0..=steps)
+        .map(|i| lo + (hi - lo) * i as f64 / steps as f64)
+        .collect();
+    let values: Vec<f64> = grid.iter().map(|&x| f(x)).collect();
+    let best = (0..grid.len())
+        .max_by(|&a, &b| values[a].total_cmp(&values[b]))
+        .unwrap_or(0);
+    let width = (hi - lo) / steps as f64;
+    let (mut a, mut b) = (grid[best] - width, grid[best] + width);
+    let g = 0.5 * (5f64.sqrt() - 1.0);
+    let (mut c, mut d) = (b - g * (b - a), a + g * (b - a));
+    let (mut fc, mut fd) = (f(c), f(d));
+    while b - a > 0.1 {
+        if fc > fd {
+            b = d;
+            d = c;
+            fd = fc;
+            c = b - g * (b - a);
+            fc = f(c);
+        } else {
+            a = c;
+            c = d;
+            fc = fd;
+            d = a + g * (b - a);
+            fd = f(d);
+        }
+    }
+    let mid = 0.5 * (a + b);
+    if values[best] > f(mid) {
+        grid[best]
+    } else {
+        mid
+    }
+}
+
+/// Where a fit is, for progress reports: `(done, total)` in passes.
+pub type FitProgress = (usize, usize);
+
+/// Below this tip noise (per mm of actuator: 0.2 µm on 20 mm, far below
+/// any camera) a track is taken as noise-free, and each fitted shape is
+/// conditioned on its tip exactly.
+pub const NOISE_FREE_PER_LENGTH: f64 = 1e-5;
+
+/// Fits a whole track. `tips` is the tip smoother's result for the same
+/// track (noise, outliers, a start); `on_pass` is called between
+/// Gauss-Newton iterations and may stop the fit (`None` then).
+pub fn fit_track(
+    chain: &Chain,
+    t: &[f64],
+    z: &[Point],
+    tips: &TipSmoothing,
+    noise_estimated: bool,
+    profile_terms: usize,
+    mut on_pass: impl FnMut(FitProgress) -> ControlFlow<()>,
+) -> Option<TrackFit> {
+    let family = ProfileFamily::new(chain, profile_terms);
+    let m = family.parameters();
+    let n = t.len();
+    let length = chain.length_mm();
+    let unit = smoothing::median_step(t);
+    let times: Vec<f64> = t.iter().map(|v| v / unit).collect();
+    let outlier = tips.outlier.clone();
+    let weights: Vec<f64> = outlier.iter().map(|&o| if o { 0.0 } else { 1.0 }).collect();
+
+    // Start: the arc through each smoothed tip (its chord makes half the
+    // tip's deflection with +y), straight profile.
+    let mut u = vec![0.0; n * m];
+    for (k, p) in tips.smoothed.iter().enumerate() {
+        u[k * m] = 2.0 * (p.y.atan2(p.x) - NEUTRAL_ANGLE);
+    }
+    // Initial hyperparameters: the tip smoother's λ carried over (x ≈ α L / 2
+    // near neutral; both in units of the median step); the profile's
+    // priors of unit scale.
+    let sigma0 = tips.sigma_mm.max(NOISE_FREE_PER_LENGTH * length);
+    let mut s = Smoothing {
+        amplitude: (tips.lambda * (0.5 * length).powi(2) / (sigma0 * sigma0)).max(1e-12),
+        profile: 1.0,
+        shape: 1.0,
+        sigma_mm: sigma0,
+    };
+
+    let total_passes = 4;
+    let mut pass = 0;
+    let mut iterations = 0;
+    let mut progress = |pass: usize| on_pass((pass.min(total_passes - 1), total_passes));
+    if progress(pass).is_break() {
+        return None;
+    }
+
+    // Choose the hyperparameters on the track (decimated when long).
+    let stride = n.div_ceil(SELECTION_FRAMES).max(1);
+    let pick: Vec<usize> = (0..n).step_by(stride).collect();
+    let sub_times: Vec<f64> = pick.iter().map(|&k| times[k]).collect();
+    let sub = Problem::new(
+        &family,
+        &sub_times,
+        pick.iter().map(|&k| z[k]).collect(),
+        pick.iter().map(|&k| weights[k]).collect(),
+    );
+    let mut us: Vec<f64> = pick
+        .iter()
+        .flat_map(|&k| u[k * m..(k + 1) * m].to_vec())
+        .collect();
+    for _ in 0..2 {
+        iterations += sub
+            .converge(&mut us, s, || ControlFlow::Continue(()))
+            .ok()?;
+        s = sub.select(&us, s, tips.sigma_mm);
+        pass += 1;
+        if progress(pass).is_break() {
+            return None;
+        }
+    }
+    let problem;
+    let problem = if stride == 1 {
+        u = us;
+        &sub
+    } else {
+        // The decimated solution, interpolated, starts the full fit.
+        for k in 0..n {
+            let i = (k / stride).min(pick.len() - 1);
+            let j = (i + 1).min(pick.len() - 1);
+            let f = if j == i {
+                0.0
+            } else {
+                (times[k] - sub_times[i]) / (sub_times[j] - sub_times[i])
+            };
+            for c in 1..m {
+                u[k * m + c] = us[i * m + c] * (1.0 - f) + us[j * m + c] * f;
+            }
+        }
+        problem = Problem::new(&family, &times, z.to_vec(), weights);
+        &problem
+    };
+    iterations += problem.converge(&mut u, s, || progress(pass)).ok()?;
+    pass += 1;
+    if progress(pass).is_break() {
+        return None;
+    }
+
+    // Posterior covariance blocks.
+    let inverse = problem.hessian_factor(&u, s).map(|f| f.inverse_band());
+    let covariance = |k: usize| {
+        DMatrix::from_fn(m, m, |a, b| {
+            inverse
+                .as_ref()
+                .map_or(0.0, |i| i.get(k * m + a, k * m + b))
+        })
+    };
+    let noise_free = tips.sigma_mm <= NOISE_FREE_PER_LENGTH * length;
+    let frames = (0..n)
+        .map(|k| {
+            let cov = covariance(k);
+            let mut q = u[k * m..(k + 1) * m].to_vec();
+            if noise_free && !outlier[k] {
+                condition_on_tip(&family, &mut q, &cov, z[k]);
+            }
+            let joints_sd_mm = family
+                .joints_and_jacobians(&q)
+                .into_iter()
+                .map(|(_, jac)| {
+                    let j = DMatrix::from_row_slice(2, m, &jac);
+                    let c = &j * &cov * j.transpose();
+                    Point::new(c[(0, 0)].max(0.0).sqrt(), c[(1, 1)].max(0.0).sqrt())
+                })
+                .collect();
+            FittedFrame {
+                angles: family.angles(&q),
+                parameters: q,
+                joints_sd_mm,
+                outlier: outlier[k],
+            }
+        })
+        .collect();
+    Some(TrackFit {
+        frames,
+        noise_mm: tips.sigma_mm,
+        noise_estimated,
+        smoothing: s,
+        iterations,
+        profile_terms,
+    })
+}
+
+/// The smallest change of `q`, in the metric of its posterior covariance
+/// `cov`, that puts the tip on `target`: Gauss-Newton on the constraint,
+/// each step `Δ = Σ Jᵀ (J Σ Jᵀ)⁻¹ r` (a Kalman update with a noise-free
+/// measurement). Leaves `q` as it is when it does not converge.
+fn condition_on_tip(family: &ProfileFamily, q: &mut [f64], cov: &DMatrix<f64>, target: Point) {
+    let m = q.len();
+    let mut trial = q.to_vec();
+    let mut jac = vec![0.0; 2 * m];
+    // A covariance too small to move (or none) falls back to the identity.
+    let metric = if cov.trace() > 1e-30 {
+        cov.clone()
+    } else {
+        DMatrix::identity(m, m)
+    };
+    for _ in 0..20 {
+        let tip = family.tip_and_jacobian(&trial, &mut jac);
+        let r = target - tip;
+        if r.norm() <= 1e-12 * family.lengths.iter().sum::<f64>() {
+            q.copy_from_slice(&trial);
+            return;
+        }
+        let j = DMatrix::from_row_slice(2, m, &jac);
+        let sjt = &metric * j.transpose();
+        let Some(inv) = (&j * &sjt).try_inverse() else {
+            return;
+        };
+        let step = sjt * inv * nalgebra::DVector::from_column_slice(&[r.x, r.y]);
+        for a in 0..m {
+            trial[a] += step[a];
+        }
+    }
+}
