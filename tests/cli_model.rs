@@ -165,9 +165,11 @@ fn shapes_of_a_prediction_are_those_of_solving_its_track() {
     assert!(csv.status.success());
     let predicted = lab.path("predicted.csv");
     std::fs::write(&predicted, &csv.stdout).unwrap();
-    let shapes = eapshape(&[&args[..], &["--shapes"]].concat());
+    // Per-frame AngleOPT on both sides: the predicted track is noise-free
+    // (the issue lets `predict --shapes` stay per frame).
+    let shapes = eapshape(&[&args[..], &["--shapes", "--method", "angleopt"]].concat());
     assert!(shapes.status.success(), "{}", stderr(&shapes));
-    let solved = eapshape(&["solve", predicted.to_str().unwrap()]);
+    let solved = eapshape(&["solve", predicted.to_str().unwrap(), "--method", "angleopt"]);
     assert!(solved.status.success());
     let a: serde_json::Value = serde_json::from_slice(&shapes.stdout).unwrap();
     let b: serde_json::Value = serde_json::from_slice(&solved.stdout).unwrap();
