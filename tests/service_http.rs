@@ -72,13 +72,16 @@ async fn jobs_run_from_json_and_csv_to_the_same_result_as_the_cli() {
 
     // The stored result, rebuilt from the database, is the CLI's report.
     let path = common::data_dir().join("track.csv");
-    let cli = std::process::Command::new(env!("CARGO_BIN_EXE_eapshape"))
-        .arg("solve")
-        .arg(&path)
-        .output()
-        .unwrap();
-    let cli: Value = serde_json::from_slice(&cli.stdout).unwrap();
-    assert_eq!(from_json, cli);
+    let cli = |extra: &[&str]| -> Value {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_eapshape"))
+            .arg("solve")
+            .arg(&path)
+            .args(extra)
+            .output()
+            .unwrap();
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    assert_eq!(from_json, cli(&["--method", "angleopt"]));
 
     // A CSV job on another geometry.
     let r = post_body(
@@ -109,6 +112,32 @@ async fn jobs_run_from_json_and_csv_to_the_same_result_as_the_cli() {
     .await;
     assert_eq!(rest["jobs"].as_array().unwrap().len(), 1);
     assert!(rest["next"].is_null());
+
+    // The default method (`track`) likewise: its fitted parameters, joint
+    // SDs and summary survive storage and equal the CLI's.
+    let r = post_json(
+        &http,
+        &server,
+        "/v1/jobs",
+        &json!({"track": track_json(&example_csv())}),
+    )
+    .await;
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(wait_final(&http, &server, &id).await["status"], "succeeded");
+    let tracked: Value = get_json(&http, &server, &format!("/v1/jobs/{id}/result")).await;
+    assert_eq!(tracked["method"], "track");
+    assert!(tracked["track_fit"]["noise_mm"].is_number());
+    assert_eq!(
+        tracked["frames"][80]["joints_sd_mm"]
+            .as_array()
+            .unwrap()
+            .len(),
+        17
+    );
+    assert_eq!(tracked, cli(&[]));
 }
 
 #[tokio::test]

@@ -48,6 +48,18 @@ fn elastica(kappa0: impl Fn(f64) -> f64 + 'static, force: Point, distributed: Po
     .solve()
 }
 
+/// A load-free actuator whose rest curvature at arc length s and time t is
+/// `kappa0(s, t)`.
+fn actuated(kappa0: impl Fn(f64, f64) -> f64 + Copy + 'static) -> Motion {
+    Box::new(move |t| {
+        Box::new(elastica(
+            move |s| kappa0(s, t),
+            Point::zeros(),
+            Point::zeros(),
+        ))
+    })
+}
+
 fn grid(rate_hz: f64, duration_s: f64) -> Vec<f64> {
     let n = (duration_s * rate_hz).round() as usize;
     (0..=n).map(|k| k as f64 / rate_hz).collect()
@@ -62,47 +74,45 @@ fn cases() -> Vec<Case> {
     for k in [70, 51, 17] {
         dropped.remove(k);
     }
+    let case = |name, bounds, times, motion| Case {
+        name,
+        bounds,
+        times,
+        motion,
+        glitches: vec![],
+    };
+    let sine = |s: f64, t: f64| 0.035 * (2.0 * PI * t / 16.0).sin() * (1.0 - 0.3 * s / L);
     vec![
-        Case {
-            name: "uniform (arcs)",
-            bounds: (0.01, 0.03),
-            times: grid(2.0, 30.0),
-            motion: Box::new(|t| {
+        case(
+            "uniform (arcs)",
+            (0.01, 0.03),
+            grid(2.0, 30.0),
+            Box::new(|t| {
                 Box::new(Arc {
                     kappa: -0.05 * rise(t, 6.0),
                 })
             }),
-            glitches: vec![],
-        },
-        Case {
-            name: "taper",
-            bounds: (0.01, 0.03),
-            times: grid(2.0, 40.0),
-            motion: Box::new(|t| {
-                let a = rise(t, 8.0);
-                Box::new(elastica(
-                    move |s| -0.045 * a * (1.0 - 0.5 * s / L),
-                    Point::zeros(),
-                    Point::zeros(),
-                ))
-            }),
-            glitches: vec![],
-        },
-        Case {
-            name: "tip load",
-            bounds: (0.07, 0.10),
-            times: grid(2.0, 30.0),
-            motion: Box::new(|t| {
+        ),
+        case(
+            "taper",
+            (0.01, 0.03),
+            grid(2.0, 40.0),
+            actuated(|s, t| -0.045 * rise(t, 8.0) * (1.0 - 0.5 * s / L)),
+        ),
+        case(
+            "tip load",
+            (0.07, 0.10),
+            grid(2.0, 30.0),
+            Box::new(|t| {
                 let f = 0.0075 * rise(t, 5.0);
                 Box::new(elastica(|_| 0.0, Point::new(f, 0.0), Point::zeros()))
             }),
-            glitches: vec![],
-        },
-        Case {
-            name: "gravity",
-            bounds: (0.035, 0.06),
-            times: grid(2.0, 30.0),
-            motion: Box::new(|t| {
+        ),
+        case(
+            "gravity",
+            (0.035, 0.06),
+            grid(2.0, 30.0),
+            Box::new(|t| {
                 let a = rise(t, 6.0);
                 Box::new(elastica(
                     move |_| -0.03 * a,
@@ -110,42 +120,24 @@ fn cases() -> Vec<Case> {
                     Point::new(1.5e-4, 0.0),
                 ))
             }),
-            glitches: vec![],
-        },
-        Case {
-            name: "sine through neutral",
-            bounds: (0.01, 0.03),
-            times: grid(4.0, 32.0),
-            motion: Box::new(|t| {
-                let a = (2.0 * PI * t / 16.0).sin();
-                Box::new(elastica(
-                    move |s| 0.035 * a * (1.0 - 0.3 * s / L),
-                    Point::zeros(),
-                    Point::zeros(),
-                ))
-            }),
-            glitches: vec![],
-        },
-        Case {
-            name: "drifting profile",
-            bounds: (0.01, 0.055),
-            times: grid(2.0, 40.0),
-            motion: Box::new(|t| {
-                let a = rise(t, 6.0);
-                let taper = 0.6 * t / 40.0;
-                Box::new(elastica(
-                    move |s| -0.045 * a * (1.0 - taper * s / L),
-                    Point::zeros(),
-                    Point::zeros(),
-                ))
-            }),
-            glitches: vec![],
-        },
-        Case {
-            name: "ramping tip load",
-            bounds: (0.01, 0.045),
-            times: grid(2.0, 40.0),
-            motion: Box::new(|t| {
+        ),
+        case(
+            "sine through neutral",
+            (0.01, 0.03),
+            grid(4.0, 32.0),
+            actuated(sine),
+        ),
+        case(
+            "drifting profile",
+            (0.01, 0.055),
+            grid(2.0, 40.0),
+            actuated(|s, t| -0.045 * rise(t, 6.0) * (1.0 - 0.6 * t / 40.0 * s / L)),
+        ),
+        case(
+            "ramping tip load",
+            (0.01, 0.045),
+            grid(2.0, 40.0),
+            Box::new(|t| {
                 let a = rise(t, 4.0);
                 let f = 0.001 * t / 40.0;
                 Box::new(elastica(
@@ -154,36 +146,22 @@ fn cases() -> Vec<Case> {
                     Point::zeros(),
                 ))
             }),
-            glitches: vec![],
-        },
+        ),
         Case {
-            name: "glitches + dropped frames",
-            bounds: (0.01, 0.03),
-            times: dropped,
-            motion: Box::new(|t| {
-                let a = (2.0 * PI * t / 16.0).sin();
-                Box::new(elastica(
-                    move |s| 0.035 * a * (1.0 - 0.3 * s / L),
-                    Point::zeros(),
-                    Point::zeros(),
-                ))
-            }),
             glitches: vec![(40, Point::new(2.0, -1.0)), (95, Point::new(-1.5, 2.0))],
+            ..case(
+                "glitches + dropped frames",
+                (0.01, 0.03),
+                dropped,
+                actuated(sine),
+            )
         },
-        Case {
-            name: "30 fps, 600 frames",
-            bounds: (0.01, 0.03),
-            times: (0..600).map(|k| k as f64 / 30.0).collect(),
-            motion: Box::new(|t| {
-                let a = rise(t, 5.0);
-                Box::new(elastica(
-                    move |s| -0.04 * a * (1.0 - 0.4 * s / L),
-                    Point::zeros(),
-                    Point::zeros(),
-                ))
-            }),
-            glitches: vec![],
-        },
+        case(
+            "30 fps, 600 frames",
+            (0.01, 0.03),
+            (0..600).map(|k| k as f64 / 30.0).collect(),
+            actuated(|s, t| -0.04 * rise(t, 5.0) * (1.0 - 0.4 * s / L)),
+        ),
     ]
 }
 

@@ -23,6 +23,7 @@ pub mod constraints;
 mod family;
 pub mod jacobian;
 mod qp;
+mod search;
 pub mod smoothing;
 pub mod track;
 

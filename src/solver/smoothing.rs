@@ -33,6 +33,7 @@
 use crate::kinematics::Point;
 
 use super::banded::SymBanded;
+use super::search;
 
 /// Probability that a frame of pure Gaussian noise is flagged as an outlier.
 pub const OUTLIER_PROBABILITY: f64 = 1e-6;
@@ -173,36 +174,12 @@ fn fit(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], lambda: f64) -> Opt
     })
 }
 
-/// GCV's λ: a coarse scan over decades, then golden-section refinement in
-/// log λ around the best grid point.
+/// GCV's λ: a scan over decades from 10⁻⁶ to 10¹⁰, then golden-section
+/// refinement in log λ around the best of them.
 fn best_lambda(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64]) -> f64 {
     let score =
         |log_l: f64| fit(penalty, w, x, y, 10f64.powf(log_l)).map_or(f64::INFINITY, |f| f.gcv());
-    let grid: Vec<f64> = (-6..=10).map(f64::from).collect();
-    let scores: Vec<f64> = grid.iter().map(|&g| score(g)).collect();
-    let best = (0..grid.len())
-        .min_by(|&a, &b| scores[a].total_cmp(&scores[b]))
-        .unwrap_or(0);
-    let (mut lo, mut hi) = (grid[best] - 1.0, grid[best] + 1.0);
-    let g = 0.5 * (5f64.sqrt() - 1.0);
-    let (mut c, mut d) = (hi - g * (hi - lo), lo + g * (hi - lo));
-    let (mut fc, mut fd) = (score(c), score(d));
-    while hi - lo > 0.05 {
-        if fc < fd {
-            hi = d;
-            d = c;
-            fd = fc;
-            c = hi - g * (hi - lo);
-            fc = score(c);
-        } else {
-            lo = c;
-            c = d;
-            fc = fd;
-            d = lo + g * (hi - lo);
-            fd = score(d);
-        }
-    }
-    10f64.powf(0.5 * (lo + hi))
+    10f64.powf(search::maximise(-6.0, 10.0, 16, 0.05, |x| -score(x)))
 }
 
 /// Whether frame `k` is farther than `threshold` (scaled by the prediction's

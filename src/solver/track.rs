@@ -75,6 +75,7 @@ use serde::{Deserialize, Serialize};
 use super::banded::{Factor, SymBanded};
 use super::constraints::{self, BendDirection, FrameConstraints};
 use super::qp::{self, Cone, Outcome};
+use super::search;
 use super::smoothing::{self, TipSmoothing};
 use super::{FrameFit, FrameSolution, FrameStatus, Method, Progress, SolveOptions, TrackSolution};
 use crate::error::InputError;
@@ -375,14 +376,29 @@ impl ProfileFamily {
     /// The tip and `∂tip/∂q` (2 rows, `parameters()` columns, row-major
     /// into `jac`).
     pub fn tip_and_jacobian(&self, q: &[f64], jac: &mut [f64]) -> Point {
+        self.walk(q, jac, |_, _| {})
+    }
+
+    /// The joints' positions and their Jacobians `∂p_j/∂q` (2 × m each).
+    fn joints_and_jacobians(&self, q: &[f64]) -> Vec<(Point, Vec<f64>)> {
+        let mut jac = vec![0.0; 2 * self.parameters()];
+        let mut out = Vec::with_capacity(self.lengths.len() + 1);
+        out.push((Point::zeros(), jac.clone()));
+        self.walk(q, &mut jac, |p, j| out.push((p, j.to_vec())));
+        out
+    }
+
+    /// Walks the chain from the clamp, calling `each(joint, ∂joint/∂q)`
+    /// after every link; returns the tip, whose Jacobian is left in `jac`.
+    #[inline]
+    fn walk(&self, q: &[f64], jac: &mut [f64], mut each: impl FnMut(Point, &[f64])) -> Point {
         let m = self.parameters();
         jac[..2 * m].iter_mut().for_each(|v| *v = 0.0);
-        let (mut x, mut y) = (0.0, 0.0);
+        let mut p = Point::zeros();
         for (l, g) in self.lengths.iter().zip(&self.integrals) {
             let f = self.shape_factor(g, q);
             let (s, c) = (NEUTRAL_ANGLE + q[0] * f).sin_cos();
-            x += l * c;
-            y += l * s;
+            p += *l * Point::new(c, s);
             let (dx, dy) = (-l * s, l * c);
             jac[0] += dx * f;
             jac[m] += dy * f;
@@ -390,30 +406,9 @@ impl ProfileFamily {
                 jac[j] += dx * q[0] * g[j];
                 jac[m + j] += dy * q[0] * g[j];
             }
+            each(p, &jac[..2 * m]);
         }
-        Point::new(x, y)
-    }
-
-    /// The joints' positions and their Jacobians `∂p_j/∂q` (2 × m each).
-    fn joints_and_jacobians(&self, q: &[f64]) -> Vec<(Point, Vec<f64>)> {
-        let m = self.parameters();
-        let mut p = Point::zeros();
-        let mut jac = vec![0.0; 2 * m];
-        let mut out = Vec::with_capacity(self.lengths.len() + 1);
-        out.push((p, jac.clone()));
-        for (l, g) in self.lengths.iter().zip(&self.integrals) {
-            let f = self.shape_factor(g, q);
-            let (s, c) = (NEUTRAL_ANGLE + q[0] * f).sin_cos();
-            p += *l * Point::new(c, s);
-            jac[0] += -l * s * f;
-            jac[m] += l * c * f;
-            for j in 1..m {
-                jac[j] += -l * s * q[0] * g[j];
-                jac[m + j] += l * c * q[0] * g[j];
-            }
-            out.push((p, jac.clone()));
-        }
-        out
+        p
     }
 }
 
@@ -705,52 +700,29 @@ impl<'a> Problem<'a> {
             start.shape.log10(),
         ];
         let m = self.m();
+        // Maximise the evidence over one hyperparameter (in log10) within
+        // `span` decades of where it started.
+        let along = |s: &mut Smoothing,
+                     centre: f64,
+                     span: (f64, f64),
+                     field: fn(&mut Smoothing) -> &mut f64| {
+            let value = search::maximise(centre - span.0, centre + span.1, 6, 0.1, |x| {
+                let mut trial = *s;
+                *field(&mut trial) = 10f64.powf(x);
+                self.log_evidence(&lin, u, trial)
+            });
+            *field(s) = 10f64.powf(value);
+        };
+        let lo = sigma_floor.log10();
         for _ in 0..2 {
-            s.amplitude = 10f64.powf(golden_max(centre[0] - 5.0, centre[0] + 5.0, |x| {
-                self.log_evidence(
-                    &lin,
-                    u,
-                    Smoothing {
-                        amplitude: 10f64.powf(x),
-                        ..s
-                    },
-                )
-            }));
+            along(&mut s, centre[0], (5.0, 5.0), |s| &mut s.amplitude);
             if m > 1 {
-                s.profile = 10f64.powf(golden_max(centre[1] - 6.0, centre[1] + 6.0, |x| {
-                    self.log_evidence(
-                        &lin,
-                        u,
-                        Smoothing {
-                            profile: 10f64.powf(x),
-                            ..s
-                        },
-                    )
-                }));
+                along(&mut s, centre[1], (6.0, 6.0), |s| &mut s.profile);
             }
             if m > 2 {
-                s.shape = 10f64.powf(golden_max(centre[2] - 6.0, centre[2] + 6.0, |x| {
-                    self.log_evidence(
-                        &lin,
-                        u,
-                        Smoothing {
-                            shape: 10f64.powf(x),
-                            ..s
-                        },
-                    )
-                }));
+                along(&mut s, centre[2], (6.0, 6.0), |s| &mut s.shape);
             }
-            let lo = sigma_floor.log10();
-            s.sigma_mm = 10f64.powf(golden_max(lo, lo + 4.0, |x| {
-                self.log_evidence(
-                    &lin,
-                    u,
-                    Smoothing {
-                        sigma_mm: 10f64.powf(x),
-                        ..s
-                    },
-                )
-            }));
+            along(&mut s, lo, (0.0, 4.0), |s| &mut s.sigma_mm);
         }
         s
     }
@@ -768,45 +740,6 @@ impl<'a> Problem<'a> {
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
-}
-
-/// Maximises a unimodal-enough `f` on `[lo, hi]` to 0.1 in the argument:
-/// a coarse scan picks the bracket, golden sections refine it.
-fn golden_max(lo: f64, hi: f64, mut f: impl FnMut(f64) -> f64) -> f64 {
-    let steps = 6;
-    let grid: Vec<f64> = (0..=steps)
-        .map(|i| lo + (hi - lo) * i as f64 / steps as f64)
-        .collect();
-    let values: Vec<f64> = grid.iter().map(|&x| f(x)).collect();
-    let best = (0..grid.len())
-        .max_by(|&a, &b| values[a].total_cmp(&values[b]))
-        .unwrap_or(0);
-    let width = (hi - lo) / steps as f64;
-    let (mut a, mut b) = (grid[best] - width, grid[best] + width);
-    let g = 0.5 * (5f64.sqrt() - 1.0);
-    let (mut c, mut d) = (b - g * (b - a), a + g * (b - a));
-    let (mut fc, mut fd) = (f(c), f(d));
-    while b - a > 0.1 {
-        if fc > fd {
-            b = d;
-            d = c;
-            fd = fc;
-            c = b - g * (b - a);
-            fc = f(c);
-        } else {
-            a = c;
-            c = d;
-            fc = fd;
-            d = a + g * (b - a);
-            fd = f(d);
-        }
-    }
-    let mid = 0.5 * (a + b);
-    if values[best] > f(mid) {
-        grid[best]
-    } else {
-        mid
-    }
 }
 
 /// Where a fit is, for progress reports: `(done, total)` in passes.
