@@ -101,7 +101,7 @@ fn cases() -> Vec<Case> {
         ),
         case(
             "tip load",
-            (0.07, 0.10),
+            (0.03, 0.03),
             grid(2.0, 30.0),
             Box::new(|t| {
                 let f = 0.0075 * rise(t, 5.0);
@@ -110,7 +110,7 @@ fn cases() -> Vec<Case> {
         ),
         case(
             "gravity",
-            (0.035, 0.06),
+            (0.025, 0.06),
             grid(2.0, 30.0),
             Box::new(|t| {
                 let a = rise(t, 6.0);

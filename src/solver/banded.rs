@@ -153,7 +153,9 @@ impl Factor {
         x
     }
 
-    /// `log det A = Σ log d_i`.
+    /// `log det A = Σ log d_i` (for the Laplace evidence the tests check
+    /// the fits against).
+    #[cfg(test)]
     pub(crate) fn log_det(&self) -> f64 {
         (0..self.n).map(|i| self.band[self.at(i, i)].ln()).sum()
     }

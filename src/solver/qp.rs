@@ -16,6 +16,8 @@ pub(crate) enum Cone {
     Inequalities(usize),
     /// `‖(s_1..s_{k-1})‖ ≤ s_0` with `s = rhs − rows · x`, over `k` rows.
     SecondOrder(usize),
+    /// `rows · x = rhs` for this many rows.
+    Equalities(usize),
 }
 
 /// What came of a subproblem.
@@ -64,6 +66,8 @@ pub(crate) fn solve(
             Cone::Inequalities(0) => None,
             Cone::Inequalities(m) => Some(SupportedConeT::NonnegativeConeT(m)),
             Cone::SecondOrder(k) => Some(SupportedConeT::SecondOrderConeT(k)),
+            Cone::Equalities(0) => None,
+            Cone::Equalities(m) => Some(SupportedConeT::ZeroConeT(m)),
         })
         .collect();
     let settings = DefaultSettings {

@@ -29,34 +29,41 @@
 //!
 //! ```text
 //! ½ Σ_k w_k ‖z_k − tip(α_k, b_k)‖² / σ²
-//!   + ½ λ_α Σ_m c_m (D²α)_m² + ½ λ_b Σ_m c_m ‖(D²b)_m‖² + ½ ε Σ_k ‖b_k‖²
+//!   + ½ λ_α Σ_m c_m (D²α)_m²                 amplitude: cubic-spline prior
+//!   + ½ λ_b Σ_m ‖b_{m+1} − b_m‖² / h_m        profile: random walk (drift)
+//!   + ½ λ_s Σ_k Σ_{j≥2} b_kj² + ½ Σ_k ‖b_k‖²   beyond-linear shrinkage, unit scale
 //! ```
 //!
 //! `D²` is the second divided difference over (any) time steps and `c_m` the
-//! time it covers, so both priors are discrete cubic-spline priors: the
-//! amplitude moves smoothly, the profile drifts smoothly (linear drift is
-//! free); `ε` (tiny) only defines the profile of a track that never bends.
-//! The unknowns couple neighbouring frames only, so Gauss-Newton's normal
-//! equations are banded (half-bandwidth `2 (p + 1)`): every solve is
-//! `O(frames)`, no `frames × frames` matrix exists.
+//! time it covers: the amplitude moves smoothly; the profile is shared by
+//! the track and drifts only as far as the data demand; the quadratic term
+//! is kept only where the track supports it; and the unit prior on `b` is
+//! the scale the monotone-deflection constraint allows (see
+//! `PROFILE_RIDGE`). The unknowns couple neighbouring frames only, so
+//! Gauss-Newton's normal equations are banded (half-bandwidth `2 (p + 1)`):
+//! every solve is `O(frames)`, no `frames × frames` matrix exists.
 //!
 //! # Choosing the prior's strength from the data
 //!
-//! `σ` is the smoothing spline's noise estimate ([`super::smoothing`]) or the
-//! user's. `λ_α` and `λ_b` maximise the **marginal likelihood** of the
-//! tips (Laplace approximation at the MAP, the improper part of the priors
-//! handled as in REML):
+//! `λ_α`, `λ_b`, `λ_s` and the fit's `σ` (never below the tip smoother's
+//! noise estimate, [`super::smoothing`], or the user's) maximise the
+//! **marginal likelihood** of the tips, in its Laplace approximation at the
+//! MAP (the improper amplitude prior handled as in REML):
 //!
 //! ```text
-//! log p(z | λ) ≈ −Φ(û) − ½ log det H(û) + ½ r_α log λ_α + ½ r_b log λ_b
+//! log p(z | λ) ≈ −Φ(û) − ½ log det H(û) + ½ log det⁺ P(λ) − n_data log σ
 //! ```
 //!
-//! with `H` the Gauss-Newton matrix and `r` the priors' ranks, searched by
-//! golden sections in log λ, one coordinate at a time, on the linearised
-//! model (each evaluation is one banded factorisation). The priors are
-//! stated per unit of time, so their strength does not depend on the
-//! sampling: on a long track it is chosen on an evenly decimated copy of at
-//! most [`SELECTION_FRAMES`] frames and then used for the whole.
+//! with `H` the Gauss-Newton matrix and `P` the prior precision. Its
+//! stationary point is found by MacKay's fixed point (`λ ← γ / uᵀQu`, `γ`
+//! the number of parameters that prior still determines), alternated with
+//! Gauss-Newton steps and accelerated by Aitken extrapolation: each round is
+//! one banded factorisation and the band of its inverse, no grid over λ.
+//! The priors are stated per unit of time, so their strength does not
+//! depend on the sampling: on a long track it is chosen on an evenly
+//! decimated copy of at most [`SELECTION_FRAMES`] frames and then used for
+//! the whole. A unit test checks that the fixed point is a maximum of the
+//! Laplace evidence.
 //!
 //! # Outliers and uncertainty
 //!
@@ -75,7 +82,6 @@ use serde::{Deserialize, Serialize};
 use super::banded::{Factor, SymBanded};
 use super::constraints::{self, BendDirection, FrameConstraints};
 use super::qp::{self, Cone, Outcome};
-use super::search;
 use super::smoothing::{self, TipSmoothing};
 use super::{FrameFit, FrameSolution, FrameStatus, Method, Progress, SolveOptions, TrackSolution};
 use crate::error::InputError;
@@ -240,7 +246,13 @@ pub(crate) fn solve(
         let set = FrameConstraints::for_frame(chain, c, sign, previous, user_rows.as_ref());
         let mut angles = f.angles.clone();
         if set.violation(&angles) > 1e-12 {
-            if let Some(a) = nearest_admissible(&angles, &set) {
+            // On a noise-free track the tip stays a hard condition.
+            let onto = if fit.noise_free && !f.outlier {
+                nearest_admissible_at(chain, &angles, &set, z[k])
+            } else {
+                None
+            };
+            if let Some(a) = onto.or_else(|| nearest_admissible(&angles, &set)) {
                 angles = a;
                 projected += 1;
             }
@@ -288,6 +300,62 @@ pub(crate) fn solve(
     }
 }
 
+/// The admissible shape nearest `angles` whose tip is `target`: SQP, each
+/// step the QP `min ½‖θ − angles‖²` under the constraints and the tip
+/// condition linearised at the current shape. `None` when no admissible
+/// shape reaches the tip (or the steps do not converge).
+fn nearest_admissible_at(
+    chain: &Chain,
+    angles: &[f64],
+    set: &FrameConstraints,
+    target: Point,
+) -> Option<Vec<f64>> {
+    let n = angles.len();
+    let p = DMatrix::identity(n, n);
+    let q: Vec<f64> = angles.iter().map(|a| -a).collect();
+    let (rows, rhs) = set.as_rows();
+    let tolerance = 1e-12 * chain.length_mm();
+    let mut theta = angles.to_vec();
+    let mut jac = DMatrix::zeros(2, n);
+    for _ in 0..20 {
+        let tip = chain.tip_and_jacobian_into(&theta, &mut jac);
+        let r = target - tip;
+        if r.norm() <= tolerance && set.violation(&theta) <= 1e-9 {
+            return Some(theta);
+        }
+        // dᵀ J θ_new = dᵀ (J θ + r) along each direction d the tip can move
+        // in to first order (at the straight chain only sideways).
+        let mut all_rows = rows.clone();
+        let mut all_rhs = rhs.clone();
+        let jjt = nalgebra::Matrix2::from_fn(|a, b| jac.row(a).dot(&jac.row(b)));
+        let eigen = jjt.symmetric_eigen();
+        let largest = eigen.eigenvalues.max();
+        let mut equalities = 0;
+        for (value, d) in eigen
+            .eigenvalues
+            .iter()
+            .zip(eigen.eigenvectors.column_iter())
+        {
+            if *value <= 1e-8 * largest {
+                continue;
+            }
+            let row: Vec<f64> = (0..n)
+                .map(|i| d[0] * jac[(0, i)] + d[1] * jac[(1, i)])
+                .collect();
+            let lhs: f64 = row.iter().zip(&theta).map(|(a, b)| a * b).sum();
+            all_rows.push(row);
+            all_rhs.push(lhs + d[0] * r.x + d[1] * r.y);
+            equalities += 1;
+        }
+        let cones = [Cone::Inequalities(rows.len()), Cone::Equalities(equalities)];
+        match qp::solve(&p, &q, &all_rows, &all_rhs, &cones) {
+            Outcome::Solved { x, .. } => theta = x,
+            _ => return None,
+        }
+    }
+    None
+}
+
 /// The admissible shape nearest `angles` (least squares in θ): one convex
 /// QP. `None` if the solver fails (the fitted shape is kept then).
 fn nearest_admissible(angles: &[f64], set: &FrameConstraints) -> Option<Vec<f64>> {
@@ -317,6 +385,16 @@ pub const MAX_PROFILE_TERMS: usize = 4;
 /// where the actuator does not bend, and keeps `α → 0, b → ∞` (a zero-mean
 /// curvature reached through a vanishing amplitude) out of reach.
 const PROFILE_RIDGE: f64 = 1.0;
+
+/// The largest prior weight: a component this stiff does not move (a
+/// profile drift of 10⁻⁵ per step already costs as much as a misfit of
+/// one σ), and the banded factorisations stay well conditioned.
+const MAX_WEIGHT: f64 = 1e10;
+
+/// Gauss-Newton iterations towards the MAP of the starting weights before
+/// the weights are first updated (enough for the profile to leave the
+/// straight start; the rounds after converge shapes and weights together).
+const START_ITERATIONS: u32 = 8;
 
 /// Gauss-Newton iterations at most per fit.
 const MAX_ITERATIONS: u32 = 60;
@@ -373,18 +451,41 @@ impl ProfileFamily {
         f
     }
 
+    /// The tip of parameters `q`.
+    pub fn tip(&self, q: &[f64]) -> Point {
+        let mut p = Point::zeros();
+        for (l, g) in self.lengths.iter().zip(&self.integrals) {
+            let (s, c) = (NEUTRAL_ANGLE + q[0] * self.shape_factor(g, q)).sin_cos();
+            p += *l * Point::new(c, s);
+        }
+        p
+    }
+
     /// The tip and `∂tip/∂q` (2 rows, `parameters()` columns, row-major
     /// into `jac`).
     pub fn tip_and_jacobian(&self, q: &[f64], jac: &mut [f64]) -> Point {
         self.walk(q, jac, |_, _| {})
     }
 
-    /// The joints' positions and their Jacobians `∂p_j/∂q` (2 × m each).
-    fn joints_and_jacobians(&self, q: &[f64]) -> Vec<(Point, Vec<f64>)> {
-        let mut jac = vec![0.0; 2 * self.parameters()];
+    /// The standard deviation of each joint's x and y (n + 1 joints) when
+    /// `q` has covariance `cov` (m × m, row-major), to first order.
+    fn joint_sds(&self, q: &[f64], cov: &[f64]) -> Vec<Point> {
+        let m = self.parameters();
+        let mut jac = vec![0.0; 2 * m];
         let mut out = Vec::with_capacity(self.lengths.len() + 1);
-        out.push((Point::zeros(), jac.clone()));
-        self.walk(q, &mut jac, |p, j| out.push((p, j.to_vec())));
+        out.push(Point::zeros());
+        let variance = |row: &[f64]| {
+            let mut v = 0.0;
+            for a in 0..m {
+                for b in 0..m {
+                    v += row[a] * cov[a * m + b] * row[b];
+                }
+            }
+            v.max(0.0).sqrt()
+        };
+        self.walk(q, &mut jac, |_, j| {
+            out.push(Point::new(variance(&j[..m]), variance(&j[m..])));
+        });
         out
     }
 
@@ -431,7 +532,8 @@ pub struct Smoothing {
     /// `λ_α`: of the amplitude's curvature in time (time in units of the
     /// track's median step).
     pub amplitude: f64,
-    /// `λ_b`: of the profile's drift in time.
+    /// `λ_b`: of the profile's drift in time (a random walk: any change
+    /// costs).
     pub profile: f64,
     /// `λ_s`: of the profile's terms beyond the linear one (shrinks the
     /// curvature towards a linear one unless the track says otherwise).
@@ -469,6 +571,9 @@ pub struct TrackFit {
     pub iterations: u32,
     /// Profile terms `p`.
     pub profile_terms: usize,
+    /// Whether the track was taken as noise-free (its shapes then meet
+    /// their tips exactly).
+    pub noise_free: bool,
 }
 
 /// The problem on one time grid.
@@ -547,13 +652,10 @@ impl<'a> Problem<'a> {
 
     fn misfit(&self, u: &[f64]) -> f64 {
         let m = self.m();
-        let mut jac = vec![0.0; 2 * m];
         (0..self.frames())
             .filter(|&k| self.w[k] > 0.0)
             .map(|k| {
-                let tip = self
-                    .family
-                    .tip_and_jacobian(&u[k * m..(k + 1) * m], &mut jac);
+                let tip = self.family.tip(&u[k * m..(k + 1) * m]);
                 0.5 * self.w[k] * (self.z[k] - tip).norm_squared()
             })
             .sum()
@@ -601,65 +703,75 @@ impl<'a> Problem<'a> {
     }
 
     /// Gauss-Newton (Levenberg-Marquardt damped) to convergence at fixed
-    /// hyperparameters; `Err` when `stop` says so.
+    /// hyperparameters, at most `max_iterations` steps; `Err` when `stop`
+    /// says so.
     fn converge(
         &self,
         u: &mut [f64],
         s: Smoothing,
+        max_iterations: u32,
         mut stop: impl FnMut() -> ControlFlow<()>,
     ) -> Result<u32, ()> {
         let prior = self.prior(s);
-        let mut phi = self.objective(u, &prior);
         let mut damping = 1e-9;
-        for it in 0..MAX_ITERATIONS {
+        // The objective at σ = 1 is σ² times the negative log posterior; a
+        // step that gains less than 10⁻⁶ of the latter changes nothing a
+        // lab could see.
+        let negligible = 1e-6 * s.sigma_mm * s.sigma_mm;
+        for it in 0..max_iterations {
             if stop().is_break() {
                 return Err(());
             }
             let lin = self.linearise(u);
-            let pu = prior.mul(u);
-            let grad: Vec<f64> = lin.grad.iter().zip(&pu).map(|(a, b)| a + b).collect();
-            let mut h = lin.data;
-            h.add_scaled(&prior, 1.0);
-            loop {
-                let mut damped = h.clone();
-                for i in 0..damped.dim() {
-                    let d = damped.get(i, i);
-                    damped.add(i, i, damping * d.max(1e-300));
-                }
-                let Some(f) = damped.factor() else {
-                    damping *= 10.0;
-                    if damping > 1e12 {
-                        return Ok(it);
-                    }
-                    continue;
-                };
-                let step: Vec<f64> = f.solve(&grad).iter().map(|v| -v).collect();
-                let predicted = -0.5 * dot(&grad, &step);
-                let trial: Vec<f64> = u.iter().zip(&step).map(|(a, b)| a + b).collect();
-                let phi_trial = self.objective(&trial, &prior);
-                if phi_trial <= phi {
-                    u.copy_from_slice(&trial);
-                    let gain = phi - phi_trial;
-                    phi = phi_trial;
-                    damping = (damping * 0.1).max(1e-12);
-                    let small = step.iter().fold(0.0_f64, |a, b| a.max(b.abs())) < 1e-12;
-                    if small
-                        || (gain <= 1e-10 * phi.max(1e-300) && predicted <= 1e-9 * phi.max(1e-300))
-                    {
-                        return Ok(it + 1);
-                    }
-                    break;
-                }
-                damping *= 10.0;
-                if damping > 1e12 {
-                    return Ok(it + 1);
-                }
+            match self.step(u, &lin, &prior, &mut damping) {
+                Some(predicted) if predicted > negligible => {}
+                _ => return Ok(it + 1),
             }
         }
-        Ok(MAX_ITERATIONS)
+        Ok(max_iterations)
     }
 
-    /// Laplace log evidence of `s` on the model linearised at `u`.
+    /// One damped Gauss-Newton step from `u`, linearised there as `lin`:
+    /// the damping grows until the objective falls. Returns the decrease
+    /// the model predicted, or `None` when no step lowers the objective.
+    fn step(
+        &self,
+        u: &mut [f64],
+        lin: &Linear,
+        prior: &SymBanded,
+        damping: &mut f64,
+    ) -> Option<f64> {
+        let pu = prior.mul(u);
+        let phi = lin.misfit + 0.5 * dot(u, &pu);
+        let grad: Vec<f64> = lin.grad.iter().zip(&pu).map(|(a, b)| a + b).collect();
+        let mut h = lin.data.clone();
+        h.add_scaled(prior, 1.0);
+        loop {
+            let mut damped = h.clone();
+            for i in 0..damped.dim() {
+                let d = damped.get(i, i);
+                damped.add(i, i, *damping * d.max(1e-300));
+            }
+            if let Some(f) = damped.factor() {
+                let step: Vec<f64> = f.solve(&grad).iter().map(|v| -v).collect();
+                let trial: Vec<f64> = u.iter().zip(&step).map(|(a, b)| a + b).collect();
+                if self.objective(&trial, prior) <= phi {
+                    u.copy_from_slice(&trial);
+                    *damping = (*damping * 0.1).max(1e-12);
+                    let small = step.iter().fold(0.0_f64, |a, b| a.max(b.abs())) < 1e-12;
+                    return Some(if small { 0.0 } else { -0.5 * dot(&grad, &step) });
+                }
+            }
+            *damping *= 10.0;
+            if *damping > 1e12 {
+                return None;
+            }
+        }
+    }
+
+    /// Laplace log evidence of `s` on the model linearised at `u` (what
+    /// [`Self::evidence_step`] makes stationary; the tests check that).
+    #[cfg(test)]
     fn log_evidence(&self, lin: &Linear, u: &[f64], s: Smoothing) -> f64 {
         let prior = self.prior(s);
         let pu = prior.mul(u);
@@ -688,43 +800,180 @@ impl<'a> Problem<'a> {
         -phi - 0.5 * log_det_h + 0.5 * log_det_prior - self.used() * 2.0 * s.sigma_mm.ln()
     }
 
-    /// The hyperparameters of largest evidence near `start`: golden
-    /// sections in log space, one coordinate at a time, twice. σ stays at
-    /// or above `sigma_floor` (the tips' own noise).
-    fn select(&self, u: &[f64], start: Smoothing, sigma_floor: f64) -> Smoothing {
-        let lin = self.linearise(u);
-        let mut s = start;
-        let centre = [
-            start.amplitude.log10(),
-            start.profile.log10(),
-            start.shape.log10(),
-        ];
+    /// One step of MacKay's evidence fixed point at `u` (the MAP for `s`):
+    /// each prior weight becomes `λ ← γ / (uᵀ Q u)`, with `γ` the number of
+    /// parameters that weight's prior still determines,
+    /// `γ = tr(P_c⁻¹ λ Q) − tr(H⁻¹ λ Q)`, and the noise
+    /// `σ² ← Σ w ‖r‖² / (n_data − (N − tr(H⁻¹ P)))`, never below
+    /// `sigma_floor²`. Its fixed point is where the Laplace evidence is
+    /// stationary in every weight (the derivative of `log_evidence` is
+    /// zero), so no grid over λ is needed: one banded factorisation and the
+    /// band of its inverse per step.
+    fn evidence_step(
+        &self,
+        lin: &Linear,
+        u: &[f64],
+        s: Smoothing,
+        sigma_floor: f64,
+    ) -> Option<Smoothing> {
         let m = self.m();
-        // Maximise the evidence over one hyperparameter (in log10) within
-        // `span` decades of where it started.
-        let along = |s: &mut Smoothing,
-                     centre: f64,
-                     span: (f64, f64),
-                     field: fn(&mut Smoothing) -> &mut f64| {
-            let value = search::maximise(centre - span.0, centre + span.1, 6, 0.1, |x| {
-                let mut trial = *s;
-                *field(&mut trial) = 10f64.powf(x);
-                self.log_evidence(&lin, u, trial)
-            });
-            *field(s) = 10f64.powf(value);
+        let n = self.frames();
+        let prior = self.prior(s);
+        let mut h = lin.data.clone();
+        h.add_scaled(&prior, 1.0);
+        // H (at σ = 1 scaling) and its inverse band: H_true⁻¹ = σ² H⁻¹.
+        let inverse = h.factor()?.inverse_band();
+        let var = s.sigma_mm * s.sigma_mm;
+        // tr(H_true⁻¹ λ Q) for structure `q` on component `c`.
+        let trace_h = |c: usize, q: &SymBanded, lambda: f64| {
+            let mut t = 0.0;
+            for k in 0..n {
+                for l in k.saturating_sub(2)..=k {
+                    let v = q.get(k, l);
+                    if v != 0.0 {
+                        let f = if k == l { 1.0 } else { 2.0 };
+                        t += f * v * inverse.get(k * m + c, l * m + c);
+                    }
+                }
+            }
+            var * lambda * t
         };
-        let lo = sigma_floor.log10();
-        for _ in 0..2 {
-            along(&mut s, centre[0], (5.0, 5.0), |s| &mut s.amplitude);
-            if m > 1 {
-                along(&mut s, centre[1], (6.0, 6.0), |s| &mut s.profile);
+        let quad = |c: usize, q: &SymBanded| {
+            let uc: Vec<f64> = (0..n).map(|k| u[k * m + c]).collect();
+            dot(&uc, &q.mul(&uc))
+        };
+        let mut next = s;
+        // The amplitude: its prior is the curvature penalty alone (rank n − 2).
+        let gamma = (n as f64 - 2.0) - trace_h(0, &self.curvature, s.amplitude);
+        next.amplitude = gamma.max(1e-3) / quad(0, &self.curvature).max(1e-300);
+        // The profile: drift weight shared by the components, and the
+        // shrinkage of the terms beyond the linear one.
+        let identity = {
+            let mut i = SymBanded::zeros(n, 2);
+            for k in 0..n {
+                i.add(k, k, 1.0);
             }
-            if m > 2 {
-                along(&mut s, centre[2], (6.0, 6.0), |s| &mut s.shape);
+            i
+        };
+        let (mut gamma_b, mut quad_b, mut gamma_s, mut quad_s) = (0.0, 0.0, 0.0, 0.0);
+        for c in 1..m {
+            let own = self.component_prior(c, s).factor()?.inverse_band();
+            let within = |q: &SymBanded, lambda: f64| {
+                let mut t = 0.0;
+                for k in 0..n {
+                    for l in k.saturating_sub(2)..=k {
+                        let f = if k == l { 1.0 } else { 2.0 };
+                        t += f * q.get(k, l) * own.get(k, l);
+                    }
+                }
+                lambda * t
+            };
+            gamma_b += within(&self.drift, s.profile) - trace_h(c, &self.drift, s.profile);
+            quad_b += quad(c, &self.drift);
+            if c >= 2 {
+                gamma_s += within(&identity, s.shape) - trace_h(c, &identity, s.shape);
+                quad_s += quad(c, &identity);
             }
-            along(&mut s, lo, (0.0, 4.0), |s| &mut s.sigma_mm);
         }
-        s
+        // A prior that already fixes all but a tenth of a parameter would
+        // grow by a few per cent a step without changing the fit: take it
+        // to its limit at once (a constant profile, a linear one).
+        let limit = |gamma: f64, quad: f64| {
+            if gamma < 0.1 {
+                MAX_WEIGHT
+            } else {
+                gamma / quad.max(1e-300)
+            }
+        };
+        if m > 1 {
+            next.profile = limit(gamma_b, quad_b);
+        }
+        if m > 2 {
+            next.shape = limit(gamma_s, quad_s);
+        }
+        // The noise: the data determine N − tr(H⁻¹ P) parameters.
+        let mut trace_hp = 0.0;
+        for i in 0..n * m {
+            for j in i.saturating_sub(2 * m)..=i {
+                let f = if i == j { 1.0 } else { 2.0 };
+                trace_hp += f * inverse.get(i, j) * prior.get(i, j);
+            }
+        }
+        let used = (n * m) as f64 - trace_hp;
+        let data = 2.0 * self.used();
+        let sigma2 = 2.0 * lin.misfit / (data - used).max(1.0);
+        next.sigma_mm = sigma2.sqrt().max(sigma_floor);
+        // Keep every weight within a range the factorisations can hold.
+        for v in [&mut next.amplitude, &mut next.profile, &mut next.shape] {
+            *v = v.clamp(1e-12, MAX_WEIGHT);
+        }
+        Some(next)
+    }
+
+    /// Alternates Gauss-Newton and [`Self::evidence_step`] until the
+    /// weights settle (to 5 % in each, or `rounds` steps).
+    fn fit_hyper(
+        &self,
+        u: &mut [f64],
+        mut s: Smoothing,
+        sigma_floor: f64,
+        rounds: usize,
+    ) -> (Smoothing, u32) {
+        // From the MAP of the starting weights: the weights' first update
+        // must see shapes fitted to the data, not the start's straight
+        // profile (which every profile prior would explain perfectly).
+        let mut iterations = self
+            .converge(u, s, START_ITERATIONS, || ControlFlow::Continue(()))
+            .unwrap_or(0);
+        let mut damping = 1e-9;
+        // The fixed point converges geometrically, slowly where a weight is
+        // large; each weight's steps in log space are extrapolated to the
+        // limit of their geometric series when two in a row shrink the
+        // same way (Aitken's Δ²).
+        let mut previous: Option<[f64; 4]> = None;
+        for round in 0..rounds {
+            // One linearisation a round serves the weights' update and
+            // then one Gauss-Newton step: shapes and weights converge
+            // together.
+            let lin = self.linearise(u);
+            let Some(mut next) = self.evidence_step(&lin, u, s, sigma_floor) else {
+                return (s, iterations);
+            };
+            let steps = [
+                (next.amplitude / s.amplitude).ln(),
+                (next.profile / s.profile).ln(),
+                (next.shape / s.shape).ln(),
+                (next.sigma_mm / s.sigma_mm).ln(),
+            ];
+            let settled = steps.iter().all(|d| d.abs() < 0.05);
+            if let Some(before) = previous.take() {
+                let fields: [&mut f64; 4] = [
+                    &mut next.amplitude,
+                    &mut next.profile,
+                    &mut next.shape,
+                    &mut next.sigma_mm,
+                ];
+                for ((value, d), b) in fields.into_iter().zip(steps).zip(before) {
+                    let ratio = d / b;
+                    if ratio > 0.0 && ratio < 0.95 {
+                        *value *= (d * ratio / (1.0 - ratio)).clamp(-5.0, 5.0).exp();
+                    }
+                }
+                next.sigma_mm = next.sigma_mm.max(sigma_floor);
+                for v in [&mut next.amplitude, &mut next.profile, &mut next.shape] {
+                    *v = v.clamp(1e-12, MAX_WEIGHT);
+                }
+            } else {
+                previous = Some(steps);
+            }
+            s = next;
+            let moved = self.step(u, &lin, &self.prior(s), &mut damping);
+            iterations += 1;
+            if round > 0 && settled && moved.is_none_or(|p| p <= 1e-6 * s.sigma_mm * s.sigma_mm) {
+                break;
+            }
+        }
+        (s, iterations)
     }
 
     /// The Gauss-Newton matrix at `u` (for `σ`), factored.
@@ -811,10 +1060,9 @@ pub fn fit_track(
         .flat_map(|&k| u[k * m..(k + 1) * m].to_vec())
         .collect();
     for _ in 0..2 {
-        iterations += sub
-            .converge(&mut us, s, || ControlFlow::Continue(()))
-            .ok()?;
-        s = sub.select(&us, s, tips.sigma_mm);
+        let (next, used) = sub.fit_hyper(&mut us, s, tips.sigma_mm, 50);
+        s = next;
+        iterations += used;
         pass += 1;
         if progress(pass).is_break() {
             return None;
@@ -841,20 +1089,24 @@ pub fn fit_track(
         problem = Problem::new(&family, &times, z.to_vec(), weights);
         &problem
     };
-    iterations += problem.converge(&mut u, s, || progress(pass)).ok()?;
+    iterations += problem
+        .converge(&mut u, s, MAX_ITERATIONS, || progress(pass))
+        .ok()?;
     pass += 1;
     if progress(pass).is_break() {
         return None;
     }
 
-    // Posterior covariance blocks.
     let inverse = problem.hessian_factor(&u, s).map(|f| f.inverse_band());
-    let covariance = |k: usize| {
-        DMatrix::from_fn(m, m, |a, b| {
-            inverse
-                .as_ref()
-                .map_or(0.0, |i| i.get(k * m + a, k * m + b))
-        })
+    // Posterior covariance blocks.
+    let covariance = |k: usize| -> Vec<f64> {
+        (0..m * m)
+            .map(|ab| {
+                inverse
+                    .as_ref()
+                    .map_or(0.0, |i| i.get(k * m + ab / m, k * m + ab % m))
+            })
+            .collect()
     };
     let noise_free = tips.sigma_mm <= NOISE_FREE_PER_LENGTH * length;
     let frames = (0..n)
@@ -862,17 +1114,9 @@ pub fn fit_track(
             let cov = covariance(k);
             let mut q = u[k * m..(k + 1) * m].to_vec();
             if noise_free && !outlier[k] {
-                condition_on_tip(&family, &mut q, &cov, z[k]);
+                condition_on_tip(&family, &mut q, &DMatrix::from_row_slice(m, m, &cov), z[k]);
             }
-            let joints_sd_mm = family
-                .joints_and_jacobians(&q)
-                .into_iter()
-                .map(|(_, jac)| {
-                    let j = DMatrix::from_row_slice(2, m, &jac);
-                    let c = &j * &cov * j.transpose();
-                    Point::new(c[(0, 0)].max(0.0).sqrt(), c[(1, 1)].max(0.0).sqrt())
-                })
-                .collect();
+            let joints_sd_mm = family.joint_sds(&q, &cov);
             FittedFrame {
                 angles: family.angles(&q),
                 parameters: q,
@@ -888,6 +1132,7 @@ pub fn fit_track(
         smoothing: s,
         iterations,
         profile_terms,
+        noise_free,
     })
 }
 
@@ -897,29 +1142,136 @@ pub fn fit_track(
 /// measurement). Leaves `q` as it is when it does not converge.
 fn condition_on_tip(family: &ProfileFamily, q: &mut [f64], cov: &DMatrix<f64>, target: Point) {
     let m = q.len();
-    let mut trial = q.to_vec();
-    let mut jac = vec![0.0; 2 * m];
-    // A covariance too small to move (or none) falls back to the identity.
-    let metric = if cov.trace() > 1e-30 {
-        cov.clone()
-    } else {
-        DMatrix::identity(m, m)
-    };
-    for _ in 0..20 {
-        let tip = family.tip_and_jacobian(&trial, &mut jac);
-        let r = target - tip;
-        if r.norm() <= 1e-12 * family.lengths.iter().sum::<f64>() {
-            q.copy_from_slice(&trial);
+    // The posterior metric first; the plain one if that does not get there
+    // (a covariance too small to move, or too curved a path).
+    // Last, from the straight profile: where the amplitude vanishes the
+    // profile is only the prior's, and can leave the tip insensitive.
+    let mut uniform = vec![0.0; m];
+    uniform[0] = 2.0 * (target.y.atan2(target.x) - NEUTRAL_ANGLE);
+    let identity = DMatrix::identity(m, m);
+    let tries = [
+        (q.to_vec(), cov),
+        (q.to_vec(), &identity),
+        (uniform, &identity),
+    ];
+    for (start, metric) in tries.iter().filter(|(_, c)| c.trace() > 1e-30) {
+        if let Some(onto) = project_onto_tip(family, start, metric, target) {
+            q.copy_from_slice(&onto);
             return;
+        }
+    }
+}
+
+/// Gauss-Newton onto `tip(q) = target` with steps `Σ Jᵀ (J Σ Jᵀ)⁻¹ r`,
+/// halved until the tip error falls; `None` if it does not converge.
+fn project_onto_tip(
+    family: &ProfileFamily,
+    start: &[f64],
+    metric: &DMatrix<f64>,
+    target: Point,
+) -> Option<Vec<f64>> {
+    let m = start.len();
+    let tolerance = 1e-12 * family.lengths.iter().sum::<f64>();
+    let mut q = start.to_vec();
+    let mut jac = vec![0.0; 2 * m];
+    let mut r = target - family.tip_and_jacobian(&q, &mut jac);
+    for _ in 0..50 {
+        if r.norm() <= tolerance {
+            return Some(q);
         }
         let j = DMatrix::from_row_slice(2, m, &jac);
-        let sjt = &metric * j.transpose();
-        let Some(inv) = (&j * &sjt).try_inverse() else {
-            return;
-        };
-        let step = sjt * inv * nalgebra::DVector::from_column_slice(&[r.x, r.y]);
-        for a in 0..m {
-            trial[a] += step[a];
+        let sjt = metric * j.transpose();
+        let step =
+            &sjt * (&j * &sjt).try_inverse()? * nalgebra::DVector::from_column_slice(&[r.x, r.y]);
+        let mut scale = 1.0;
+        loop {
+            let trial: Vec<f64> = (0..m).map(|a| q[a] + scale * step[a]).collect();
+            let mut trial_jac = vec![0.0; 2 * m];
+            let trial_r = target - family.tip_and_jacobian(&trial, &mut trial_jac);
+            if trial_r.norm() < r.norm() {
+                q = trial;
+                r = trial_r;
+                jac = trial_jac;
+                break;
+            }
+            scale *= 0.5;
+            if scale < 1e-9 {
+                return None;
+            }
         }
+    }
+    (r.norm() <= tolerance).then_some(q)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_evidence_fixed_point_is_a_maximum_of_the_laplace_evidence() {
+        // A taper actuator's step response with seeded 0.05 mm noise.
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let family = ProfileFamily::new(&chain, 2);
+        let mut seed = 3u64;
+        let mut normal = move || {
+            let mut u = || {
+                seed = seed.wrapping_add(0x9E37_79B9_7F4A_7C15);
+                let mut z = seed;
+                z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+                z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+                ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+            };
+            let (a, b) = (u().max(1e-300), u());
+            0.05 * (-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()
+        };
+        let t: Vec<f64> = (0..60).map(|k| k as f64 * 0.5).collect();
+        let z: Vec<Point> = t
+            .iter()
+            .map(|t| {
+                let q = [-0.8 * (1.0 - (-t / 6.0).exp()), -0.25, 0.05];
+                let mut jac = vec![0.0; 6];
+                family.tip_and_jacobian(&q, &mut jac) + Point::new(normal(), normal())
+            })
+            .collect();
+        let problem = Problem::new(&family, &t, z.clone(), vec![1.0; t.len()]);
+        let mut u = vec![0.0; t.len() * 3];
+        for (k, p) in z.iter().enumerate() {
+            u[k * 3] = 2.0 * (p.y.atan2(p.x) - NEUTRAL_ANGLE);
+        }
+        let start = Smoothing {
+            amplitude: 1e3,
+            profile: 1.0,
+            shape: 1.0,
+            sigma_mm: 0.05,
+        };
+        let (s, _) = problem.fit_hyper(&mut u, start, 1e-3, 500);
+        problem
+            .converge(&mut u, s, MAX_ITERATIONS, || ControlFlow::Continue(()))
+            .unwrap();
+        let lin = problem.linearise(&u);
+        let best = problem.log_evidence(&lin, &u, s);
+        let fields: [fn(&mut Smoothing) -> &mut f64; 4] = [
+            |s| &mut s.amplitude,
+            |s| &mut s.profile,
+            |s| &mut s.shape,
+            |s| &mut s.sigma_mm,
+        ];
+        for (i, field) in fields.iter().enumerate() {
+            for factor in [0.5, 2.0] {
+                let mut other = s;
+                let v = field(&mut other);
+                if *v >= MAX_WEIGHT {
+                    continue; // at its limit: the evidence is flat there
+                }
+                *v *= factor;
+                let e = problem.log_evidence(&lin, &u, other);
+                assert!(
+                    e <= best + 1e-6 * best.abs(),
+                    "weight {i} × {factor}: {e} > {best} ({s:?})"
+                );
+            }
+        }
+        // σ comes out at the noise that was added.
+        assert!((s.sigma_mm - 0.05).abs() < 0.01, "{s:?}");
     }
 }
