@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Speed of eapshape's AngleOPT against scipy's SLSQP on the same frames.
+"""Speed of eapshape (the default track method, or --method angleopt)
+against scipy's SLSQP on the same frames.
 
 SLSQP is the open equivalent of the paper's MATLAB fmincon SQP. Both solve
 every frame of the same track, warm-started from the previous frame, under
@@ -11,7 +12,7 @@ Usage (from the repository root):
 
     cargo build --release
     pip install numpy scipy
-    python3 bench/slsqp_compare.py [TRACK.csv] [--repeats N]
+    python3 bench/slsqp_compare.py [TRACK.csv] [--repeats N] [--method M]
 
 Prints the time per frame of each and our speed-up as a ratio measured in
 this one run. Not part of the test suite: it needs scipy.
@@ -97,13 +98,14 @@ def slsqp_track(track):
     return per_frame, residuals
 
 
-def ours(track_path, repeats):
+def ours(track_path, repeats, method):
     binary = ROOT / "target" / "release" / "eapshape"
     if not binary.exists():
         sys.exit("build first: cargo build --release")
     per_frame = []
     for _ in range(repeats):
-        out = subprocess.run([str(binary), "solve", str(track_path), "--timings"],
+        out = subprocess.run([str(binary), "solve", str(track_path), "--timings",
+                              "--method", method],
                              capture_output=True, text=True, check=True)
         m = re.search(r"\(([\d.]+) µs/frame\)", out.stderr)
         per_frame.append(float(m.group(1)) * 1e-6)
@@ -115,6 +117,8 @@ def main():
     p.add_argument("track", nargs="?",
                    default=ROOT / "tests/data/example_taper040/track.csv")
     p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--method", default="track",
+                   help="eapshape's method (track, the default, or angleopt)")
     args = p.parse_args()
     track = read_track(args.track)
 
@@ -122,12 +126,13 @@ def main():
     slsqp_frame = min(statistics.mean(run[0]) for run in slsqp_runs)
     slsqp_warm = min(statistics.median(run[0][1:]) for run in slsqp_runs)
     slsqp_res = max(max(run[1]) for run in slsqp_runs)
-    our_frame = statistics.median(ours(args.track, args.repeats))
+    our_frame = statistics.median(ours(args.track, args.repeats, args.method))
 
     print(f"track: {args.track} ({len(track)} frames, {N} links)")
     print(f"scipy SLSQP : {slsqp_frame * 1e3:8.3f} ms/frame mean, "
           f"{slsqp_warm * 1e3:.3f} ms median warm frame, worst residual {slsqp_res:.2e} mm")
-    print(f"eapshape    : {our_frame * 1e6:8.3f} µs/frame (whole track, median of {args.repeats})")
+    print(f"eapshape    : {our_frame * 1e6:8.3f} µs/frame ({args.method}, whole track, "
+          f"median of {args.repeats})")
     print(f"speed-up    : {slsqp_frame / our_frame:8.1f}x (mean frame), "
           f"{slsqp_warm / our_frame:.1f}x against SLSQP's median warm frame")
 

@@ -27,10 +27,12 @@ fn example_track() -> proto::TipTrack {
     }
 }
 
-/// Submits a job that takes a while: the general SQP path on every frame.
+/// Submits a job that takes a while: per-frame AngleOPT on its general SQP
+/// path on every frame.
 async fn submit_slow(grpc: &mut ShapeServiceClient<Channel>, frames: usize) -> proto::Job {
     let spec = proto::JobSpec {
         input: Some(Input::Track(support::long_proto_track(frames))),
+        method: "angleopt".into(),
         options_json: r#"{"angleopt": {"fast_path": false}}"#.into(),
         ..Default::default()
     };
@@ -74,6 +76,24 @@ async fn grpc_and_http_give_the_same_shapes() {
         .unwrap();
     assert_eq!(report, proto::ShapeReport::from(&http));
     assert_eq!(report.frames.len(), 81);
+    assert_eq!(report.method, "track");
+
+    // The track method's options travel in options_json, as in the JSON API.
+    let given = grpc
+        .solve(proto::SolveRequest {
+            spec: Some(proto::JobSpec {
+                input: Some(Input::Track(example_track())),
+                options_json: r#"{"track_options": {"noise_mm": 0.07}}"#.into(),
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let fit = given.track_fit.unwrap();
+    assert_eq!((fit.noise_mm, fit.noise_estimated), (0.07, false));
+    assert_eq!(given.noise_mm, Some(0.07));
+    assert_eq!(given.frames[80].joints_sd_mm.len(), 17);
 }
 
 #[tokio::test]

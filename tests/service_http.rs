@@ -138,6 +138,32 @@ async fn jobs_run_from_json_and_csv_to_the_same_result_as_the_cli() {
         17
     );
     assert_eq!(tracked, cli(&[]));
+
+    // A given noise level, in the JSON body and in a CSV body's query.
+    let r = post_json(
+        &http,
+        &server,
+        "/v1/solve",
+        &json!({"track": track_json(&example_csv()), "track_options": {"noise_mm": 0.07}}),
+    )
+    .await;
+    let given: Value = r.json().await.unwrap();
+    assert_eq!(given["track_fit"]["noise_mm"], 0.07);
+    assert_eq!(given["track_fit"]["noise_source"], "given");
+    let r = post_body(
+        &http,
+        &server,
+        "/v1/solve?noise_mm=0.07",
+        Some("text/csv"),
+        example_csv(),
+    )
+    .await;
+    let from_csv: Value = r.json().await.unwrap();
+    assert_eq!(from_csv, given);
+    let bad = json!({"track": track_json(&example_csv()), "track_options": {"noise_mm": -1}});
+    let (status, e) = error_of(post_json(&http, &server, "/v1/solve", &bad).await).await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert_eq!(e["field"], "track.noise_mm");
 }
 
 #[tokio::test]

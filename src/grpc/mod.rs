@@ -20,7 +20,7 @@ use crate::service::spec::{
     ActuatorSpec, CalibrationSpec, CalibrationTrack, JobSpec, ScheduleSpec,
 };
 use crate::service::{Actuator, JobInfo, Service, ServiceError, StoredModel};
-use crate::solver::{AngleOptOptions, BaselineOptions};
+use crate::solver::{AngleOptOptions, BaselineOptions, TrackOptions};
 use crate::storage::JobStatus;
 use crate::track::TipTrackJson;
 
@@ -53,6 +53,7 @@ fn track(t: Option<proto::TipTrack>) -> Option<TipTrackJson> {
 struct OptionsJson {
     angleopt: Option<AngleOptOptions>,
     baseline: Option<BaselineOptions>,
+    track_options: Option<TrackOptions>,
 }
 
 fn options_json(text: &str) -> Result<OptionsJson, Status> {
@@ -107,6 +108,7 @@ fn job_spec(spec: Option<proto::JobSpec>) -> Result<JobSpec, Status> {
         method: non_empty(spec.method),
         angleopt: options.angleopt,
         baseline: options.baseline,
+        track_options: options.track_options,
     })
 }
 
@@ -138,6 +140,7 @@ fn actuator(a: Actuator) -> proto::Actuator {
         options_json: serde_json::to_string(&serde_json::json!({
             "angleopt": a.options.angleopt,
             "baseline": a.options.baseline,
+            "track_options": a.options.track,
         }))
         .expect("options serialise"),
         created_at_ms: a.created_at_ms,
@@ -194,6 +197,7 @@ impl ShapeService for GrpcApi {
             method: non_empty(r.method),
             angleopt: options.angleopt,
             baseline: options.baseline,
+            track_options: options.track_options,
         };
         Ok(Response::new(actuator(
             self.service.create_actuator(spec).await?,

@@ -16,7 +16,7 @@ use crate::proto;
 use crate::report::ShapeReport;
 use crate::service::spec::JobSpec;
 use crate::service::ServiceError;
-use crate::solver::AngleOptOptions;
+use crate::solver::{AngleOptOptions, TrackOptions};
 use crate::track::{TipTrack, TipTrackJson};
 
 /// The media type of protobuf bodies.
@@ -83,6 +83,7 @@ pub struct CsvParams {
     method: Option<String>,
     tip_tolerance_mm: Option<f64>,
     temporal_weight: Option<f64>,
+    noise_mm: Option<f64>,
 }
 
 /// A job spec from a JSON body, or from a CSV track (`Content-Type:
@@ -131,6 +132,10 @@ pub fn job_spec(
                 length_mm: params.length_mm,
                 method: params.method,
                 angleopt,
+                track_options: params.noise_mm.map(|n| TrackOptions {
+                    noise_mm: Some(n),
+                    ..TrackOptions::default()
+                }),
                 ..JobSpec::default()
             })
         }

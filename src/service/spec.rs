@@ -7,7 +7,7 @@ use crate::error::InputError;
 use crate::kinematics::{Chain, Point, DEFAULT_LENGTH_MM, DEFAULT_LINKS};
 use crate::model::{Sampling, VoltageModel, VoltageSchedule, VoltageStep};
 use crate::report::TipRates;
-use crate::solver::{AngleOptOptions, BaselineOptions, SolveOptions};
+use crate::solver::{AngleOptOptions, BaselineOptions, SolveOptions, TrackOptions};
 use crate::track::{TipTrack, TipTrackJson};
 
 /// A request to solve: a tip track, or a voltage step for a calibrated
@@ -42,6 +42,11 @@ pub struct JobSpec {
     /// The baselines' options.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub baseline: Option<BaselineOptions>,
+    /// The `track` method's options (`noise_mm`, `profile_terms`,
+    /// `min_frames`; see the README). Named apart from `track`, the tip
+    /// track itself.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track_options: Option<TrackOptions>,
 }
 
 /// A voltage step: `voltage` (or one entry of `steps`) at t = 0, sampled at
@@ -145,6 +150,9 @@ pub struct ActuatorSpec {
     /// Default baseline options.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub baseline: Option<BaselineOptions>,
+    /// Default `track` options.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track_options: Option<TrackOptions>,
 }
 
 impl ActuatorSpec {
@@ -170,6 +178,7 @@ impl ActuatorSpec {
             self.method.as_deref(),
             self.angleopt.clone(),
             self.baseline.clone(),
+            self.track_options.clone(),
             None,
         )?;
         options.validate(&chain)?;
@@ -203,6 +212,7 @@ pub fn options_from(
     method: Option<&str>,
     angleopt: Option<AngleOptOptions>,
     baseline: Option<BaselineOptions>,
+    track: Option<TrackOptions>,
     base: Option<&SolveOptions>,
 ) -> Result<SolveOptions, InputError> {
     let mut options = base.cloned().unwrap_or_default();
@@ -214,6 +224,9 @@ pub fn options_from(
     }
     if let Some(b) = baseline {
         options.baseline = b;
+    }
+    if let Some(t) = track {
+        options.track = t;
     }
     Ok(options)
 }
@@ -334,6 +347,7 @@ pub fn resolve(
         spec.method.as_deref(),
         spec.angleopt.clone(),
         spec.baseline.clone(),
+        spec.track_options.clone(),
         actuator.map(|a| &a.options),
     )?;
     options.validate(&chain)?;

@@ -93,8 +93,13 @@ impl SymBanded {
     /// `L D Lᵀ`; `None` when a pivot is not positive (not positive
     /// definite, to working precision).
     pub(crate) fn factor(&self) -> Option<Factor> {
+        self.clone().into_factor()
+    }
+
+    /// [`Self::factor`], in the matrix's own storage.
+    pub(crate) fn into_factor(self) -> Option<Factor> {
         let (n, w) = (self.n, self.w);
-        let mut f = self.band.clone();
+        let mut f = self.band;
         let at = |i: usize, j: usize| i * (w + 1) + (i - j);
         let scale = (0..n)
             .map(|i| f[at(i, i)].abs())

@@ -175,11 +175,20 @@ fn fit(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], lambda: f64) -> Opt
 }
 
 /// GCV's λ: a scan over decades from 10⁻⁶ to 10¹⁰, then golden-section
-/// refinement in log λ around the best of them.
-fn best_lambda(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64]) -> f64 {
+/// refinement in log λ around the best of them; with `near`, the last
+/// pass's λ, only the two decades around it are searched (the robust
+/// passes change a few weights, not the motion).
+fn best_lambda(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], near: Option<f64>) -> f64 {
     let score =
         |log_l: f64| fit(penalty, w, x, y, 10f64.powf(log_l)).map_or(f64::INFINITY, |f| f.gcv());
-    10f64.powf(search::maximise(-6.0, 10.0, 16, 0.05, |x| -score(x)))
+    let best = match near {
+        None => search::maximise(-6.0, 10.0, 16, 0.05, |x| -score(x)),
+        Some(l) => {
+            let c = l.log10();
+            search::maximise(c - 1.0, c + 1.0, 4, 0.05, |x| -score(x))
+        }
+    };
+    10f64.powf(best)
 }
 
 /// Whether frame `k` is farther than `threshold` (scaled by the prediction's
@@ -252,8 +261,8 @@ pub fn smooth_tips(
     let mut outlier = vec![false; n];
     let mut lambda = 1.0;
     let mut robust_sigma = floor;
-    for _ in 0..6 {
-        lambda = best_lambda(&penalty, &w, x, y);
+    for pass in 0..6 {
+        lambda = best_lambda(&penalty, &w, x, y, (pass > 0).then_some(lambda));
         let Some(f) = fit(&penalty, &w, x, y, lambda) else {
             break;
         };

@@ -371,7 +371,7 @@ fn nearest_admissible(angles: &[f64], set: &FrameConstraints) -> Option<Vec<f64>
 
 /// Largest number of frames the prior's strength is chosen on; longer
 /// tracks are decimated evenly for the choice (not for the fit).
-pub const SELECTION_FRAMES: usize = 1200;
+pub const SELECTION_FRAMES: usize = 600;
 
 /// Largest number of profile terms (curvature up to degree 4 in s).
 pub const MAX_PROFILE_TERMS: usize = 4;
@@ -395,6 +395,13 @@ const MAX_WEIGHT: f64 = 1e10;
 /// the weights are first updated (enough for the profile to leave the
 /// straight start; the rounds after converge shapes and weights together).
 const START_ITERATIONS: u32 = 8;
+
+/// A Gauss-Newton step whose predicted gain in the negative log posterior
+/// is below this has converged: the posterior's own spread is a gain of ½
+/// per standard deviation, so 10⁻⁴ moves the shapes by about 1 % of their
+/// uncertainty. (The objective at σ = 1 is σ² times the negative log
+/// posterior, hence the σ² where it is used.)
+const NEGLIGIBLE_GAIN: f64 = 1e-4;
 
 /// Gauss-Newton iterations at most per fit.
 const MAX_ITERATIONS: u32 = 60;
@@ -714,10 +721,7 @@ impl<'a> Problem<'a> {
     ) -> Result<u32, ()> {
         let prior = self.prior(s);
         let mut damping = 1e-9;
-        // The objective at σ = 1 is σ² times the negative log posterior; a
-        // step that gains less than 10⁻⁶ of the latter changes nothing a
-        // lab could see.
-        let negligible = 1e-6 * s.sigma_mm * s.sigma_mm;
+        let negligible = NEGLIGIBLE_GAIN * s.sigma_mm * s.sigma_mm;
         for it in 0..max_iterations {
             if stop().is_break() {
                 return Err(());
@@ -752,7 +756,7 @@ impl<'a> Problem<'a> {
                 let d = damped.get(i, i);
                 damped.add(i, i, *damping * d.max(1e-300));
             }
-            if let Some(f) = damped.factor() {
+            if let Some(f) = damped.into_factor() {
                 let step: Vec<f64> = f.solve(&grad).iter().map(|v| -v).collect();
                 let trial: Vec<f64> = u.iter().zip(&step).map(|(a, b)| a + b).collect();
                 if self.objective(&trial, prior) <= phi {
@@ -822,7 +826,7 @@ impl<'a> Problem<'a> {
         let mut h = lin.data.clone();
         h.add_scaled(&prior, 1.0);
         // H (at σ = 1 scaling) and its inverse band: H_true⁻¹ = σ² H⁻¹.
-        let inverse = h.factor()?.inverse_band();
+        let inverse = h.into_factor()?.inverse_band();
         let var = s.sigma_mm * s.sigma_mm;
         // tr(H_true⁻¹ λ Q) for structure `q` on component `c`.
         let trace_h = |c: usize, q: &SymBanded, lambda: f64| {
@@ -969,7 +973,8 @@ impl<'a> Problem<'a> {
             s = next;
             let moved = self.step(u, &lin, &self.prior(s), &mut damping);
             iterations += 1;
-            if round > 0 && settled && moved.is_none_or(|p| p <= 1e-6 * s.sigma_mm * s.sigma_mm) {
+            let negligible = NEGLIGIBLE_GAIN * s.sigma_mm * s.sigma_mm;
+            if round > 0 && settled && moved.is_none_or(|p| p <= negligible) {
                 break;
             }
         }
@@ -1084,6 +1089,19 @@ pub fn fit_track(
             };
             for c in 1..m {
                 u[k * m + c] = us[i * m + c] * (1.0 - f) + us[j * m + c] * f;
+            }
+            // The amplitude for that profile, by a few Gauss-Newton steps
+            // on the frame's smoothed tip alone.
+            let q = &mut u[k * m..(k + 1) * m];
+            let mut jac = vec![0.0; 2 * m];
+            for _ in 0..4 {
+                let r = tips.smoothed[k] - family.tip_and_jacobian(q, &mut jac);
+                let (gx, gy) = (jac[0], jac[m]);
+                let norm = gx * gx + gy * gy;
+                if norm <= 1e-300 {
+                    break;
+                }
+                q[0] += (gx * r.x + gy * r.y) / norm;
             }
         }
         problem = Problem::new(&family, &times, z.to_vec(), weights);

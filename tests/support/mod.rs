@@ -219,9 +219,10 @@ pub fn long_track(frames: usize) -> Value {
     serde_json::json!({"t": t, "x": x, "y": y})
 }
 
-/// A job body that takes a while: the general SQP path on every frame.
+/// A job body that takes a while: per-frame AngleOPT on its general SQP
+/// path on every frame.
 pub fn slow_job(frames: usize) -> Value {
-    serde_json::json!({"track": long_track(frames), "angleopt": {"fast_path": false}})
+    serde_json::json!({"track": long_track(frames), "method": "angleopt", "angleopt": {"fast_path": false}})
 }
 
 /// The example track shipped in `tests/data/`, as CSV text.
