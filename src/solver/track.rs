@@ -46,7 +46,8 @@
 //! # Choosing the prior's strength from the data
 //!
 //! `λ_α`, `λ_b`, `λ_s` and the fit's `σ` (never below the tip smoother's
-//! noise estimate, [`super::smoothing`], or the user's) maximise the
+//! noise estimate, [`super::smoothing`], or the user's, nor below the
+//! noise-free level [`NOISE_FREE_PER_LENGTH`]) maximise the
 //! **marginal likelihood** of the tips, in its Laplace approximation at the
 //! MAP (the improper amplitude prior handled as in REML):
 //!
@@ -1031,6 +1032,10 @@ pub fn fit_track(
     for (k, p) in tips.smoothed.iter().enumerate() {
         u[k * m] = 2.0 * (p.y.atan2(p.x) - NEUTRAL_ANGLE);
     }
+    // The fit's σ never goes below the tips' noise, nor below the level at
+    // which a track counts as noise-free: there the shapes are fitted as
+    // smoothly as at that level and then conditioned on each tip exactly,
+    // rather than bending model error into the profile.
     // Initial hyperparameters: the tip smoother's λ carried over (x ≈ α L / 2
     // near neutral; both in units of the median step); the profile's
     // priors of unit scale.
@@ -1065,7 +1070,7 @@ pub fn fit_track(
         .flat_map(|&k| u[k * m..(k + 1) * m].to_vec())
         .collect();
     for _ in 0..2 {
-        let (next, used) = sub.fit_hyper(&mut us, s, tips.sigma_mm, 50);
+        let (next, used) = sub.fit_hyper(&mut us, s, sigma0, 50);
         s = next;
         iterations += used;
         pass += 1;
