@@ -396,6 +396,46 @@ fn every_constraint_holds_on_every_frame_including_user_rows() {
 }
 
 #[test]
+fn tips_beyond_reach_on_a_noise_free_track_are_unreachable() {
+    // A noise-free arc track whose first seconds overshoot the actuator's
+    // length smoothly (as a quintic fitted to a step response can): those
+    // frames cannot be met, the rest are met exactly.
+    let chain = Chain::uniform(16, L).unwrap();
+    let times = grid(2.0, 20.0);
+    let tips: Vec<Point> = times
+        .iter()
+        .map(|&t| {
+            let p = Arc {
+                kappa: -0.04 * rise(t, 5.0),
+            }
+            .at(L);
+            p + p.normalize() * 0.03 * (-t / 0.6).exp()
+        })
+        .collect();
+    let track = TipTrack::new(
+        times,
+        tips.iter().map(|p| p.x).collect(),
+        tips.iter().map(|p| p.y).collect(),
+    )
+    .unwrap();
+    let solution = solve_track(&chain, &track, &SolveOptions::default(), |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap();
+    assert_eq!(solution.method, Method::Track);
+    for (k, f) in solution.frames.iter().enumerate() {
+        let beyond = tips[k].norm() > L;
+        if beyond {
+            assert_eq!(f.status, FrameStatus::Unreachable, "frame {k}");
+        } else if k > 4 {
+            assert_eq!(f.status, FrameStatus::Ok, "frame {k}");
+            assert!(f.residual_mm <= 1e-6, "frame {k}: {}", f.residual_mm);
+        }
+    }
+    assert!(solution.frames[0].status == FrameStatus::Unreachable);
+}
+
+#[test]
 fn short_tracks_fall_back_to_angleopt_and_say_so() {
     let chain = Chain::uniform(16, L).unwrap();
     let times: Vec<f64> = (0..5).map(|k| k as f64).collect();

@@ -84,7 +84,9 @@ use super::banded::{Factor, SymBanded};
 use super::constraints::{self, BendDirection, FrameConstraints};
 use super::qp::{self, Cone, Outcome};
 use super::smoothing::{self, TipSmoothing};
-use super::{FrameFit, FrameSolution, FrameStatus, Method, Progress, SolveOptions, TrackSolution};
+use super::{
+    FrameFit, FrameSolution, FrameStatus, Method, Progress, SolveOptions, TrackSolution, REACHED_MM,
+};
 use crate::error::InputError;
 use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
 use crate::track::TipTrack;
@@ -258,12 +260,14 @@ pub(crate) fn solve(
                 projected += 1;
             }
         }
-        let status = if f.outlier {
-            FrameStatus::Outlier
-        } else {
-            FrameStatus::Ok
-        };
-        let mut solution = FrameSolution::new(chain, angles, z[k], fit.iterations, status);
+        let mut solution = FrameSolution::new(chain, angles, z[k], fit.iterations, FrameStatus::Ok);
+        // On a noisy track the residual is the noise; on a noise-free one a
+        // tip the shapes cannot meet is unreachable, as for AngleOPT.
+        if f.outlier {
+            solution.status = FrameStatus::Outlier;
+        } else if fit.noise_free && solution.residual_mm > REACHED_MM {
+            solution.status = FrameStatus::Unreachable;
+        }
         solution.fit = Some(FrameFit {
             parameters: f.parameters.clone(),
             joints_sd_mm: f.joints_sd_mm.clone(),
