@@ -60,6 +60,22 @@ fn actuated(kappa0: impl Fn(f64, f64) -> f64 + Copy + 'static) -> Motion {
     })
 }
 
+/// A track of `tips` at `times`.
+fn track_of_tips(times: Vec<f64>, tips: &[Point]) -> TipTrack {
+    TipTrack::new(
+        times,
+        tips.iter().map(|p| p.x).collect(),
+        tips.iter().map(|p| p.y).collect(),
+    )
+    .unwrap()
+}
+
+/// A 16-link solve of `track` that runs to its end.
+fn solve(track: &TipTrack, options: &SolveOptions) -> eapshape::solver::TrackSolution {
+    let chain = Chain::uniform(16, L).unwrap();
+    solve_track(&chain, track, options, |_| ControlFlow::Continue(())).unwrap()
+}
+
 fn grid(rate_hz: f64, duration_s: f64) -> Vec<f64> {
     let n = (duration_s * rate_hz).round() as usize;
     (0..=n).map(|k| k as f64 / rate_hz).collect()
@@ -400,7 +416,6 @@ fn tips_beyond_reach_on_a_noise_free_track_are_unreachable() {
     // A noise-free arc track whose first seconds overshoot the actuator's
     // length smoothly (as a quintic fitted to a step response can): those
     // frames cannot be met, the rest are met exactly.
-    let chain = Chain::uniform(16, L).unwrap();
     let times = grid(2.0, 20.0);
     let tips: Vec<Point> = times
         .iter()
@@ -412,16 +427,8 @@ fn tips_beyond_reach_on_a_noise_free_track_are_unreachable() {
             p + p.normalize() * 0.03 * (-t / 0.6).exp()
         })
         .collect();
-    let track = TipTrack::new(
-        times,
-        tips.iter().map(|p| p.x).collect(),
-        tips.iter().map(|p| p.y).collect(),
-    )
-    .unwrap();
-    let solution = solve_track(&chain, &track, &SolveOptions::default(), |_| {
-        ControlFlow::Continue(())
-    })
-    .unwrap();
+    let track = track_of_tips(times, &tips);
+    let solution = solve(&track, &SolveOptions::default());
     assert_eq!(solution.method, Method::Track);
     for (k, f) in solution.frames.iter().enumerate() {
         let beyond = tips[k].norm() > L;
@@ -437,22 +444,13 @@ fn tips_beyond_reach_on_a_noise_free_track_are_unreachable() {
 
 #[test]
 fn short_tracks_fall_back_to_angleopt_and_say_so() {
-    let chain = Chain::uniform(16, L).unwrap();
     let times: Vec<f64> = (0..5).map(|k| k as f64).collect();
     let tips: Vec<Point> = times
         .iter()
         .map(|t| Arc { kappa: -0.01 * t }.at(L))
         .collect();
-    let track = TipTrack::new(
-        times,
-        tips.iter().map(|p| p.x).collect(),
-        tips.iter().map(|p| p.y).collect(),
-    )
-    .unwrap();
-    let solution = solve_track(&chain, &track, &SolveOptions::default(), |_| {
-        ControlFlow::Continue(())
-    })
-    .unwrap();
+    let track = track_of_tips(times, &tips);
+    let solution = solve(&track, &SolveOptions::default());
     assert_eq!(solution.method, Method::AngleOpt);
     assert!(solution.fit.is_none());
     assert!(solution.frames.iter().all(|f| f.status == FrameStatus::Ok));
@@ -473,15 +471,10 @@ fn a_given_noise_level_is_used_and_reported() {
                 + Point::new(noise.normal(SIGMA), noise.normal(SIGMA))
         })
         .collect();
-    let track = TipTrack::new(
-        times,
-        tips.iter().map(|p| p.x).collect(),
-        tips.iter().map(|p| p.y).collect(),
-    )
-    .unwrap();
+    let track = track_of_tips(times, &tips);
     let mut options = SolveOptions::default();
     options.track.noise_mm = Some(0.08);
-    let solution = solve_track(&chain, &track, &options, |_| ControlFlow::Continue(())).unwrap();
+    let solution = solve(&track, &options);
     let fit = solution.fit.unwrap();
     assert_eq!(fit.noise_mm, 0.08);
     assert_eq!(
