@@ -135,6 +135,7 @@ fn main() {
             max_frames_per_job: 1_000_000,
             max_sync_frames: 2_000,
             sync_solvers: 2 * threads,
+            sync_timeout: std::time::Duration::from_secs(60),
         };
         let service = Arc::new(Service::new(
             store,

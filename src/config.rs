@@ -39,6 +39,10 @@ pub struct ServeConfig {
     /// Frames `POST /v1/solve` takes (larger: 413, submit a job).
     #[arg(long, env = "EAPSHAPE_MAX_SYNC_FRAMES", default_value_t = 2_000)]
     pub max_sync_frames: usize,
+    /// Seconds `POST /v1/solve` may compute before answering 413 (submit a
+    /// job): frames bound a request's size, this its cost.
+    #[arg(long, env = "EAPSHAPE_SYNC_TIMEOUT_S", default_value_t = 10.0)]
+    pub sync_timeout_s: f64,
     /// Seconds running jobs get to finish on SIGTERM before they are handed
     /// back to the queue.
     #[arg(long, env = "EAPSHAPE_GRACE_S", default_value_t = 30.0)]

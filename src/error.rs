@@ -40,6 +40,19 @@ impl InputError {
         }
     }
 
+    /// The same error, placed inside `parent`: a field `f` becomes
+    /// `parent.f` (an array element `f[3]` likewise), so that an error from
+    /// a nested part of a request names its whole path.
+    pub fn within(self, parent: &str) -> Self {
+        match self {
+            Self::Invalid { field, message } => Self::Invalid {
+                field: format!("{parent}.{field}"),
+                message,
+            },
+            line => line,
+        }
+    }
+
     /// An invalid line of a text input.
     pub fn line(line: usize, message: impl Into<String>) -> Self {
         Self::Line {

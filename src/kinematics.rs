@@ -26,6 +26,13 @@ pub const DEFAULT_LINKS: usize = 16;
 /// The paper's actuator length (20 × 3 × 0.17 mm PPy tri-layer).
 pub const DEFAULT_LENGTH_MM: f64 = 20.0;
 
+/// Shortest link, mm (1 µm): below it the geometry is a unit mistake and
+/// the solvers' tolerances lose meaning.
+pub const MIN_LINK_MM: f64 = 1e-3;
+/// Longest chain, mm (10 m): far beyond any soft actuator, yet small enough
+/// that every derived quantity stays finite.
+pub const MAX_LENGTH_MM: f64 = 1e4;
+
 /// A point or vector in the bending plane, millimetres.
 pub type Point = Vector2<f64>;
 
@@ -47,10 +54,14 @@ impl Chain {
     /// A chain of `links` equal links whose lengths sum to `length_mm`.
     pub fn uniform(links: usize, length_mm: f64) -> Result<Self, InputError> {
         check_link_count(links)?;
-        if !(length_mm.is_finite() && length_mm > 0.0) {
+        let shortest = MIN_LINK_MM * links as f64;
+        if !(length_mm.is_finite() && (shortest..=MAX_LENGTH_MM).contains(&length_mm)) {
             return Err(InputError::invalid(
                 "length_mm",
-                format!("must be a positive finite number of millimetres, got {length_mm}"),
+                format!(
+                    "must be between {shortest} and {MAX_LENGTH_MM} mm for {links} links \
+                     (links of at least {MIN_LINK_MM} mm), got {length_mm}"
+                ),
             ));
         }
         Self::from_lengths(vec![length_mm / links as f64; links])
@@ -62,11 +73,18 @@ impl Chain {
         if let Some((i, l)) = lengths_mm
             .iter()
             .enumerate()
-            .find(|(_, l)| !(l.is_finite() && **l > 0.0))
+            .find(|(_, l)| !(l.is_finite() && **l >= MIN_LINK_MM))
         {
             return Err(InputError::invalid(
                 format!("link_lengths_mm[{i}]"),
-                format!("must be a positive finite length, got {l}"),
+                format!("must be a positive finite length of at least {MIN_LINK_MM} mm, got {l}"),
+            ));
+        }
+        let total: f64 = lengths_mm.iter().sum();
+        if total > MAX_LENGTH_MM {
+            return Err(InputError::invalid(
+                "link_lengths_mm",
+                format!("sum to {total} mm; a chain may be at most {MAX_LENGTH_MM} mm long"),
             ));
         }
         let cumulative_mm = lengths_mm

@@ -20,6 +20,7 @@ pub mod config;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod json;
 pub mod kinematics;
 pub mod metrics;
 pub mod model;

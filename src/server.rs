@@ -85,6 +85,11 @@ pub async fn run(config: ServeConfig) -> Result<(), ServerError> {
         queue_limit: config.queue_limit,
         max_frames_per_job: config.max_frames_per_job,
         max_sync_frames: config.max_sync_frames,
+        sync_timeout: Duration::from_secs_f64(if config.sync_timeout_s.is_finite() {
+            config.sync_timeout_s.clamp(0.001, 86_400.0)
+        } else {
+            86_400.0
+        }),
         sync_solvers: 2 * workers.max(1),
     };
     let service = Arc::new(
@@ -109,10 +114,18 @@ pub async fn run(config: ServeConfig) -> Result<(), ServerError> {
     health
         .set_serving::<proto::shape_service_server::ShapeServiceServer<GrpcApi>>()
         .await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    // Both reflection versions: grpcurl and recent clients speak v1, but
+    // Python's grpcio-reflection, grpc_cli and many GUI clients only v1alpha.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection()
         .build_v1()
+        .map_err(|e| ServerError::Serve(e.to_string()))?;
+    let reflection_v1alpha = reflection()
+        .build_v1alpha()
         .map_err(|e| ServerError::Serve(e.to_string()))?;
 
     let (stop_tx, stop_rx) = watch::channel(false);
@@ -126,7 +139,8 @@ pub async fn run(config: ServeConfig) -> Result<(), ServerError> {
     .with_graceful_shutdown(stopped(stop_rx.clone()));
     let grpc = tonic::transport::Server::builder()
         .add_service(health_service)
-        .add_service(reflection)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
         .add_service(GrpcApi::server(service.clone()))
         .serve_with_incoming_shutdown(
             tonic::transport::server::TcpIncoming::from(grpc_listener),

@@ -126,28 +126,31 @@ fn bad_tracks_name_the_line_or_field() {
         ("", "the file is empty"),
         (
             "t,x\n0,1\n",
-            "line 1: expected the header `t,x,y`, got `t,x`",
+            "line 1: the header has no column y (it has: \"t\", \"x\")",
         ),
-        ("t,x,y,z\n0,1,2,3\n", "line 1: expected the header `t,x,y`"),
+        (
+            "t,x,y,X\n0,1,2,3\n",
+            "line 1: columns 2 (\"x\") and 4 (\"X\") both name x",
+        ),
         (
             "t,x,y\n0,0,20\n0.5,0.4\n",
-            "line 3: expected 3 cells (t,x,y), got 2",
+            "line 3: expected 3 cells, as the header has, got 2",
         ),
         (
             "t,x,y\n0,0,20\n0.5,0.4,19.9,7\n",
-            "line 3: expected 3 cells (t,x,y), got 4",
+            "line 3: expected 3 cells, as the header has, got 4",
         ),
         (
             "t,x,y\n0,0,20\n0.5,abc,19.9\n",
-            "line 3: column \"x\": not a number: \"abc\"",
+            "line 3: column 2 (\"x\"): not a number: \"abc\"",
         ),
         (
             "t,x,y\n0,0,20\n0.5,NaN,19.9\n",
-            "line 3: column \"x\": must be finite",
+            "line 3: column 2 (\"x\"): must be finite",
         ),
         (
             "t,x,y\n0,0,20\n0.5,0.4,inf\n",
-            "line 3: column \"y\": must be finite",
+            "line 3: column 3 (\"y\"): must be finite",
         ),
         ("t,x,y\n", "no data rows after the header"),
         (
@@ -207,11 +210,11 @@ fn bad_options_name_the_option() {
         ),
         (
             vec!["--length", "-3"],
-            "length_mm: must be a positive finite number",
+            "length_mm: must be between 0.016 and 10000 mm for 16 links",
         ),
         (
             vec!["--length", "0"],
-            "length_mm: must be a positive finite number",
+            "length_mm: must be between 0.016 and 10000 mm for 16 links",
         ),
         (
             vec!["--link-lengths", "1,-2,3"],

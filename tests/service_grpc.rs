@@ -347,6 +347,36 @@ async fn actuators_calibrations_and_errors_map_to_grpc_codes() {
         .unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument);
     assert!(e.message().starts_with("options_json:"), "{e}");
+    // An error inside options_json names its whole path.
+    let e = grpc
+        .solve(proto::SolveRequest {
+            spec: Some(proto::JobSpec {
+                options_json: r#"{"angleopt": {"tip_tolerance_mm": "big"}}"#.into(),
+                ..spec(example_track()).unwrap()
+            }),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(
+        e.message()
+            .starts_with("options_json.angleopt.tip_tolerance_mm:"),
+        "{e}"
+    );
+    // Messages speak to gRPC clients too, and an empty id is named.
+    let e = grpc
+        .solve(proto::SolveRequest {
+            spec: spec(support::long_proto_track(101)),
+        })
+        .await
+        .unwrap_err();
+    assert!(e.message().contains("gRPC SubmitJob"), "{e}");
+    let e = grpc
+        .get_job(proto::GetJobRequest { id: String::new() })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert_eq!(e.message(), "id: the job id is empty");
 }
 
 #[tokio::test]
@@ -380,10 +410,6 @@ async fn health_and_reflection_answer() {
     use tonic_health::pb::health_check_response::ServingStatus;
     use tonic_health::pb::health_client::HealthClient;
     use tonic_health::pb::HealthCheckRequest;
-    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
-    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
-    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
 
     let scratch = Scratch::new("grpc-health");
     let server = Server::start(&scratch, &[]);
@@ -403,29 +429,39 @@ async fn health_and_reflection_answer() {
             .into_inner();
         assert_eq!(r.status, ServingStatus::Serving as i32, "{service:?}");
     }
-    let mut reflection = ServerReflectionClient::new(channel);
-    let request = ServerReflectionRequest {
-        host: String::new(),
-        message_request: Some(MessageRequest::ListServices(String::new())),
-    };
-    let mut responses = reflection
-        .server_reflection_info(tokio_stream::iter(vec![request]))
-        .await
-        .unwrap()
-        .into_inner();
-    let response = responses.next().await.unwrap().unwrap();
-    let Some(MessageResponse::ListServicesResponse(list)) = response.message_response else {
-        panic!("unexpected reflection answer: {response:?}");
-    };
-    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
-    assert!(
-        names.contains(&"eapshape.v1.ShapeService".to_string()),
-        "{names:?}"
-    );
-    assert!(
-        names.contains(&"grpc.health.v1.Health".to_string()),
-        "{names:?}"
-    );
+    // Both reflection versions list the services: v1 (grpcurl) and v1alpha
+    // (Python's grpcio-reflection, grpc_cli).
+    macro_rules! listed_services {
+        ($pb:ident) => {{
+            use tonic_reflection::pb::$pb::server_reflection_client::ServerReflectionClient;
+            use tonic_reflection::pb::$pb::server_reflection_request::MessageRequest;
+            use tonic_reflection::pb::$pb::server_reflection_response::MessageResponse;
+            use tonic_reflection::pb::$pb::ServerReflectionRequest;
+            let request = ServerReflectionRequest {
+                host: String::new(),
+                message_request: Some(MessageRequest::ListServices(String::new())),
+            };
+            let mut responses = ServerReflectionClient::new(channel.clone())
+                .server_reflection_info(tokio_stream::iter(vec![request]))
+                .await
+                .unwrap()
+                .into_inner();
+            let response = responses.next().await.unwrap().unwrap();
+            let Some(MessageResponse::ListServicesResponse(list)) = response.message_response
+            else {
+                panic!("unexpected reflection answer: {response:?}");
+            };
+            list.service
+                .into_iter()
+                .map(|s| s.name)
+                .collect::<Vec<String>>()
+        }};
+    }
+    for names in [listed_services!(v1), listed_services!(v1alpha)] {
+        for expected in ["eapshape.v1.ShapeService", "grpc.health.v1.Health"] {
+            assert!(names.iter().any(|n| n == expected), "{names:?}");
+        }
+    }
 }
 
 #[tokio::test]

@@ -163,7 +163,7 @@ async fn jobs_run_from_json_and_csv_to_the_same_result_as_the_cli() {
     let bad = json!({"track": track_json(&example_csv()), "track_options": {"noise_mm": -1}});
     let (status, e) = error_of(post_json(&http, &server, "/v1/solve", &bad).await).await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
-    assert_eq!(e["field"], "track.noise_mm");
+    assert_eq!(e["field"], "track_options.noise_mm");
 }
 
 #[tokio::test]
@@ -215,9 +215,45 @@ async fn synchronous_solves_answer_directly_up_to_the_limit() {
         e["message"]
             .as_str()
             .unwrap()
-            .contains("submit it as a job (POST /v1/jobs)"),
+            .contains("submit it as a job instead (HTTP POST /v1/jobs, or gRPC SubmitJob)"),
         "{e}"
     );
+}
+
+#[tokio::test]
+async fn a_synchronous_solve_past_its_time_limit_is_told_to_become_a_job() {
+    let scratch = Scratch::new("solve-timeout");
+    let server = Server::start(&scratch, &["--sync-timeout-s", "0.2"]);
+    let http = client();
+    // 200 links on the general SQP path: seconds a frame.
+    let started = std::time::Instant::now();
+    let r = post_json(
+        &http,
+        &server,
+        "/v1/solve",
+        &json!({"track": support::long_track(50), "links": 200, "method": "angleopt",
+                "angleopt": {"fast_path": false}}),
+    )
+    .await;
+    let (status, e) = error_of(r).await;
+    assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE, "{e}");
+    assert!(
+        e["message"]
+            .as_str()
+            .unwrap()
+            .contains("longer than the synchronous limit of 0.2 s; submit it as a job"),
+        "{e}"
+    );
+    assert!(started.elapsed() < Duration::from_secs(5));
+    // The server still answers, and a small solve still fits.
+    let r = post_json(
+        &http,
+        &server,
+        "/v1/solve",
+        &json!({"track": {"t": [0, 0.5], "x": [0, 0.4], "y": [20, 19.99]}, "method": "angleopt"}),
+    )
+    .await;
+    assert_eq!(r.status(), StatusCode::OK);
 }
 
 fn step_calibrations() -> Value {
@@ -621,7 +657,7 @@ async fn bad_requests_get_4xx_that_say_what_and_where() {
             json!({"track": good, "length_mm": -20}),
             StatusCode::BAD_REQUEST,
             "length_mm",
-            "positive",
+            "must be between 0.016 and 10000 mm",
         ),
         (
             json!({"track": {"t": [0, 1, 0.5], "x": [0, 0, 0], "y": [20, 20, 20]}}),
@@ -671,7 +707,7 @@ async fn bad_requests_get_4xx_that_say_what_and_where() {
     let csv_cases: Vec<(&str, &str, i64)> = vec![
         (
             "t,x,y\n0,0,20\n0.5,abc,19.9\n",
-            "column \"x\": not a number: \"abc\"",
+            "column 2 (\"x\"): not a number: \"abc\"",
             3,
         ),
         ("t,x,y\n0,0,20\n0.5,NaN,19.9\n", "must be finite", 3),
@@ -680,7 +716,7 @@ async fn bad_requests_get_4xx_that_say_what_and_where() {
             "times must be strictly increasing",
             4,
         ),
-        ("t,x\n0,0\n", "expected the header `t,x,y`", 1),
+        ("t,x\n0,0\n", "the header has no column y", 1),
     ];
     for (csv, message, line) in csv_cases {
         let r = post_body(&http, &server, "/v1/solve", Some("text/csv"), csv).await;
@@ -701,7 +737,11 @@ async fn bad_requests_get_4xx_that_say_what_and_where() {
     )
     .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
-    assert!(e["message"].as_str().unwrap().contains("links"), "{e}");
+    assert_eq!(e["field"], "links", "{e}");
+    assert!(
+        e["message"].as_str().unwrap().contains("invalid digit"),
+        "{e}"
+    );
     let (status, _) =
         error_of(post_body(&http, &server, "/v1/jobs", Some("text/plain"), "hello").await).await;
     assert_eq!(status, StatusCode::UNSUPPORTED_MEDIA_TYPE);
@@ -724,9 +764,13 @@ async fn bad_requests_get_4xx_that_say_what_and_where() {
         "{e}"
     );
     let huge = format!("t,x,y\n{}", "0.5,0.4,19.9\n".repeat(20_000));
-    let (status, _) =
+    let (status, e) =
         error_of(post_body(&http, &server, "/v1/jobs", Some("text/csv"), huge).await).await;
     assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE);
+    assert!(
+        e["message"].as_str().unwrap().contains("200000 bytes"),
+        "{e}"
+    );
     for path in [
         "/v1/jobs/nope",
         "/v1/jobs/nope/result",
@@ -768,4 +812,237 @@ async fn bad_requests_get_4xx_that_say_what_and_where() {
             .status(),
         StatusCode::OK
     );
+}
+
+fn gzip(bytes: &[u8]) -> Vec<u8> {
+    use std::io::Write;
+    let mut encoder = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+    encoder.write_all(bytes).unwrap();
+    encoder.finish().unwrap()
+}
+
+/// The example track rewritten the way trackers and spreadsheets write it.
+fn lab_variants() -> Vec<(&'static str, String, [&'static str; 3], Vec<&'static str>)> {
+    let track = eapshape::TipTrack::parse(&example_csv()).unwrap();
+    let rows = |f: &dyn Fn(usize) -> String| -> String {
+        (0..track.len()).map(f).collect::<Vec<_>>().join("")
+    };
+    let (t, x, y) = (track.times(), track.xs(), track.ys());
+    vec![
+        (
+            "extra column",
+            format!(
+                "t,x,y,confidence\n{}",
+                rows(&|k| format!("{},{},{},0.9\n", t[k], x[k], y[k]))
+            ),
+            ["t", "x", "y"],
+            vec!["confidence"],
+        ),
+        (
+            "leading column, other order, upper case, CRLF",
+            format!(
+                "Frame,X,Y,T\r\n{}",
+                rows(&|k| format!("{k},{},{},{}\r\n", x[k], y[k], t[k]))
+            ),
+            ["T", "X", "Y"],
+            vec!["Frame"],
+        ),
+        (
+            "quoted, trailing commas, BOM",
+            format!(
+                "\u{feff}\"t\",\"x\",\"y\",\n{}",
+                rows(&|k| format!("\"{}\",\"{}\",\"{}\",\n", t[k], x[k], y[k]))
+            ),
+            ["t", "x", "y"],
+            vec![],
+        ),
+    ]
+}
+
+#[tokio::test]
+async fn lab_files_and_client_mistakes_get_precise_answers() {
+    let scratch = Scratch::new("lab-files");
+    let server = Server::start(&scratch, &["--max-body-bytes", "200000"]);
+    let http = client();
+    let reference: Value = error_free(
+        post_body(
+            &http,
+            &server,
+            "/v1/solve?method=angleopt",
+            Some("text/csv"),
+            example_csv(),
+        )
+        .await,
+    )
+    .await;
+
+    // Lab CSV variants, plain and gzip-compressed: the same shapes, and the
+    // answer says which columns were read.
+    for (name, csv, [t, x, y], ignored) in lab_variants() {
+        for compressed in [false, true] {
+            let mut request = http
+                .post(server.url("/v1/solve?method=angleopt"))
+                .header("content-type", "text/csv");
+            request = if compressed {
+                request
+                    .header("content-encoding", "gzip")
+                    .body(gzip(csv.as_bytes()))
+            } else {
+                request.body(csv.clone())
+            };
+            let r = request.send().await.unwrap();
+            assert_eq!(r.status(), StatusCode::OK, "{name}");
+            let columns: Value =
+                serde_json::from_str(r.headers()["track-columns"].to_str().unwrap()).unwrap();
+            assert_eq!(
+                columns,
+                json!({"t": t, "x": x, "y": y, "ignored": ignored}),
+                "{name}"
+            );
+            let report: Value = r.json().await.unwrap();
+            assert_eq!(report["frames"], reference["frames"], "{name}");
+        }
+    }
+    let (name, csv, _, ignored) = &lab_variants()[0];
+    let r = post_body(&http, &server, "/v1/jobs", Some("text/csv"), csv.clone()).await;
+    assert_eq!(r.status(), StatusCode::ACCEPTED, "{name}");
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["track_columns"]["ignored"], json!(ignored));
+
+    // Encodings: a plain body labelled gzip, an unknown coding, a bomb.
+    let labelled = |encoding: &'static str, bytes: Vec<u8>| {
+        http.post(server.url("/v1/solve"))
+            .header("content-type", "text/csv")
+            .header("content-encoding", encoding)
+            .body(bytes)
+            .send()
+    };
+    let (status, e) = error_of(labelled("gzip", example_csv().into_bytes()).await.unwrap()).await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert_eq!(e["field"], "Content-Encoding", "{e}");
+    let (status, e) = error_of(labelled("br", example_csv().into_bytes()).await.unwrap()).await;
+    assert_eq!(status, StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    assert!(e["message"].as_str().unwrap().contains("\"br\""), "{e}");
+    let bomb = gzip(&vec![b' '; 5_000_000]);
+    assert!(bomb.len() < 200_000);
+    let (status, e) = error_of(labelled("gzip", bomb).await.unwrap()).await;
+    assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE);
+    assert!(
+        e["message"].as_str().unwrap().contains("(decompressed)")
+            && e["message"].as_str().unwrap().contains("200000 bytes"),
+        "{e}"
+    );
+
+    // Errors name the parameter or the JSON path.
+    let good = track_json(&example_csv());
+    for (path, body, field) in [
+        ("/v1/solve?links=abc", json!({"track": good}), "links"),
+        ("/v1/solve?colour=red", json!({"track": good}), "colour"),
+        (
+            "/v1/solve?links=8",
+            json!({"track": good, "links": 16}),
+            "links",
+        ),
+        (
+            "/v1/solve",
+            json!({"track": {"t": [0, 1], "x": [0, "a"], "y": [20, 20]}}),
+            "track.x[1]",
+        ),
+        (
+            "/v1/solve",
+            json!({"track": good, "angleopt": {"tip_tolerance_mm": "big"}}),
+            "angleopt.tip_tolerance_mm",
+        ),
+        (
+            "/v1/solve",
+            json!({"track": good, "angleopt": {"tip_tolerance_mm": -1}}),
+            "angleopt.tip_tolerance_mm",
+        ),
+        (
+            "/v1/solve?length_mm=1e308",
+            json!({"track": good}),
+            "length_mm",
+        ),
+        (
+            "/v1/solve",
+            json!({"track": {"t": [0, 1], "x": [0, 1e300], "y": [20, 1e300]}}),
+            "track.x[1]",
+        ),
+        (
+            "/v1/solve",
+            json!({"track": {"t": [0, 1e-300], "x": [0, 1], "y": [20, 19]}}),
+            "track.t[1]",
+        ),
+        (
+            "/v1/actuators",
+            json!({"name": "x".repeat(10_000), "length_mm": 20, "width_mm": 3, "thickness_mm": 0.17}),
+            "name",
+        ),
+        (
+            "/v1/actuators",
+            json!({"name": "a\u{0}b", "length_mm": 20, "width_mm": 3, "thickness_mm": 0.17}),
+            "name",
+        ),
+    ] {
+        let (status, e) = error_of(post_json(&http, &server, path, &body).await).await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{path} {e}");
+        assert_eq!(e["field"], field, "{path} {e}");
+    }
+    // A query parameter beside a JSON body that agrees with it, or fills it in.
+    let r = post_json(
+        &http,
+        &server,
+        "/v1/solve?method=angleopt&links=16",
+        &json!({"track": good, "links": 16}),
+    )
+    .await;
+    assert_eq!(r.status(), StatusCode::OK);
+    assert_eq!(
+        r.json::<Value>().await.unwrap()["frames"],
+        reference["frames"]
+    );
+
+    // Methods and formats: 405 with a body and Allow, 406 for an Accept
+    // the route cannot answer in.
+    let r = http.delete(server.url("/v1/solve")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::METHOD_NOT_ALLOWED);
+    assert_eq!(r.headers()["allow"], "POST");
+    let (_, e) = error_of(r).await;
+    assert_eq!(e["code"], "method_not_allowed");
+    for (path, accept, status) in [
+        ("/v1/jobs", "text/html", StatusCode::NOT_ACCEPTABLE),
+        (
+            "/v1/jobs",
+            "application/x-protobuf",
+            StatusCode::NOT_ACCEPTABLE,
+        ),
+        (
+            "/v1/jobs",
+            "application/json;q=0, text/html",
+            StatusCode::NOT_ACCEPTABLE,
+        ),
+        ("/v1/jobs", "text/html, */*;q=0.1", StatusCode::OK),
+        ("/v1/jobs", "application/*", StatusCode::OK),
+        ("/metrics", "text/plain", StatusCode::OK),
+        ("/metrics", "application/json", StatusCode::NOT_ACCEPTABLE),
+    ] {
+        let r = http
+            .get(server.url(path))
+            .header("accept", accept)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), status, "{path} Accept: {accept}");
+    }
+    let (status, e) = error_of(http.get(server.url("/v1/jobs/%20")).send().await.unwrap()).await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert_eq!(e["message"], "id: the job id is empty");
+    assert!(!server.log().contains("panicked"));
+}
+
+async fn error_free(response: reqwest::Response) -> Value {
+    let status = response.status();
+    let text = response.text().await.unwrap();
+    assert_eq!(status, StatusCode::OK, "{text}");
+    serde_json::from_str(&text).unwrap()
 }

@@ -145,7 +145,7 @@ pub(super) fn predict(args: PredictArgs) -> Result<(), CliError> {
         let options = args.method.options()?;
         let reports = predictions
             .iter()
-            .map(|p| solve_report(&chain, &p.track(), &options, Some(&p.tip_rates()), false))
+            .map(|p| solve_report(&chain, &p.track()?, &options, Some(&p.tip_rates()), false))
             .collect::<Result<Vec<_>, _>>()?;
         let text = match args.format {
             Format::Json if reports.len() == 1 => serde_json::to_string(&reports[0]),

@@ -13,7 +13,6 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
-use crate::error::InputError;
 use crate::proto::shape_service_server::{ShapeService, ShapeServiceServer};
 use crate::proto::{self, Frame};
 use crate::service::spec::{
@@ -51,8 +50,11 @@ fn track(t: Option<proto::TipTrack>) -> Option<TipTrackJson> {
 #[derive(Debug, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 struct OptionsJson {
+    #[serde(default, deserialize_with = "crate::json::optional_object")]
     angleopt: Option<AngleOptOptions>,
+    #[serde(default, deserialize_with = "crate::json::optional_object")]
     baseline: Option<BaselineOptions>,
+    #[serde(default, deserialize_with = "crate::json::optional_object")]
     track_options: Option<TrackOptions>,
 }
 
@@ -60,12 +62,8 @@ fn options_json(text: &str) -> Result<OptionsJson, Status> {
     if text.trim().is_empty() {
         return Ok(OptionsJson::default());
     }
-    serde_json::from_str(text).map_err(|e| {
-        Status::from(ServiceError::Invalid(InputError::invalid(
-            "options_json",
-            e.to_string(),
-        )))
-    })
+    crate::service::spec::parse_json(text.as_bytes(), Some("options_json"))
+        .map_err(|e| Status::from(ServiceError::Invalid(e)))
 }
 
 fn non_empty(s: String) -> Option<String> {

@@ -1,8 +1,8 @@
 //! `/v1/actuators`: registered actuators and their voltage models.
 
 use axum::body::Bytes;
-use axum::extract::rejection::{BytesRejection, QueryRejection};
-use axum::extract::{Path, Query, State};
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -11,7 +11,6 @@ use serde::Deserialize;
 use super::body;
 use super::error::ApiError;
 use super::AppState;
-use crate::error::InputError;
 use crate::service::spec::{ActuatorSpec, CalibrationSpec};
 
 /// Paging of actuator listings.
@@ -36,7 +35,8 @@ pub async fn create(
     headers: HeaderMap,
     raw: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ApiError> {
-    let spec: ActuatorSpec = body::json(&headers, &body::bytes(raw)?)?;
+    let spec: ActuatorSpec =
+        body::json(&headers, &body::bytes(&headers, raw, state.max_body_bytes)?)?;
     let actuator = state.service.create_actuator(spec).await?;
     Ok(created(format!("/v1/actuators/{}", actuator.id), actuator))
 }
@@ -44,10 +44,9 @@ pub async fn create(
 /// `GET /v1/actuators`.
 pub async fn list(
     State(state): State<AppState>,
-    params: Result<Query<ListParams>, QueryRejection>,
+    RawQuery(query): RawQuery,
 ) -> Result<Response, ApiError> {
-    let Query(p) =
-        params.map_err(|e| ApiError(InputError::invalid("query", e.body_text()).into()))?;
+    let p: ListParams = body::query(query.as_deref())?;
     let page = state.service.actuators(p.after.as_deref(), p.limit).await?;
     Ok(Json(serde_json::json!({"actuators": page.items, "next": page.next})).into_response())
 }
@@ -67,7 +66,8 @@ pub async fn calibrate(
     Path(id): Path<String>,
     raw: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ApiError> {
-    let spec: CalibrationSpec = body::json(&headers, &body::bytes(raw)?)?;
+    let spec: CalibrationSpec =
+        body::json(&headers, &body::bytes(&headers, raw, state.max_body_bytes)?)?;
     let model = state.service.calibrate(&id, spec).await?;
     Ok(created(format!("/v1/actuators/{id}/model"), model))
 }

@@ -17,23 +17,73 @@ use crate::report::ShapeReport;
 use crate::service::spec::JobSpec;
 use crate::service::ServiceError;
 use crate::solver::{AngleOptOptions, TrackOptions};
-use crate::track::{TipTrack, TipTrackJson};
+use crate::track::{CsvColumns, TipTrack, TipTrackJson};
 
 /// The media type of protobuf bodies.
 pub const PROTOBUF: &str = "application/x-protobuf";
 
-/// The bytes of a body, or the error the API answers for them.
-pub fn bytes(body: Result<Bytes, BytesRejection>) -> Result<Bytes, ApiError> {
-    body.map_err(|rejection| {
+/// The bytes of a body, decoded from its `Content-Encoding`, or the error
+/// the API answers for them. `limit` (bytes) bounds the body as sent and,
+/// for a gzip body, as decompressed, so a small bomb cannot fill memory.
+pub fn bytes(
+    headers: &HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+    limit: usize,
+) -> Result<Bytes, ApiError> {
+    let body = body.map_err(|rejection| -> ApiError {
         if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            ServiceError::TooLarge(format!(
-                "the request body is larger than this server accepts: {rejection}"
-            ))
-            .into()
+            too_large(limit, "").into()
         } else {
             ApiError(InputError::invalid("body", rejection.body_text()).into())
         }
-    })
+    })?;
+    let encoding = headers
+        .get(header::CONTENT_ENCODING)
+        .map(|v| v.to_str().unwrap_or("?").trim().to_ascii_lowercase())
+        .unwrap_or_default();
+    match encoding.as_str() {
+        "" | "identity" => Ok(body),
+        "gzip" | "x-gzip" => gunzip(&body, limit),
+        other => Err(ServiceError::UnsupportedMediaType(format!(
+            "Content-Encoding \"{other}\" is not supported; send the body as is or gzip-compressed"
+        ))
+        .into()),
+    }
+}
+
+fn too_large(limit: usize, what: &str) -> ServiceError {
+    ServiceError::TooLarge(format!(
+        "the request body{what} is larger than this server accepts ({limit} bytes; the \
+         server's --max-body-bytes); send a long track as several jobs"
+    ))
+}
+
+fn gunzip(body: &[u8], limit: usize) -> Result<Bytes, ApiError> {
+    use std::io::Read;
+    if !body.starts_with(&[0x1f, 0x8b]) {
+        return Err(ApiError(
+            InputError::invalid(
+                "Content-Encoding",
+                "the body is labelled gzip but is not gzip data (no gzip header); send it \
+                 compressed or drop the Content-Encoding header",
+            )
+            .into(),
+        ));
+    }
+    let mut out = Vec::new();
+    flate2::read::MultiGzDecoder::new(body)
+        .take(limit as u64 + 1)
+        .read_to_end(&mut out)
+        .map_err(|e| {
+            ApiError(
+                InputError::invalid("body", format!("the gzip body cannot be decompressed: {e}"))
+                    .into(),
+            )
+        })?;
+    if out.len() > limit {
+        return Err(too_large(limit, " (decompressed)").into());
+    }
+    Ok(out.into())
 }
 
 fn content_type(headers: &HeaderMap) -> String {
@@ -67,16 +117,37 @@ pub fn json<T: DeserializeOwned>(headers: &HeaderMap, body: &[u8]) -> Result<T, 
     parse_json(body)
 }
 
-fn parse_json<T: DeserializeOwned>(body: &[u8]) -> Result<T, ApiError> {
-    serde_json::from_slice(body).map_err(|e| {
-        ApiError(InputError::line(e.line().max(1), format!("invalid JSON body: {e}")).into())
+/// A JSON body, its errors naming the path (`track.x[1]`) as well as the
+/// line and column.
+pub fn parse_json<T: DeserializeOwned>(body: &[u8]) -> Result<T, ApiError> {
+    Ok(crate::service::spec::parse_json(body, None)?)
+}
+
+/// Query parameters, their errors naming the parameter (`links`).
+pub fn query<T: DeserializeOwned>(query: Option<&str>) -> Result<T, ApiError> {
+    let pairs =
+        serde_urlencoded::Deserializer::new(form_urlencoded::parse(query.unwrap_or("").as_bytes()));
+    serde_path_to_error::deserialize(pairs).map_err(|e| {
+        let path = e.path().to_string();
+        let message = e.inner().to_string();
+        // An unknown parameter has no path; its name is in the message.
+        let field = if path == "." || path.is_empty() {
+            message
+                .split('`')
+                .nth(1)
+                .map_or("query".to_string(), str::to_string)
+        } else {
+            path
+        };
+        ApiError(InputError::invalid(field, format!("query parameter: {message}")).into())
     })
 }
 
-/// Parameters of a CSV job, given as query parameters.
+/// Parameters of a job given in the query string: the way to set them for
+/// a CSV body, and accepted beside a JSON body too.
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct CsvParams {
+pub struct JobParams {
     actuator_id: Option<String>,
     links: Option<usize>,
     length_mm: Option<f64>,
@@ -86,75 +157,134 @@ pub struct CsvParams {
     noise_mm: Option<f64>,
 }
 
-/// A job spec from a JSON body, or from a CSV track (`Content-Type:
-/// text/csv`) with its parameters in the query string.
+impl JobParams {
+    /// Sets the parameters on `spec`. One given both here and in a JSON
+    /// body must agree, so that neither silently wins.
+    fn apply(self, spec: &mut JobSpec) -> Result<(), InputError> {
+        fn set<T: PartialEq + std::fmt::Debug>(
+            name: &str,
+            from_query: Option<T>,
+            in_body: &mut Option<T>,
+        ) -> Result<(), InputError> {
+            match (from_query, in_body.as_ref()) {
+                (Some(q), Some(b)) if q != *b => Err(InputError::invalid(
+                    name,
+                    format!("given as {q:?} in the query but {b:?} in the body; give it once"),
+                )),
+                (Some(q), _) => {
+                    *in_body = Some(q);
+                    Ok(())
+                }
+                (None, _) => Ok(()),
+            }
+        }
+        set("actuator_id", self.actuator_id, &mut spec.actuator_id)?;
+        set("links", self.links, &mut spec.links)?;
+        set("length_mm", self.length_mm, &mut spec.length_mm)?;
+        set("method", self.method, &mut spec.method)?;
+        if self.tip_tolerance_mm.is_some() || self.temporal_weight.is_some() {
+            let angleopt = spec.angleopt.get_or_insert_with(AngleOptOptions::default);
+            // 0, AngleOPT's default, counts as not given in the body.
+            let mut tolerance = Some(angleopt.tip_tolerance_mm).filter(|&t| t != 0.0);
+            set("tip_tolerance_mm", self.tip_tolerance_mm, &mut tolerance)?;
+            angleopt.tip_tolerance_mm = tolerance.unwrap_or(0.0);
+            set(
+                "temporal_weight",
+                self.temporal_weight,
+                &mut angleopt.temporal_weight,
+            )?;
+        }
+        if self.noise_mm.is_some() {
+            let track = spec.track_options.get_or_insert_with(TrackOptions::default);
+            set("noise_mm", self.noise_mm, &mut track.noise_mm)?;
+        }
+        Ok(())
+    }
+}
+
+/// A job spec from a JSON body or a CSV track (`Content-Type: text/csv`),
+/// with the parameters of the query string applied (see [`JobParams`]).
+///
+/// For CSV, also which columns were read (see [`CsvColumns`]).
 pub fn job_spec(
     headers: &HeaderMap,
     query: Option<&str>,
     body: &[u8],
-) -> Result<JobSpec, ApiError> {
-    let query = query.filter(|q| !q.is_empty());
-    match content_type(headers).as_str() {
-        "application/json" => {
-            if query.is_some() {
-                return Err(ApiError(
-                    InputError::invalid(
-                        "query",
-                        "query parameters apply to text/csv bodies; put them in the JSON body",
-                    )
-                    .into(),
-                ));
-            }
-            parse_json(body)
-        }
+) -> Result<(JobSpec, Option<CsvColumns>), ApiError> {
+    let (mut spec, columns) = match content_type(headers).as_str() {
+        "application/json" => (parse_json::<JobSpec>(body)?, None),
         "text/csv" => {
-            let params: CsvParams = serde_urlencoded(query.unwrap_or(""))?;
             let text = std::str::from_utf8(body).map_err(|e| {
                 ApiError(
-                    InputError::invalid("body", format!("the CSV body is not UTF-8: {e}")).into(),
+                    InputError::invalid(
+                        "body",
+                        format!(
+                            "the CSV body is not UTF-8: {e} (a compressed body needs \
+                             Content-Encoding: gzip)"
+                        ),
+                    )
+                    .into(),
                 )
             })?;
-            let track = TipTrack::parse_csv(text)?;
-            let angleopt = (params.tip_tolerance_mm.is_some() || params.temporal_weight.is_some())
-                .then(|| AngleOptOptions {
-                    tip_tolerance_mm: params.tip_tolerance_mm.unwrap_or(0.0),
-                    temporal_weight: params.temporal_weight,
-                    ..AngleOptOptions::default()
-                });
-            Ok(JobSpec {
+            let (track, columns) = TipTrack::read_csv(text)?;
+            let spec = JobSpec {
                 track: Some(TipTrackJson {
                     t: track.times().to_vec(),
                     x: track.xs().to_vec(),
                     y: track.ys().to_vec(),
                 }),
-                actuator_id: params.actuator_id,
-                links: params.links,
-                length_mm: params.length_mm,
-                method: params.method,
-                angleopt,
-                track_options: params.noise_mm.map(|n| TrackOptions {
-                    noise_mm: Some(n),
-                    ..TrackOptions::default()
-                }),
                 ..JobSpec::default()
-            })
+            };
+            (spec, Some(columns))
         }
-        other => Err(ServiceError::UnsupportedMediaType(format!(
-            "expected Content-Type: application/json or text/csv, got {}",
-            if other.is_empty() { "none" } else { other }
-        ))
-        .into()),
+        other => {
+            return Err(ServiceError::UnsupportedMediaType(format!(
+                "expected Content-Type: application/json or text/csv, got {}",
+                if other.is_empty() { "none" } else { other }
+            ))
+            .into());
+        }
+    };
+    let params: JobParams = self::query(query_of(query))?;
+    params.apply(&mut spec)?;
+    Ok((spec, columns))
+}
+
+fn query_of(query: Option<&str>) -> Option<&str> {
+    query.filter(|q| !q.is_empty())
+}
+
+/// Says in a `Track-Columns` header (JSON, as [`CsvColumns`]) which CSV
+/// columns a track was read from, where the names fit in a header.
+pub fn tell_columns(response: &mut Response, columns: Option<&CsvColumns>) {
+    let Some(columns) = columns else { return };
+    let text = serde_json::to_string(columns).expect("columns serialise");
+    if let Ok(value) = axum::http::HeaderValue::from_str(&text) {
+        response.headers_mut().insert("track-columns", value);
     }
 }
 
-fn serde_urlencoded<T: DeserializeOwned>(query: &str) -> Result<T, ApiError> {
-    axum::extract::Query::<T>::try_from_uri(
-        &format!("/?{query}")
-            .parse()
-            .map_err(|_| ApiError(InputError::invalid("query", "malformed query string").into()))?,
-    )
-    .map(|q| q.0)
-    .map_err(|e| ApiError(InputError::invalid("query", e.body_text()).into()))
+/// True when an `Accept` header allows one of `offered` (media types): a
+/// range `*/*`, `type/*` or the type itself with a q-value above 0.
+pub fn accepts_any(accept: &str, offered: &[&str]) -> bool {
+    if accept.trim().is_empty() {
+        return true;
+    }
+    accept.split(',').any(|range| {
+        let mut parts = range.split(';');
+        let media = parts.next().unwrap_or("").trim().to_ascii_lowercase();
+        let refused = parts.any(|p| {
+            let p = p.trim();
+            p.strip_prefix("q=")
+                .and_then(|q| q.trim().parse::<f64>().ok())
+                .is_some_and(|q| q <= 0.0)
+        });
+        !refused
+            && offered.iter().any(|o| {
+                let kind = o.split('/').next().unwrap_or("");
+                media == "*/*" || media == *o || media == format!("{kind}/*")
+            })
+    })
 }
 
 /// True when the client asks for protobuf.

@@ -2,7 +2,7 @@
 //! and a JSON body that says what and where.
 //!
 //! ```json
-//! {"error": {"code": "invalid_argument", "message": "line 3: column \"x\": not a number: \"abc\"", "line": 3}}
+//! {"error": {"code": "invalid_argument", "message": "line 3: column 2 (\"x\"): not a number: \"abc\"", "line": 3}}
 //! ```
 
 use axum::http::{header, HeaderValue, StatusCode};

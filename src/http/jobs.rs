@@ -2,7 +2,7 @@
 
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
-use axum::extract::{Path, Query, RawQuery, State};
+use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -29,38 +29,50 @@ pub async fn submit(
     RawQuery(query): RawQuery,
     raw: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ApiError> {
-    let bytes = body::bytes(raw)?;
-    let spec = body::job_spec(&headers, query.as_deref(), &bytes)?;
-    let key = match headers.get("idempotency-key") {
-        Some(v) => Some(
-            v.to_str()
-                .map_err(|_| {
-                    ApiError(InputError::invalid("Idempotency-Key", "must be visible ASCII").into())
-                })?
-                .to_string(),
-        ),
-        None => None,
-    };
+    let bytes = body::bytes(&headers, raw, state.max_body_bytes)?;
+    let (spec, columns) = body::job_spec(&headers, query.as_deref(), &bytes)?;
+    let key = headers
+        .get("idempotency-key")
+        .map(|v| idempotency_key(v.as_bytes()))
+        .transpose()?;
     let job = state.service.submit(spec, key).await?;
     let location = format!("/v1/jobs/{}", job.id);
-    let mut response = (
-        StatusCode::ACCEPTED,
-        Json(serde_json::json!({"id": job.id, "status": job.status})),
-    )
-        .into_response();
+    let mut answer = serde_json::json!({"id": job.id, "status": job.status});
+    if let Some(columns) = &columns {
+        answer["track_columns"] = serde_json::json!(columns);
+    }
+    let mut response = (StatusCode::ACCEPTED, Json(answer)).into_response();
     if let Ok(v) = HeaderValue::from_str(&location) {
         response.headers_mut().insert(header::LOCATION, v);
     }
+    body::tell_columns(&mut response, columns.as_ref());
     Ok(response)
+}
+
+/// Longest `Idempotency-Key`, characters.
+pub const MAX_IDEMPOTENCY_KEY: usize = 200;
+
+/// An `Idempotency-Key`: printable ASCII, at most [`MAX_IDEMPOTENCY_KEY`].
+fn idempotency_key(bytes: &[u8]) -> Result<String, ApiError> {
+    let printable = bytes.iter().all(|b| (0x20..=0x7e).contains(b));
+    if !printable || bytes.len() > MAX_IDEMPOTENCY_KEY {
+        return Err(ApiError(
+            InputError::invalid(
+                "Idempotency-Key",
+                format!("must be printable ASCII of at most {MAX_IDEMPOTENCY_KEY} characters"),
+            )
+            .into(),
+        ));
+    }
+    Ok(String::from_utf8_lossy(bytes).into_owned())
 }
 
 /// `GET /v1/jobs`.
 pub async fn list(
     State(state): State<AppState>,
-    params: Result<Query<ListParams>, axum::extract::rejection::QueryRejection>,
+    RawQuery(query): RawQuery,
 ) -> Result<Response, ApiError> {
-    let Query(p) =
-        params.map_err(|e| ApiError(InputError::invalid("query", e.body_text()).into()))?;
+    let p: ListParams = body::query(query.as_deref())?;
     let page = state
         .service
         .jobs(p.status.as_deref(), p.after.as_deref(), p.limit)
@@ -101,12 +113,14 @@ pub async fn solve(
     RawQuery(query): RawQuery,
     raw: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ApiError> {
-    let bytes = body::bytes(raw)?;
-    let spec = body::job_spec(&headers, query.as_deref(), &bytes)?;
+    let bytes = body::bytes(&headers, raw, state.max_body_bytes)?;
+    let (spec, columns) = body::job_spec(&headers, query.as_deref(), &bytes)?;
     let format = body::ReportFormat::of(&headers);
     let encoded = state
         .service
         .solve(spec, move |report| format.encode(&report))
         .await?;
-    Ok(encoded.into_response())
+    let mut response = encoded.into_response();
+    body::tell_columns(&mut response, columns.as_ref());
+    Ok(response)
 }

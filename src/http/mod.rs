@@ -14,20 +14,23 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
-use axum::http::StatusCode;
+use axum::http::{header, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use tracing::Instrument;
 
-use crate::service::Service;
+use crate::service::{Service, ServiceError};
+use error::ApiError;
 
 /// What every handler gets.
 #[derive(Clone)]
 pub struct AppState {
     /// The shared service layer.
     pub service: Arc<Service>,
+    /// The largest request body taken, bytes (also after decompression).
+    pub max_body_bytes: usize,
 }
 
 /// Every route and its methods; `openapi.json` documents exactly these
@@ -49,7 +52,10 @@ pub const ROUTES: &[(&str, &[&str])] = &[
 
 /// The router, with a span and a metric per request and the body limit.
 pub fn router(service: Arc<Service>, max_body_bytes: usize) -> Router {
-    let state = AppState { service };
+    let state = AppState {
+        service,
+        max_body_bytes,
+    };
     Router::new()
         .route(
             "/v1/actuators",
@@ -70,6 +76,7 @@ pub fn router(service: Arc<Service>, max_body_bytes: usize) -> Router {
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi))
         .fallback(no_route)
+        .layer(middleware::from_fn(negotiate))
         .layer(middleware::from_fn_with_state(state.clone(), observe))
         .layer(DefaultBodyLimit::max(max_body_bytes))
         .with_state(state)
@@ -86,6 +93,57 @@ async fn no_route(request: Request) -> Response {
         Json(serde_json::json!({"error": {"code": "no_route", "message": message}})),
     )
         .into_response()
+}
+
+/// What a route answers in, best first.
+fn produces(route: &str) -> &'static [&'static str] {
+    match route {
+        "/v1/jobs/{id}/result" | "/v1/solve" => &["application/json", body::PROTOBUF],
+        "/metrics" => &["text/plain"],
+        _ => &["application/json"],
+    }
+}
+
+/// Content negotiation and axum's own bodiless answers: an `Accept` that
+/// excludes every format the route produces gets 406, and a 405 gets the
+/// API's JSON error body (its `Allow` header kept).
+async fn negotiate(request: Request, next: Next) -> Response {
+    let route = request
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|m| m.as_str().to_string());
+    let method = request.method().clone();
+    let path = request.uri().path().to_string();
+    if let (Some(route), Some(accept)) = (&route, request.headers().get(header::ACCEPT)) {
+        let offered = produces(route);
+        if !body::accepts_any(accept.to_str().unwrap_or("*/*"), offered) {
+            return ApiError(ServiceError::NotAcceptable(format!(
+                "{path} answers in {}; the Accept header allows none of them",
+                offered.join(" or ")
+            )))
+            .into_response();
+        }
+    }
+    let response = next.run(request).await;
+    if response.status() == StatusCode::METHOD_NOT_ALLOWED
+        && !response.headers().contains_key(header::CONTENT_TYPE)
+    {
+        let allow = response.headers().get(header::ALLOW).cloned();
+        let allowed = allow
+            .as_ref()
+            .and_then(|a| a.to_str().ok())
+            .unwrap_or("")
+            .to_string();
+        let mut answer = ApiError(ServiceError::MethodNotAllowed(format!(
+            "{path} does not take {method}; it takes {allowed}"
+        )))
+        .into_response();
+        if let Some(allow) = allow {
+            answer.headers_mut().insert(header::ALLOW, allow);
+        }
+        return answer;
+    }
+    response
 }
 
 /// A span per request (method, route, a request id), its outcome logged,

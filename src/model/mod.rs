@@ -273,10 +273,16 @@ pub struct Prediction {
 }
 
 impl Prediction {
-    /// The predicted tips as a track.
-    pub fn track(&self) -> TipTrack {
-        TipTrack::new(self.t.clone(), self.x.clone(), self.y.clone())
-            .expect("a prediction is sampled at validated times with finite values")
+    /// The predicted tips as a track. Fails (naming the sample) where the
+    /// samples are closer than a track's frames may be, or where a quintic
+    /// extrapolated far outside its window leaves any physical range.
+    pub fn track(&self) -> Result<TipTrack, InputError> {
+        TipTrack::new(self.t.clone(), self.x.clone(), self.y.clone()).map_err(|e| {
+            InputError::invalid(
+                "prediction",
+                format!("the predicted tips are not a track a chain can follow: {e}"),
+            )
+        })
     }
 
     /// The analytic tip rates, for the shape report.

@@ -37,6 +37,12 @@ pub enum ServiceError {
     /// The body's content type is not one the endpoint reads.
     #[error("{0}")]
     UnsupportedMediaType(String),
+    /// The client accepts none of the formats the endpoint answers in.
+    #[error("{0}")]
+    NotAcceptable(String),
+    /// The resource exists but not with this method (HTTP only).
+    #[error("{0}")]
+    MethodNotAllowed(String),
     /// The server is shutting down and takes no new work.
     #[error("the server is shutting down; retry against another replica or later")]
     Unavailable,
@@ -61,6 +67,8 @@ impl ServiceError {
             ServiceError::Conflict(_) => 409,
             ServiceError::TooLarge(_) => 413,
             ServiceError::UnsupportedMediaType(_) => 415,
+            ServiceError::NotAcceptable(_) => 406,
+            ServiceError::MethodNotAllowed(_) => 405,
             ServiceError::QueueFull { .. } => 429,
             ServiceError::Internal(_) => 500,
             ServiceError::Unavailable => 503,
@@ -70,9 +78,10 @@ impl ServiceError {
     /// The gRPC code of this error.
     pub fn grpc_code(&self) -> tonic::Code {
         match self {
-            ServiceError::Invalid(_) | ServiceError::UnsupportedMediaType(_) => {
-                tonic::Code::InvalidArgument
-            }
+            ServiceError::Invalid(_)
+            | ServiceError::UnsupportedMediaType(_)
+            | ServiceError::NotAcceptable(_) => tonic::Code::InvalidArgument,
+            ServiceError::MethodNotAllowed(_) => tonic::Code::Unimplemented,
             ServiceError::NotFound { .. } => tonic::Code::NotFound,
             ServiceError::Conflict(_) => tonic::Code::FailedPrecondition,
             ServiceError::TooLarge(_) | ServiceError::QueueFull { .. } => {
@@ -91,6 +100,8 @@ impl ServiceError {
             ServiceError::Conflict(_) => "failed_precondition",
             ServiceError::TooLarge(_) => "too_large",
             ServiceError::UnsupportedMediaType(_) => "unsupported_media_type",
+            ServiceError::NotAcceptable(_) => "not_acceptable",
+            ServiceError::MethodNotAllowed(_) => "method_not_allowed",
             ServiceError::QueueFull { .. } => "resource_exhausted",
             ServiceError::Internal(_) => "internal",
             ServiceError::Unavailable => "unavailable",

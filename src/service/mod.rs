@@ -39,6 +39,10 @@ pub struct Limits {
     /// Concurrent synchronous solves (each on a blocking thread). Twice the
     /// cores keeps them busy while other requests parse, encode and write.
     pub sync_solvers: usize,
+    /// Longest a synchronous solve may take before the client is told to
+    /// submit a job instead: frames bound a request's size, this its cost
+    /// (many links and a hard SQP can take seconds a frame).
+    pub sync_timeout: Duration,
 }
 
 /// Progress of a job.
@@ -156,6 +160,33 @@ pub struct Page<T> {
 /// Largest page.
 pub const MAX_PAGE: u32 = 1000;
 
+/// Largest encoded page, bytes: a page stops early (with a `next` cursor)
+/// rather than grow past it, so a listing stays well inside the 4 MiB a
+/// default gRPC client takes, whatever the items hold.
+pub const MAX_PAGE_BYTES: usize = 1 << 20;
+
+impl<T: Serialize> Page<T> {
+    /// The page of `items` (in cursor order) that fits [`MAX_PAGE_BYTES`],
+    /// always at least one item; `full` says the store had more to give.
+    fn within_budget(mut items: Vec<T>, full: bool, id: impl Fn(&T) -> &String) -> Self {
+        let mut bytes = 0;
+        let mut keep = items.len();
+        for (i, item) in items.iter().enumerate() {
+            bytes += serde_json::to_vec(item).map_or(0, |v| v.len());
+            if i > 0 && bytes > MAX_PAGE_BYTES {
+                keep = i;
+                break;
+            }
+        }
+        let cut = keep < items.len();
+        items.truncate(keep);
+        let next = (full || cut)
+            .then(|| items.last().map(|item| id(item).clone()))
+            .flatten();
+        Self { items, next }
+    }
+}
+
 /// The service.
 pub struct Service {
     store: Arc<dyn Store>,
@@ -245,6 +276,7 @@ impl Service {
 
     /// One actuator.
     pub async fn actuator(&self, id: &str) -> Result<Actuator, ServiceError> {
+        check_id("actuator", id)?;
         let record = self
             .store
             .actuator(id)
@@ -264,14 +296,12 @@ impl Service {
     ) -> Result<Page<Actuator>, ServiceError> {
         let limit = page_limit(limit)?;
         let records = self.store.actuators(after, limit).await?;
-        let next = (records.len() == limit as usize).then(|| records[records.len() - 1].id.clone());
-        Ok(Page {
-            items: records
-                .into_iter()
-                .map(Actuator::from_record)
-                .collect::<Result<_, _>>()?,
-            next,
-        })
+        let full = records.len() == limit as usize;
+        let items: Vec<Actuator> = records
+            .into_iter()
+            .map(Actuator::from_record)
+            .collect::<Result<_, _>>()?;
+        Ok(Page::within_budget(items, full, |a| &a.id))
     }
 
     async fn resolve(&self, spec: &JobSpec) -> Result<ResolvedJob, ServiceError> {
@@ -288,7 +318,7 @@ impl Service {
         let model = match (&spec.schedule, &actuator) {
             (Some(_), Some(a)) => Some(self.current_model(&a.id).await?.ok_or_else(|| {
                 ServiceError::Conflict(format!(
-                    "actuator {} has no voltage model yet; calibrate it first (POST /v1/actuators/{}/calibrations)",
+                    "actuator {} has no voltage model yet; calibrate it first (HTTP POST /v1/actuators/{}/calibrations, or gRPC Calibrate)",
                     a.id, a.id
                 ))
             })?),
@@ -352,6 +382,7 @@ impl Service {
     }
 
     async fn job_record(&self, id: &str) -> Result<JobRecord, ServiceError> {
+        check_id("job", id)?;
         self.store
             .job(id)
             .await?
@@ -395,7 +426,6 @@ impl Service {
         limit: Option<u32>,
     ) -> Result<Page<JobInfo>, ServiceError> {
         let status = status
-            .filter(|s| !s.is_empty())
             .map(|s| {
                 s.parse::<JobStatus>()
                     .map_err(|m| InputError::invalid("status", m))
@@ -403,11 +433,9 @@ impl Service {
             .transpose()?;
         let limit = page_limit(limit)?;
         let records = self.store.jobs(status, after, limit).await?;
-        let next = (records.len() == limit as usize).then(|| records[records.len() - 1].id.clone());
-        Ok(Page {
-            items: records.into_iter().map(JobInfo::from).collect(),
-            next,
-        })
+        let full = records.len() == limit as usize;
+        let items = records.into_iter().map(JobInfo::from).collect();
+        Ok(Page::within_budget(items, full, |j: &JobInfo| &j.id))
     }
 
     /// The shapes of a succeeded job.
@@ -448,21 +476,42 @@ impl Service {
         let resolved = self.resolve(&spec).await?;
         if resolved.frames() > self.limits.max_sync_frames {
             return Err(ServiceError::TooLarge(format!(
-                "{} frames exceed the synchronous limit of {} frames; submit it as a job (POST /v1/jobs)",
+                "{} frames exceed the synchronous limit of {} frames; submit it as a job instead (HTTP POST /v1/jobs, or gRPC SubmitJob)",
                 resolved.frames(),
                 self.limits.max_sync_frames
             )));
         }
-        let _permit = self
-            .sync_solvers
-            .clone()
-            .acquire_owned()
+        let limit = self.limits.sync_timeout;
+        let deadline = tokio::time::Instant::now() + limit;
+        let too_long = || {
+            ServiceError::TooLarge(format!(
+                "the solve took longer than the synchronous limit of {} s; submit it as a job \
+                 instead (HTTP POST /v1/jobs, or gRPC SubmitJob)",
+                limit.as_secs_f64()
+            ))
+        };
+        // Waiting for a free solver counts against the same deadline.
+        let permit = tokio::time::timeout_at(deadline, self.sync_solvers.clone().acquire_owned())
             .await
+            .map_err(|_| too_long())?
             .map_err(|_| ServiceError::Unavailable)?;
         let started = Instant::now();
-        let encoded = tokio::task::spawn_blocking(move || solve_resolved(&resolved).map(encode))
-            .await
-            .map_err(|e| ServiceError::Internal(e.to_string()))??;
+        // Past the deadline the client gets its answer at once and the
+        // solve stops after its current frame; the permit is held until
+        // then, so abandoned solves still count against the limit.
+        let give_up = Arc::new(AtomicBool::new(false));
+        let stop = give_up.clone();
+        let solving = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            solve_resolved_until(&resolved, &stop).map(encode)
+        });
+        let encoded = match tokio::time::timeout_at(deadline, solving).await {
+            Ok(joined) => joined.map_err(|e| ServiceError::Internal(e.to_string()))??,
+            Err(_) => {
+                give_up.store(true, Ordering::Relaxed);
+                return Err(too_long());
+            }
+        };
         self.telemetry
             .sync_solve_seconds
             .observe(started.elapsed().as_secs_f64());
@@ -597,9 +646,19 @@ impl Service {
 
 /// Solves a resolved job in the calling (blocking) thread.
 pub fn solve_resolved(job: &ResolvedJob) -> Result<ShapeReport, ServiceError> {
+    solve_resolved_until(job, &AtomicBool::new(false))
+}
+
+/// [`solve_resolved`], stopping between frames once `stop` is set (the
+/// answer is then of no use and is dropped).
+fn solve_resolved_until(job: &ResolvedJob, stop: &AtomicBool) -> Result<ShapeReport, ServiceError> {
     let (chain, track, tip_rates) = job.parts()?;
     let solution = solver::solve_track(&chain, &track, &job.options, |_| {
-        std::ops::ControlFlow::Continue(())
+        if stop.load(Ordering::Relaxed) {
+            std::ops::ControlFlow::Break(())
+        } else {
+            std::ops::ControlFlow::Continue(())
+        }
     })?;
     let targets: Vec<_> = (0..track.len()).map(|k| track.point(k)).collect();
     Ok(ShapeReport::build(
@@ -610,6 +669,30 @@ pub fn solve_resolved(job: &ResolvedJob) -> Result<ShapeReport, ServiceError> {
         tip_rates.as_ref(),
     ))
 }
+
+/// Ids are UUIDs the service handed out: an empty one is a client's
+/// mistake worth naming, and a very long one is not echoed back whole.
+fn check_id(what: &'static str, id: &str) -> Result<(), ServiceError> {
+    if id.trim().is_empty() {
+        return Err(InputError::invalid("id", format!("the {what} id is empty")).into());
+    }
+    if id.len() > MAX_ID_LEN || id.chars().any(char::is_control) {
+        // No such id exists; say so without echoing it whole.
+        let shown: String = id
+            .chars()
+            .take(MAX_ID_LEN)
+            .filter(|c| !c.is_control())
+            .collect();
+        return Err(ServiceError::NotFound {
+            what,
+            id: format!("{shown}…"),
+        });
+    }
+    Ok(())
+}
+
+/// The longest id looked up (service ids are 36-character UUIDs).
+const MAX_ID_LEN: usize = 64;
 
 fn page_limit(limit: Option<u32>) -> Result<u32, ServiceError> {
     match limit.unwrap_or(100) {

@@ -16,10 +16,18 @@ use crate::track::{TipTrack, TipTrackJson};
 #[serde(deny_unknown_fields)]
 pub struct JobSpec {
     /// The measured tip track.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::json::optional_object"
+    )]
     pub track: Option<TipTrackJson>,
     /// A voltage step to predict (needs `actuator_id` with a model).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::json::optional_object"
+    )]
     pub schedule: Option<ScheduleSpec>,
     /// An actuator whose geometry and defaults apply.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -37,15 +45,27 @@ pub struct JobSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub method: Option<String>,
     /// AngleOPT's options (see the README).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::json::optional_object"
+    )]
     pub angleopt: Option<AngleOptOptions>,
     /// The baselines' options.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::json::optional_object"
+    )]
     pub baseline: Option<BaselineOptions>,
     /// The `track` method's options (`noise_mm`, `profile_terms`,
     /// `min_frames`; see the README). Named apart from `track`, the tip
     /// track itself.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::json::optional_object"
+    )]
     pub track_options: Option<TrackOptions>,
 }
 
@@ -58,7 +78,11 @@ pub struct ScheduleSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub voltage: Option<f64>,
     /// The steps of a schedule; only one step at t = 0 can be predicted.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::json::optional_objects"
+    )]
     pub steps: Option<Vec<VoltageStep>>,
     /// Sample times, s.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -118,13 +142,40 @@ impl ScheduleSpec {
 }
 
 fn prefix(parent: &str, e: InputError) -> InputError {
-    match e {
-        InputError::Invalid { field, message } => {
-            InputError::invalid(format!("{parent}.{field}"), message)
-        }
-        other => other,
-    }
+    e.within(parent)
 }
+
+/// Reads a JSON request part; an error names its path from `root`
+/// (`track.x[1]`, `options_json.angleopt.tip_tolerance_mm`) and, for a
+/// syntax error, the line.
+pub fn parse_json<T: serde::de::DeserializeOwned>(
+    text: &[u8],
+    root: Option<&str>,
+) -> Result<T, InputError> {
+    let what = root.unwrap_or("JSON body");
+    let invalid = |path: String, e: serde_json::Error| {
+        let message = format!("invalid {what}: {e}");
+        // serde_path_to_error writes `?` where a syntax error left no key.
+        let known = path.split(".?").next().unwrap_or("");
+        let path = (!matches!(known, "" | "." | "?")).then(|| known.to_string());
+        match (root, path) {
+            (Some(root), Some(path)) => InputError::invalid(format!("{root}.{path}"), message),
+            (None, Some(path)) => InputError::invalid(path, message),
+            (Some(root), None) => InputError::invalid(root, message),
+            (None, None) => InputError::line(e.line().max(1), message),
+        }
+    };
+    let mut de = serde_json::Deserializer::from_slice(text);
+    let value = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+        let path = e.path().to_string();
+        invalid(path, e.into_inner())
+    })?;
+    de.end().map_err(|e| invalid(String::new(), e))?;
+    Ok(value)
+}
+
+/// Longest actuator name, characters: a label, not a document.
+pub const MAX_NAME_CHARS: usize = 200;
 
 /// A new actuator.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -145,21 +196,49 @@ pub struct ActuatorSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub method: Option<String>,
     /// Default AngleOPT options.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::json::optional_object"
+    )]
     pub angleopt: Option<AngleOptOptions>,
     /// Default baseline options.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::json::optional_object"
+    )]
     pub baseline: Option<BaselineOptions>,
     /// Default `track` options.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::json::optional_object"
+    )]
     pub track_options: Option<TrackOptions>,
 }
 
 impl ActuatorSpec {
     /// Checks the geometry and options; the default options it implies.
     pub fn validate(&self) -> Result<SolveOptions, InputError> {
-        if self.name.trim().is_empty() {
+        let name = self.name.trim();
+        if name.is_empty() {
             return Err(InputError::invalid("name", "must not be empty"));
+        }
+        if name.chars().count() > MAX_NAME_CHARS {
+            return Err(InputError::invalid(
+                "name",
+                format!(
+                    "must be at most {MAX_NAME_CHARS} characters, got {}",
+                    name.chars().count()
+                ),
+            ));
+        }
+        if let Some(c) = name.chars().find(|c| c.is_control()) {
+            return Err(InputError::invalid(
+                "name",
+                format!("must not contain control characters, got {c:?}"),
+            ));
         }
         for (field, v) in [
             ("length_mm", self.length_mm),
@@ -191,6 +270,7 @@ impl ActuatorSpec {
 #[serde(deny_unknown_fields)]
 pub struct CalibrationSpec {
     /// One step response per voltage.
+    #[serde(deserialize_with = "crate::json::objects")]
     pub calibrations: Vec<CalibrationTrack>,
     /// Pin every fit to the neutral tip at t = 0.
     #[serde(default)]
@@ -204,6 +284,7 @@ pub struct CalibrationTrack {
     /// The step voltage, V.
     pub voltage: f64,
     /// Its tip track.
+    #[serde(deserialize_with = "crate::json::object")]
     pub track: TipTrackJson,
 }
 
@@ -363,7 +444,9 @@ pub fn resolve(
     };
     match (&spec.track, &spec.schedule) {
         (Some(track), None) => {
-            let track = TipTrack::try_from(track.clone()).map_err(|e| prefix("track", e))?;
+            let track = TipTrack::try_from(track.clone())
+                .and_then(|t| t.check_scale(chain.length_mm()).map(|()| t))
+                .map_err(|e| prefix("track", e))?;
             Ok(base(JobKind::Track, to_json(&track)))
         }
         (None, Some(schedule)) => {
@@ -378,7 +461,11 @@ pub fn resolve(
                 .predict(voltage, &sampling, schedule.allow_extrapolation)
                 .map_err(|e| prefix("schedule", e))?;
             let pair = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| [*x, *y]).collect();
-            let mut job = base(JobKind::Schedule, to_json(&p.track()));
+            let track = p
+                .track()
+                .and_then(|t| t.check_scale(chain.length_mm()).map(|()| t))
+                .map_err(|e| prefix("schedule", e))?;
+            let mut job = base(JobKind::Schedule, to_json(&track));
             job.tip_rates = Some(StoredTipRates {
                 velocity: pair(&p.vx, &p.vy),
                 acceleration: pair(&p.ax, &p.ay),

@@ -95,6 +95,10 @@ const STEP_TOLERANCE: f64 = 1e-11;
 /// Largest violation the fast path accepts before handing over (rad).
 const FAST_PATH_SLACK: f64 = 1e-12;
 
+/// Largest iteration limit a request may set (per frame): enough for any
+/// frame that converges at all, and it bounds what one frame can cost.
+pub const MAX_ITERATIONS: u32 = 10_000;
+
 /// AngleOPT's options.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -157,8 +161,11 @@ impl AngleOptOptions {
                 format!("must be finite and ≥ 0, got {}", self.tip_weight),
             ));
         }
-        if self.max_iterations == 0 {
-            return Err(InputError::invalid("max_iterations", "must be at least 1"));
+        if !(1..=MAX_ITERATIONS).contains(&self.max_iterations) {
+            return Err(InputError::invalid(
+                "max_iterations",
+                format!("must be 1 to {MAX_ITERATIONS}, got {}", self.max_iterations),
+            ));
         }
         self.constraints.validate(chain.links())
     }

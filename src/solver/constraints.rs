@@ -88,6 +88,10 @@ impl Default for AdaptiveBounds {
     }
 }
 
+/// Most user rows `A θ ≤ b`: every row costs every frame's QP, and the
+/// options are stored and listed with an actuator.
+pub const MAX_LINEAR_ROWS: usize = 256;
+
 /// User-given linear constraints `A θ ≤ b` on the absolute angles.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -115,8 +119,10 @@ pub struct ConstraintOptions {
     /// Per-link upper bounds on θ (rad); `null` for none.
     pub upper_bounds_rad: Option<Vec<f64>>,
     /// Adaptive per-frame bounds; `null` to switch them off.
+    #[serde(deserialize_with = "crate::json::optional_object")]
     pub adaptive: Option<AdaptiveBounds>,
     /// Extra linear constraints `A θ ≤ b`.
+    #[serde(deserialize_with = "crate::json::optional_object")]
     pub linear: Option<LinearConstraints>,
 }
 
@@ -190,6 +196,15 @@ impl ConstraintOptions {
             }
         }
         if let Some(lin) = &self.linear {
+            if lin.a.len() > MAX_LINEAR_ROWS {
+                return Err(InputError::invalid(
+                    "linear.a",
+                    format!(
+                        "has {} rows; at most {MAX_LINEAR_ROWS} are taken",
+                        lin.a.len()
+                    ),
+                ));
+            }
             if lin.a.len() != lin.b.len() {
                 return Err(InputError::invalid(
                     "linear.b",

@@ -270,18 +270,30 @@ impl SolveOptions {
         }
         if !(self.baseline.dls_damping_mm.is_finite() && self.baseline.dls_damping_mm > 0.0) {
             return Err(InputError::invalid(
-                "dls_damping_mm",
+                "baseline.dls_damping_mm",
                 format!(
                     "must be positive and finite, got {}",
                     self.baseline.dls_damping_mm
                 ),
             ));
         }
-        if self.baseline.max_iterations == 0 {
-            return Err(InputError::invalid("max_iterations", "must be at least 1"));
+        if !(1..=angleopt::MAX_ITERATIONS).contains(&self.baseline.max_iterations) {
+            return Err(InputError::invalid(
+                "baseline.max_iterations",
+                format!(
+                    "must be 1 to {}, got {}",
+                    angleopt::MAX_ITERATIONS,
+                    self.baseline.max_iterations
+                ),
+            ));
         }
-        self.track.validate()?;
-        self.angleopt.validate(chain)
+        // Named as in a request: `track_options.noise_mm`, `angleopt.…`.
+        self.track
+            .validate()
+            .map_err(|e| e.within("track_options"))?;
+        self.angleopt
+            .validate(chain)
+            .map_err(|e| e.within("angleopt"))
     }
 }
 
@@ -345,7 +357,9 @@ impl TrackSolver {
 /// Solves a whole track. `on_progress` is called as the solve goes on
 /// (after every frame for the per-frame methods, between passes for
 /// `track`); returning `ControlFlow::Break(())` stops it (a cancelled job)
-/// and the frames solved so far are returned.
+/// and the frames solved so far are returned. A `track` solve that cannot
+/// fit the track jointly (see [`track`]) runs frame by frame, as a short
+/// track does, and the solution's `method` says so.
 pub fn solve_track(
     chain: &Chain,
     track: &TipTrack,
@@ -353,8 +367,11 @@ pub fn solve_track(
     mut on_progress: impl FnMut(Progress<'_>) -> ControlFlow<()>,
 ) -> Result<TrackSolution, InputError> {
     options.validate(chain)?;
+    track.check_scale(chain.length_mm())?;
     if options.method == Method::Track && track.len() >= options.track.min_frames {
-        return Ok(track::solve(chain, track, options, on_progress));
+        if let Some(solution) = track::solve(chain, track, options, &mut on_progress) {
+            return Ok(solution);
+        }
     }
     let method = match options.method {
         Method::Track => Method::AngleOpt,

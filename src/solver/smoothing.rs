@@ -245,14 +245,16 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Smooths a track (times `t`, tips `x`, `y`, mm) robustly and estimates
 /// its noise; `given_sigma_mm` replaces the estimate when the user knows
-/// it. `length_mm` sets the noise floor. Needs at least 4 frames.
+/// it. `length_mm` sets the noise floor. Needs at least 4 frames; `None`
+/// where the smoothing system cannot be factored (time steps so uneven —
+/// microseconds beside minutes — that its band loses definiteness).
 pub fn smooth_tips(
     t: &[f64],
     x: &[f64],
     y: &[f64],
     length_mm: f64,
     given_sigma_mm: Option<f64>,
-) -> TipSmoothing {
+) -> Option<TipSmoothing> {
     let n = t.len();
     let floor = NOISE_FLOOR_PER_LENGTH * length_mm;
     let penalty = curvature_penalty(t, median_step(t));
@@ -308,8 +310,7 @@ pub fn smooth_tips(
             w[k] = 1.0;
         }
     }
-    let f = fit(&penalty, &w, x, y, lambda)
-        .expect("a smoothing system with ≥ 4 frames in use is positive definite");
+    let f = fit(&penalty, &w, x, y, lambda)?;
     let free = (f.used - f.trace).max(1.0);
     let classical = (f.rss / (2.0 * free)).sqrt();
     // The classical estimate is the efficient one; the robust one guards
@@ -319,13 +320,13 @@ pub fn smooth_tips(
     } else {
         robust_sigma
     };
-    TipSmoothing {
+    Some(TipSmoothing {
         sigma_mm: given_sigma_mm.unwrap_or(estimated).max(floor),
         lambda,
         effective_dof: f.trace,
         smoothed: (0..n).map(|k| Point::new(f.fx[k], f.fy[k])).collect(),
         outlier,
-    }
+    })
 }
 
 #[cfg(test)]
@@ -365,7 +366,7 @@ mod tests {
             y[k] += sigma * noise(&mut seed);
         }
         x[100] += 2.5;
-        let s = smooth_tips(&t, &x, &y, 20.0, None);
+        let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
         assert!(
             (s.sigma_mm - sigma).abs() < 0.15 * sigma,
             "σ̂ = {}",
@@ -373,7 +374,7 @@ mod tests {
         );
         assert!(s.outlier[100]);
         assert_eq!(s.outlier.iter().filter(|o| **o).count(), 1);
-        let given = smooth_tips(&t, &x, &y, 20.0, Some(0.07));
+        let given = smooth_tips(&t, &x, &y, 20.0, Some(0.07)).unwrap();
         assert_eq!(given.sigma_mm, 0.07);
     }
 }

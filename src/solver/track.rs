@@ -122,14 +122,14 @@ impl TrackOptions {
         if let Some(s) = self.noise_mm {
             if !(s.is_finite() && s >= 0.0) {
                 return Err(InputError::invalid(
-                    "track.noise_mm",
+                    "noise_mm",
                     format!("must be a finite noise level ≥ 0 mm, got {s}"),
                 ));
             }
         }
         if !(1..=MAX_PROFILE_TERMS).contains(&self.profile_terms) {
             return Err(InputError::invalid(
-                "track.profile_terms",
+                "profile_terms",
                 format!(
                     "must be 1 to {MAX_PROFILE_TERMS}, got {}",
                     self.profile_terms
@@ -138,7 +138,7 @@ impl TrackOptions {
         }
         if self.min_frames < 8 {
             return Err(InputError::invalid(
-                "track.min_frames",
+                "min_frames",
                 format!(
                     "must be at least 8 (the noise needs frames to be estimated), got {}",
                     self.min_frames
@@ -187,13 +187,15 @@ pub enum NoiseSource {
 }
 
 /// Solves a track with the `track` method (options already validated,
-/// at least [`TrackOptions::min_frames`] frames).
+/// at least [`TrackOptions::min_frames`] frames). `None` when the track
+/// cannot be fitted jointly (its tips cannot be smoothed: see
+/// [`smoothing::smooth_tips`]); the caller then solves it frame by frame.
 pub(crate) fn solve(
     chain: &Chain,
     track: &TipTrack,
     options: &SolveOptions,
     mut on_progress: impl FnMut(Progress<'_>) -> ControlFlow<()>,
-) -> TrackSolution {
+) -> Option<TrackSolution> {
     let total = track.len();
     let stopped = || TrackSolution {
         method: Method::Track,
@@ -208,7 +210,7 @@ pub(crate) fn solve(
         track.ys(),
         chain.length_mm(),
         given,
-    );
+    )?;
     let fit = fit_track(
         chain,
         track.times(),
@@ -225,7 +227,7 @@ pub(crate) fn solve(
         },
     );
     let Some(fit) = fit else {
-        return stopped();
+        return Some(stopped());
     };
 
     // Every AngleOPT constraint on every output frame: a fitted shape that
@@ -280,7 +282,7 @@ pub(crate) fn solve(
         frames: &frames,
     };
     if on_progress(progress).is_break() {
-        return stopped();
+        return Some(stopped());
     }
     let summary = TrackSummary {
         noise_mm: fit.noise_mm,
@@ -298,11 +300,11 @@ pub(crate) fn solve(
         projected,
         iterations: fit.iterations,
     };
-    TrackSolution {
+    Some(TrackSolution {
         method: Method::Track,
         frames,
         fit: Some(summary),
-    }
+    })
 }
 
 /// The admissible shape nearest `angles` whose tip is `target`: SQP, each
