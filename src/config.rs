@@ -62,11 +62,27 @@ impl ServeConfig {
 
     /// The lease as a duration.
     pub fn lease(&self) -> Duration {
-        Duration::from_secs_f64(self.lease_s.max(0.05))
+        seconds(self.lease_s, 0.05)
     }
 
     /// The grace period as a duration.
     pub fn grace(&self) -> Duration {
-        Duration::from_secs_f64(self.grace_s.max(0.0))
+        seconds(self.grace_s, 0.0)
     }
+
+    /// The time limit of a synchronous solve as a duration.
+    pub fn sync_timeout(&self) -> Duration {
+        seconds(self.sync_timeout_s, 0.001)
+    }
+}
+
+/// Seconds from a flag as a duration, at least `min` and at most a day
+/// (infinity means the day, NaN the minimum), so no flag value can panic.
+fn seconds(value: f64, min: f64) -> Duration {
+    const DAY_S: f64 = 86_400.0;
+    Duration::from_secs_f64(if value.is_nan() {
+        min
+    } else {
+        value.clamp(min, DAY_S)
+    })
 }

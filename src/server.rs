@@ -85,11 +85,7 @@ pub async fn run(config: ServeConfig) -> Result<(), ServerError> {
         queue_limit: config.queue_limit,
         max_frames_per_job: config.max_frames_per_job,
         max_sync_frames: config.max_sync_frames,
-        sync_timeout: Duration::from_secs_f64(if config.sync_timeout_s.is_finite() {
-            config.sync_timeout_s.clamp(0.001, 86_400.0)
-        } else {
-            86_400.0
-        }),
+        sync_timeout: config.sync_timeout(),
         sync_solvers: 2 * workers.max(1),
     };
     let service = Arc::new(

@@ -264,35 +264,83 @@ pub fn tell_columns(response: &mut Response, columns: Option<&CsvColumns>) {
     }
 }
 
+/// The media ranges of an `Accept` header with their q-values (1 unless
+/// given), lower-cased.
+fn media_ranges(accept: &str) -> Vec<(String, f64)> {
+    accept
+        .split(',')
+        .map(|range| {
+            let mut parts = range.split(';');
+            let media = parts.next().unwrap_or("").trim().to_ascii_lowercase();
+            let q = parts
+                .filter_map(|p| p.trim().strip_prefix("q=")?.trim().parse::<f64>().ok())
+                .next()
+                .unwrap_or(1.0);
+            (media, q)
+        })
+        .filter(|(media, _)| !media.is_empty())
+        .collect()
+}
+
+/// The highest q-value an `Accept` header gives `media`: through the type
+/// itself, `type/*` or `*/*`; 0 where it is not allowed.
+fn quality(ranges: &[(String, f64)], media: &str) -> f64 {
+    let kind = media.split('/').next().unwrap_or("");
+    ranges
+        .iter()
+        .filter(|(range, _)| range == "*/*" || range == media || *range == format!("{kind}/*"))
+        .map(|(_, q)| *q)
+        .fold(0.0, f64::max)
+}
+
 /// True when an `Accept` header allows one of `offered` (media types): a
 /// range `*/*`, `type/*` or the type itself with a q-value above 0.
 pub fn accepts_any(accept: &str, offered: &[&str]) -> bool {
-    if accept.trim().is_empty() {
-        return true;
-    }
-    accept.split(',').any(|range| {
-        let mut parts = range.split(';');
-        let media = parts.next().unwrap_or("").trim().to_ascii_lowercase();
-        let refused = parts.any(|p| {
-            let p = p.trim();
-            p.strip_prefix("q=")
-                .and_then(|q| q.trim().parse::<f64>().ok())
-                .is_some_and(|q| q <= 0.0)
-        });
-        !refused
-            && offered.iter().any(|o| {
-                let kind = o.split('/').next().unwrap_or("");
-                media == "*/*" || media == *o || media == format!("{kind}/*")
-            })
-    })
+    let ranges = media_ranges(accept);
+    ranges.is_empty() || offered.iter().any(|o| quality(&ranges, o) > 0.0)
 }
 
-/// True when the client asks for protobuf.
+/// True when the client asks for protobuf: it names it with a q-value
+/// above 0 and at least as high as JSON's.
 pub fn wants_protobuf(headers: &HeaderMap) -> bool {
-    headers
-        .get(header::ACCEPT)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.split(',').any(|t| t.trim().starts_with(PROTOBUF)))
+    let Some(accept) = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()) else {
+        return false;
+    };
+    let ranges = media_ranges(accept);
+    let named = ranges
+        .iter()
+        .filter(|(media, _)| media == PROTOBUF)
+        .map(|(_, q)| *q)
+        .fold(0.0, f64::max);
+    named > 0.0 && named >= quality(&ranges, "application/json")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn protobuf(accept: &str) -> bool {
+        let mut headers = HeaderMap::new();
+        headers.insert(header::ACCEPT, accept.parse().unwrap());
+        wants_protobuf(&headers)
+    }
+
+    #[test]
+    fn accept_headers_choose_the_format_by_q_value() {
+        assert!(protobuf("application/x-protobuf"));
+        assert!(protobuf("application/x-protobuf, application/json"));
+        assert!(protobuf("application/json;q=0.5, application/x-protobuf"));
+        assert!(!protobuf("application/x-protobuf;q=0, application/json"));
+        assert!(!protobuf("application/x-protobuf;q=0.2, application/json"));
+        assert!(!protobuf("*/*"));
+        assert!(!protobuf("application/json"));
+        let json = ["application/json"];
+        assert!(accepts_any("", &json));
+        assert!(accepts_any("text/html, */*;q=0.1", &json));
+        assert!(accepts_any("application/*", &json));
+        assert!(!accepts_any("application/json;q=0, text/html", &json));
+        assert!(!accepts_any("text/html", &json));
+    }
 }
 
 /// The encoding of a report the client asked for (by `Accept`).
