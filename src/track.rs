@@ -276,6 +276,16 @@ impl TipTrack {
     }
 }
 
+impl From<&TipTrack> for TipTrackJson {
+    fn from(track: &TipTrack) -> Self {
+        Self {
+            t: track.t.clone(),
+            x: track.x.clone(),
+            y: track.y.clone(),
+        }
+    }
+}
+
 impl TryFrom<TipTrackJson> for TipTrack {
     type Error = InputError;
 

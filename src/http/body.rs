@@ -228,11 +228,7 @@ pub fn job_spec(
             })?;
             let (track, columns) = TipTrack::read_csv(text)?;
             let spec = JobSpec {
-                track: Some(TipTrackJson {
-                    t: track.times().to_vec(),
-                    x: track.xs().to_vec(),
-                    y: track.ys().to_vec(),
-                }),
+                track: Some(TipTrackJson::from(&track)),
                 ..JobSpec::default()
             };
             (spec, Some(columns))
@@ -245,13 +241,9 @@ pub fn job_spec(
             .into());
         }
     };
-    let params: JobParams = self::query(query_of(query))?;
+    let params: JobParams = self::query(query)?;
     params.apply(&mut spec)?;
     Ok((spec, columns))
-}
-
-fn query_of(query: Option<&str>) -> Option<&str> {
-    query.filter(|q| !q.is_empty())
 }
 
 /// Says in a `Track-Columns` header (JSON, as [`CsvColumns`]) which CSV
@@ -315,34 +307,6 @@ pub fn wants_protobuf(headers: &HeaderMap) -> bool {
     named > 0.0 && named >= quality(&ranges, "application/json")
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn protobuf(accept: &str) -> bool {
-        let mut headers = HeaderMap::new();
-        headers.insert(header::ACCEPT, accept.parse().unwrap());
-        wants_protobuf(&headers)
-    }
-
-    #[test]
-    fn accept_headers_choose_the_format_by_q_value() {
-        assert!(protobuf("application/x-protobuf"));
-        assert!(protobuf("application/x-protobuf, application/json"));
-        assert!(protobuf("application/json;q=0.5, application/x-protobuf"));
-        assert!(!protobuf("application/x-protobuf;q=0, application/json"));
-        assert!(!protobuf("application/x-protobuf;q=0.2, application/json"));
-        assert!(!protobuf("*/*"));
-        assert!(!protobuf("application/json"));
-        let json = ["application/json"];
-        assert!(accepts_any("", &json));
-        assert!(accepts_any("text/html, */*;q=0.1", &json));
-        assert!(accepts_any("application/*", &json));
-        assert!(!accepts_any("application/json;q=0, text/html", &json));
-        assert!(!accepts_any("text/html", &json));
-    }
-}
-
 /// The encoding of a report the client asked for (by `Accept`).
 #[derive(Debug, Clone, Copy)]
 pub struct ReportFormat {
@@ -395,4 +359,32 @@ pub async fn report(headers: &HeaderMap, report: ShapeReport) -> Result<Response
         .await
         .map_err(|e| ServiceError::Internal(e.to_string()))?;
     Ok(encoded.into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn protobuf(accept: &str) -> bool {
+        let mut headers = HeaderMap::new();
+        headers.insert(header::ACCEPT, accept.parse().unwrap());
+        wants_protobuf(&headers)
+    }
+
+    #[test]
+    fn accept_headers_choose_the_format_by_q_value() {
+        assert!(protobuf("application/x-protobuf"));
+        assert!(protobuf("application/x-protobuf, application/json"));
+        assert!(protobuf("application/json;q=0.5, application/x-protobuf"));
+        assert!(!protobuf("application/x-protobuf;q=0, application/json"));
+        assert!(!protobuf("application/x-protobuf;q=0.2, application/json"));
+        assert!(!protobuf("*/*"));
+        assert!(!protobuf("application/json"));
+        let json = ["application/json"];
+        assert!(accepts_any("", &json));
+        assert!(accepts_any("text/html, */*;q=0.1", &json));
+        assert!(accepts_any("application/*", &json));
+        assert!(!accepts_any("application/json;q=0, text/html", &json));
+        assert!(!accepts_any("text/html", &json));
+    }
 }

@@ -122,7 +122,7 @@ impl ScheduleSpec {
                 "a schedule needs a voltage",
             )),
         }
-        .map_err(|e| prefix("schedule", e))?;
+        .map_err(|e| e.within("schedule"))?;
         let sampling = match (&self.times, self.duration_s, self.rate_hz) {
             (Some(t), None, None) => Sampling::Times(t.clone()),
             (None, Some(duration_s), Some(rate_hz)) => Sampling::Rate {
@@ -136,13 +136,9 @@ impl ScheduleSpec {
                 ))
             }
         };
-        sampling.times().map_err(|e| prefix("schedule", e))?;
+        sampling.times().map_err(|e| e.within("schedule"))?;
         Ok((voltage, sampling))
     }
-}
-
-fn prefix(parent: &str, e: InputError) -> InputError {
-    e.within(parent)
 }
 
 /// Reads a JSON request part; an error names its path from `root`
@@ -446,8 +442,8 @@ pub fn resolve(
         (Some(track), None) => {
             let track = TipTrack::try_from(track.clone())
                 .and_then(|t| t.check_scale(chain.length_mm()).map(|()| t))
-                .map_err(|e| prefix("track", e))?;
-            Ok(base(JobKind::Track, to_json(&track)))
+                .map_err(|e| e.within("track"))?;
+            Ok(base(JobKind::Track, TipTrackJson::from(&track)))
         }
         (None, Some(schedule)) => {
             let (voltage, sampling) = schedule.resolve()?;
@@ -459,13 +455,13 @@ pub fn resolve(
             })?;
             let p = model
                 .predict(voltage, &sampling, schedule.allow_extrapolation)
-                .map_err(|e| prefix("schedule", e))?;
+                .map_err(|e| e.within("schedule"))?;
             let pair = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| [*x, *y]).collect();
             let track = p
                 .track()
                 .and_then(|t| t.check_scale(chain.length_mm()).map(|()| t))
-                .map_err(|e| prefix("schedule", e))?;
-            let mut job = base(JobKind::Schedule, to_json(&track));
+                .map_err(|e| e.within("schedule"))?;
+            let mut job = base(JobKind::Schedule, TipTrackJson::from(&track));
             job.tip_rates = Some(StoredTipRates {
                 velocity: pair(&p.vx, &p.vy),
                 acceleration: pair(&p.ax, &p.ay),
@@ -482,13 +478,5 @@ pub fn resolve(
             "track",
             "a job needs a track or a schedule",
         )),
-    }
-}
-
-fn to_json(track: &TipTrack) -> TipTrackJson {
-    TipTrackJson {
-        t: track.times().to_vec(),
-        x: track.xs().to_vec(),
-        y: track.ys().to_vec(),
     }
 }
