@@ -1,8 +1,8 @@
 //! Load benchmark of `POST /v1/solve` with the shipped 81-frame track:
 //! `cargo bench --bench service_load`.
 //!
-//! Starts the real server in this process (SQLite in a temporary file, the
-//! HTTP front end on an ephemeral port), then drives it over loopback with
+//! Builds the real application in this process ([`eapshape::server::App`]:
+//! SQLite in a temporary file, ephemeral ports), then drives it over loopback with
 //! 1, 16 and 64 concurrent keep-alive clients for a fixed time each and
 //! reports requests/s and p50/p99 latency, for JSON answers and for
 //! protobuf answers (`Accept: application/x-protobuf`). In the same run it
@@ -18,11 +18,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use eapshape::config::ServeConfig;
+use eapshape::server::App;
+use eapshape::service::solve_resolved;
 use eapshape::service::spec::{resolve, JobSpec};
-use eapshape::service::{solve_resolved, Limits, Service};
-use eapshape::storage::sqlite::SqliteStore;
-use eapshape::telemetry::Telemetry;
-use eapshape::workers::{Doorbell, LiveJobs};
 
 const WINDOW: Duration = Duration::from_secs(4);
 
@@ -128,29 +127,24 @@ fn main() {
     let dir = std::env::temp_dir().join(format!("eapshape-load-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let url = format!("sqlite://{}", dir.join("load.db").display());
-    let (addr, _server) = runtime.block_on(async {
-        let store = Arc::new(SqliteStore::open(&url).await.unwrap());
-        let limits = Limits {
-            queue_limit: 100,
-            max_frames_per_job: 1_000_000,
-            max_sync_frames: 2_000,
-            sync_solvers: 2 * threads,
-            sync_timeout: std::time::Duration::from_secs(60),
-        };
-        let service = Arc::new(Service::new(
-            store,
-            limits,
-            Arc::new(Doorbell::default()),
-            Arc::new(LiveJobs::default()),
-            Arc::new(Telemetry::default()),
-        ));
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let addr = listener.local_addr().unwrap();
-        let server = tokio::spawn(async move {
-            axum::serve(listener, eapshape::http::router(service, 64 << 20))
-                .await
-                .unwrap();
-        });
+    let config = ServeConfig::from_flags([
+        "--database-url",
+        &url,
+        "--http-addr",
+        "127.0.0.1:0",
+        "--grpc-addr",
+        "127.0.0.1:0",
+        "--sync-timeout-s",
+        "60",
+    ])
+    .unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let (addr, server) = runtime.block_on(async {
+        let app = App::build(config).await.unwrap();
+        let addr = app.http_addr();
+        let server = tokio::spawn(app.run(async {
+            let _ = stopped.await;
+        }));
         (addr, server)
     });
     let solve_url = format!("http://{addr}/v1/solve");
@@ -170,5 +164,7 @@ fn main() {
             );
         }
     }
+    let _ = stop.send(());
+    runtime.block_on(server).unwrap().unwrap();
     let _ = std::fs::remove_dir_all(&dir);
 }

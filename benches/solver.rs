@@ -14,6 +14,7 @@ use std::hint::black_box;
 use std::ops::ControlFlow;
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
+use eapshape::job::{JobInput, SolvedJob};
 use eapshape::solver::{solve_track, AngleOpt, AngleOptOptions, Method, SolveOptions};
 use eapshape::storage::codec;
 use eapshape::{Chain, TipTrack};
@@ -152,14 +153,20 @@ fn results(c: &mut Criterion) {
     let track = periodic_track(9000);
     let options = SolveOptions::default();
     let solution = solve_track(&chain, &track, &options, |_| ControlFlow::Continue(())).unwrap();
-    let bytes = codec::encode(&chain, &track, &solution, None);
+    let solved = SolvedJob {
+        input: JobInput {
+            chain,
+            track,
+            tip_rates: None,
+        },
+        solution,
+    };
+    let bytes = codec::encode(&solved);
     let mut group = c.benchmark_group("result-9000");
     group.sample_size(20);
-    group.bench_function("encode", |b| {
-        b.iter(|| codec::encode(&chain, black_box(&track), &solution, None))
-    });
+    group.bench_function("encode", |b| b.iter(|| codec::encode(black_box(&solved))));
     group.bench_function("decode+report", |b| {
-        b.iter(|| codec::decode(black_box(&bytes)).unwrap())
+        b.iter(|| codec::decode(black_box(&bytes)).unwrap().report())
     });
     group.finish();
 }

@@ -53,7 +53,28 @@ pub struct ServeConfig {
     pub lease_s: f64,
 }
 
+/// `eapshape serve`'s flags on their own, for [`ServeConfig::from_flags`].
+#[derive(Debug, clap::Parser)]
+struct ServeFlags {
+    #[command(flatten)]
+    config: ServeConfig,
+}
+
 impl ServeConfig {
+    /// The configuration `eapshape serve FLAGS…` would run with (its
+    /// environment variables included), for tests and benchmarks that build
+    /// the application in-process.
+    pub fn from_flags<I, T>(flags: I) -> Result<Self, clap::Error>
+    where
+        I: IntoIterator<Item = T>,
+        T: Into<std::ffi::OsString> + Clone,
+    {
+        use clap::Parser;
+        let args = std::iter::once(std::ffi::OsString::from("serve"))
+            .chain(flags.into_iter().map(Into::into));
+        Ok(ServeFlags::try_parse_from(args)?.config)
+    }
+
     /// The worker count in force.
     pub fn worker_count(&self) -> usize {
         self.workers

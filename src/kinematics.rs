@@ -1,6 +1,6 @@
 //! The planar hyper-redundant chain that stands in for the actuator.
 //!
-//! Conventions (method.md §1): the base is clamped at the origin and the
+//! Conventions (README, "Conventions"): the base is clamped at the origin and the
 //! unactuated actuator lies along +y. `theta_i` is the **absolute** angle of
 //! link `i` from the +x axis, so the neutral chain has every `theta_i = π/2`.
 //! Millimetres and radians throughout.
@@ -164,7 +164,8 @@ impl Chain {
     /// The tip and its Jacobian `∂tip/∂theta` (2 × n) written into
     /// `jac`, which the caller owns so that no allocation happens per call.
     ///
-    /// Column `i` is `l_i (−sin θ_i, cos θ_i)` (method.md §1).
+    /// Column `i` is `l_i (−sin θ_i, cos θ_i)`: the derivative of the tip
+    /// `Σ l_i (cos θ_i, sin θ_i)` by `θ_i`.
     pub fn tip_and_jacobian_into(&self, theta: &[f64], jac: &mut DMatrix<f64>) -> Point {
         debug_assert_eq!(jac.shape(), (2, self.links()));
         let (mut x, mut y) = (0.0, 0.0);

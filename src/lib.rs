@@ -8,21 +8,22 @@
 //! measured tip track ([`track::TipTrack`]) is turned into a whole shape by
 //! constrained inverse kinematics ([`solver`], AngleOPT and the paper's
 //! baselines). [`rates`] adds angular velocities and accelerations,
-//! [`metrics`] the paper's accuracy measures, and [`report`] assembles the
+//! [`accuracy`] the paper's accuracy measures, and [`report`] assembles the
 //! document the CLI prints.
 //!
 //! The numerical modules are pure: no I/O, no async, no global state.
 //! Units: millimetres, seconds, radians. Angles are absolute from +x; the
 //! neutral actuator lies along +y.
 
+pub mod accuracy;
 pub mod cli;
 pub mod config;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod job;
 pub mod json;
 pub mod kinematics;
-pub mod metrics;
 pub mod model;
 pub mod proto;
 pub mod rates;

@@ -14,7 +14,7 @@ pub const FILE_DESCRIPTOR_SET: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/eapshape_descriptor.bin"));
 
 use crate::model::{StepFit as ModelStepFit, VoltageModel as Model};
-use crate::report::{FrameReport, ShapeReport as Report};
+use crate::report::{FrameReport, FrameShape, ShapeReport as Report};
 use crate::solver::track::{NoiseSource, TrackSummary};
 use crate::solver::FrameStatus as Status;
 
@@ -47,8 +47,9 @@ fn vec2(p: [f64; 2]) -> Option<Vec2> {
 }
 
 impl Frame {
-    /// The protobuf form of report frame `index`.
-    pub fn from_report(index: usize, f: &FrameReport) -> Self {
+    /// A live frame `index`: its shape, without the rates that need its
+    /// neighbours.
+    pub fn from_shape(index: usize, f: &FrameShape) -> Self {
         Frame {
             index: index as u64,
             t: f.t,
@@ -61,6 +62,13 @@ impl Frame {
             joint_angles: f.joint_angles.clone(),
             joints: f.joints.iter().map(|p| Vec2 { x: p[0], y: p[1] }).collect(),
             curvature: f.curvature.clone(),
+            ..Frame::default()
+        }
+    }
+
+    /// A stored frame, every rate included.
+    pub fn from_report(index: usize, f: &FrameReport) -> Self {
+        Frame {
             angular_velocity: f.angular_velocity.clone(),
             angular_acceleration: f.angular_acceleration.clone(),
             angular_velocity_jacobian: f.angular_velocity_jacobian.clone(),
@@ -74,6 +82,7 @@ impl Frame {
                 .map(|p| Vec2 { x: p[0], y: p[1] })
                 .collect(),
             profile: f.profile.clone().unwrap_or_default(),
+            ..Frame::from_shape(index, &f.shape)
         }
     }
 }

@@ -11,6 +11,16 @@
 use crate::kinematics::{Chain, Point};
 use crate::solver::jacobian::pseudo_inverse_apply;
 
+/// Tip velocity and acceleration at each frame, when known better than by
+/// finite differences (the parametric model's analytic derivatives).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TipRates {
+    /// mm/s per frame.
+    pub velocity: Vec<Point>,
+    /// mm/s² per frame.
+    pub acceleration: Vec<Point>,
+}
+
 /// `d f / d t` at every sample of a non-uniform grid.
 ///
 /// Interior points use the three-point formula exact for quadratics:

@@ -5,38 +5,19 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::accuracy::{Rms, StatusCounts, TipMetrics};
 use crate::kinematics::{Chain, Point};
-use crate::metrics::{Rms, StatusCounts, TipMetrics};
-use crate::rates;
+use crate::rates::{self, TipRates};
 use crate::solver::track::TrackSummary;
-use crate::solver::{FrameStatus, Method, TrackSolution};
+use crate::solver::{FrameSolution, FrameStatus, Method, TrackSolution};
 
-/// One solved frame with its derived quantities.
+/// One solved frame with its derived quantities: its shape, and the rates
+/// that need its neighbours.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FrameReport {
-    /// Time, s.
-    pub t: f64,
-    /// Measured (or predicted) tip, mm.
-    pub target: [f64; 2],
-    /// Tip regenerated from `angles`, mm: for `track`, the fitted tip.
-    pub tip: [f64; 2],
-    /// `|tip − target|`, mm. For `track` on a noisy track this is mostly
-    /// the measurement's noise, not an error of the shape.
-    pub residual: f64,
-    /// `ok`, `unreachable`, `not_converged` or (`track`) `outlier`.
-    pub status: FrameStatus,
-    /// Iterations the method used (for `track`: the whole fit's
-    /// Gauss-Newton iterations).
-    pub iterations: u32,
-    /// Absolute link angles θ_i from +x, rad (n values).
-    pub angles: Vec<f64>,
-    /// Relative joint angles q_i, rad (n values; q_1 at the clamp).
-    pub joint_angles: Vec<f64>,
-    /// Joint points from the clamp to the tip, mm (n + 1 points).
-    pub joints: Vec<[f64; 2]>,
-    /// Curvature at the inner joints, 1/mm (n − 1 values; + is
-    /// counter-clockwise).
-    pub curvature: Vec<f64>,
+    /// The frame's shape (its fields appear at the top level of the JSON).
+    #[serde(flatten)]
+    pub shape: FrameShape,
     /// dθ_i/dt by finite differences, rad/s (n values).
     pub angular_velocity: Vec<f64>,
     /// dω_i/dt by finite differences, rad/s² (n values).
@@ -60,7 +41,55 @@ pub struct FrameReport {
     pub profile: Option<Vec<f64>>,
 }
 
-/// A solved track.
+/// A frame's shape: all of a [`FrameReport`] that the frame alone decides,
+/// and so all that a live stream can send the moment it is solved.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameShape {
+    /// Time, s.
+    pub t: f64,
+    /// Measured (or predicted) tip, mm.
+    pub target: [f64; 2],
+    /// Tip regenerated from `angles`, mm: for `track`, the fitted tip.
+    pub tip: [f64; 2],
+    /// `|tip − target|`, mm. For `track` on a noisy track this is mostly
+    /// the measurement's noise, not an error of the shape.
+    pub residual: f64,
+    /// `ok`, `unreachable`, `not_converged` or (`track`) `outlier`.
+    pub status: FrameStatus,
+    /// Iterations the method used (for `track`: the whole fit's
+    /// Gauss-Newton iterations).
+    pub iterations: u32,
+    /// Absolute link angles θ_i from +x, rad (n values).
+    pub angles: Vec<f64>,
+    /// Relative joint angles q_i, rad (n values; q_1 at the clamp).
+    pub joint_angles: Vec<f64>,
+    /// Joint points from the clamp to the tip, mm (n + 1 points).
+    pub joints: Vec<[f64; 2]>,
+    /// Curvature at the inner joints, 1/mm (n − 1 values; + is
+    /// counter-clockwise).
+    pub curvature: Vec<f64>,
+}
+
+impl FrameShape {
+    /// The shape of solution `f` of the frame at `t` aiming at `target`.
+    pub fn of(chain: &Chain, t: f64, target: Point, f: &FrameSolution) -> Self {
+        Self {
+            t,
+            target: xy(target),
+            tip: xy(f.tip),
+            residual: f.residual_mm,
+            status: f.status,
+            iterations: f.iterations,
+            angles: f.angles.clone(),
+            joint_angles: chain.joint_angles(&f.angles),
+            joints: chain.joints(&f.angles).into_iter().map(xy).collect(),
+            curvature: chain.curvature(&f.angles),
+        }
+    }
+}
+
+/// The shape report of a solved track: the document every front end and
+/// the CLI return (its field names are public interface).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ShapeReport {
     /// The method's public name.
@@ -86,16 +115,6 @@ pub struct ShapeReport {
     pub track_fit: Option<TrackSummary>,
     /// The frames, in time order.
     pub frames: Vec<FrameReport>,
-}
-
-/// Tip velocity and acceleration at each frame, when known better than by
-/// finite differences (the parametric model's analytic derivatives).
-#[derive(Debug, Clone, PartialEq)]
-pub struct TipRates {
-    /// mm/s per frame.
-    pub velocity: Vec<Point>,
-    /// mm/s² per frame.
-    pub acceleration: Vec<Point>,
 }
 
 impl ShapeReport {
@@ -142,16 +161,7 @@ impl ShapeReport {
             .iter()
             .enumerate()
             .map(|(k, f)| FrameReport {
-                t: times[k],
-                target: xy(targets[k]),
-                tip: xy(f.tip),
-                residual: f.residual_mm,
-                status: f.status,
-                iterations: f.iterations,
-                joint_angles: chain.joint_angles(&f.angles),
-                joints: chain.joints(&f.angles).into_iter().map(xy).collect(),
-                curvature: chain.curvature(&f.angles),
-                angles: f.angles.clone(),
+                shape: FrameShape::of(chain, times[k], targets[k], f),
                 angular_velocity: fd.velocity[k].clone(),
                 angular_acceleration: fd.acceleration[k].clone(),
                 angular_velocity_jacobian: jac.velocity[k].clone(),
@@ -187,7 +197,7 @@ impl ShapeReport {
             out.push_str(&format!(",theta_{i}"));
         }
         out.push('\n');
-        for f in &self.frames {
+        for f in self.frames.iter().map(|f| &f.shape) {
             // `{:?}` is the shortest round-trip form, in exponent notation
             // for tiny residuals.
             out.push_str(&format!(

@@ -1,25 +1,29 @@
-//! `eapshape serve`: the store, the worker pool, and the HTTP and gRPC
-//! front ends on their own ports, started and stopped together.
+//! The application: the store, the worker pool, and the HTTP and gRPC
+//! front ends on their own ports, built together ([`App::build`]) and run
+//! until a shutdown future resolves ([`App::run`]).
 //!
-//! On SIGTERM (or Ctrl-C) the front ends stop accepting connections and
-//! finish the requests in flight; running jobs get the grace period to
-//! finish, then go back to the queue; queued jobs wait for the next start.
+//! Building is apart from running so that tests and benchmarks start the
+//! real application in-process on port 0, and so that `eapshape serve` is
+//! only [`run`]: build, print the addresses, run until SIGTERM or Ctrl-C.
+//!
+//! On shutdown the front ends stop accepting connections and finish the
+//! requests in flight; running jobs get the grace period to finish, then
+//! go back to the queue; queued jobs wait for the next start.
 
+use std::future::Future;
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
-use tokio::sync::watch;
 
 use crate::config::ServeConfig;
 use crate::grpc::GrpcApi;
 use crate::proto;
 use crate::service::{Limits, Service};
-use crate::storage::postgres::PostgresStore;
-use crate::storage::sqlite::SqliteStore;
-use crate::storage::Store;
+use crate::storage::{redact, Store, StoreError};
 use crate::telemetry::Telemetry;
-use crate::workers::{Doorbell, LiveJobs, WorkerPool, WorkerSettings};
+use crate::workers::{Doorbell, LiveJobs, PoolParts, WorkerPool, WorkerSettings};
 
 /// The longest the front ends may take to finish what is in flight after
 /// a shutdown signal (less if the grace period is shorter).
@@ -30,16 +34,13 @@ const FRONT_END_DRAIN: Duration = Duration::from_secs(10);
 pub enum ServerError {
     /// The database could not be opened or migrated.
     #[error("database: {0}")]
-    Store(#[from] crate::storage::StoreError),
-    /// The database URL names a backend this build does not have.
-    #[error("DATABASE_URL: {0}")]
-    Url(String),
+    Store(#[from] StoreError),
     /// A listen address could not be bound.
     #[error("binding {addr}: {source}")]
     Bind {
-        /// The address.
-        addr: std::net::SocketAddr,
-        /// Why.
+        /// The address asked for.
+        addr: SocketAddr,
+        /// What the OS said.
         source: std::io::Error,
     },
     /// A front end failed.
@@ -47,71 +48,180 @@ pub enum ServerError {
     Serve(String),
 }
 
-/// Opens the store `url` names.
-pub async fn open_store(url: &str) -> Result<Arc<dyn Store>, ServerError> {
-    if url.starts_with("sqlite:") {
-        Ok(Arc::new(SqliteStore::open(url).await?))
-    } else if url.starts_with("postgres://") || url.starts_with("postgresql://") {
-        Ok(Arc::new(PostgresStore::open(url).await?))
-    } else {
-        Err(ServerError::Url(format!(
-            "unsupported database URL {:?}: use sqlite://FILE or postgres://USER@HOST:PORT/DATABASE",
-            redact(url)
-        )))
+/// The application, built and bound, not yet serving.
+pub struct App {
+    config: ServeConfig,
+    service: Arc<Service>,
+    pool: WorkerPool,
+    http: TcpListener,
+    grpc: TcpListener,
+    http_addr: SocketAddr,
+    grpc_addr: SocketAddr,
+}
+
+impl App {
+    /// Opens (and migrates) the database, starts the worker pool and binds
+    /// both ports. Must be called on a multi-threaded Tokio runtime: the
+    /// workers reach the store through its handle.
+    pub async fn build(config: ServeConfig) -> Result<Self, ServerError> {
+        let store = Store::open(&config.database_url).await?;
+        let doorbell = Arc::new(Doorbell::default());
+        let live = Arc::new(LiveJobs::default());
+        let telemetry = Arc::new(Telemetry::default());
+        let workers = config.worker_count();
+        let pool = WorkerPool::start(
+            workers,
+            PoolParts {
+                queue_events: store.queue_events().await,
+                store: store.clone(),
+                runtime: tokio::runtime::Handle::current(),
+                doorbell: doorbell.clone(),
+                live: live.clone(),
+                telemetry: telemetry.clone(),
+            },
+            WorkerSettings::for_lease(config.lease()),
+        );
+        let limits = Limits {
+            queue_limit: config.queue_limit,
+            max_frames_per_job: config.max_frames_per_job,
+            max_sync_frames: config.max_sync_frames,
+            sync_timeout: config.sync_timeout(),
+            sync_solvers: 2 * workers.max(1),
+        };
+        let service = Arc::new(
+            Service::new(store, limits, doorbell, live, telemetry).with_liveness(pool.liveness()),
+        );
+        let bind = |addr| async move {
+            let listener = TcpListener::bind(addr)
+                .await
+                .map_err(|source| ServerError::Bind { addr, source })?;
+            let bound = listener
+                .local_addr()
+                .map_err(|source| ServerError::Bind { addr, source })?;
+            Ok::<_, ServerError>((listener, bound))
+        };
+        let (http, http_addr) = bind(config.http_addr).await?;
+        let (grpc, grpc_addr) = bind(config.grpc_addr).await?;
+        Ok(Self {
+            config,
+            service,
+            pool,
+            http,
+            grpc,
+            http_addr,
+            grpc_addr,
+        })
+    }
+
+    /// The bound HTTP address (the real port when asked for port 0).
+    pub fn http_addr(&self) -> SocketAddr {
+        self.http_addr
+    }
+
+    /// The bound gRPC address.
+    pub fn grpc_addr(&self) -> SocketAddr {
+        self.grpc_addr
+    }
+
+    /// Serves until `shutdown` resolves, then drains: front ends finish
+    /// what is in flight (bounded), running jobs get the grace period.
+    pub async fn run(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), ServerError> {
+        let Self {
+            config,
+            service,
+            pool,
+            http,
+            grpc,
+            http_addr,
+            grpc_addr,
+        } = self;
+        // One signal for everything: the service's own stop, which also
+        // ends open watches and streams.
+        let stopped = || {
+            let service = service.clone();
+            async move { service.stopped().await }
+        };
+        let http = axum::serve(
+            http,
+            crate::http::router(service.clone(), config.max_body_bytes),
+        )
+        .with_graceful_shutdown(stopped());
+        let grpc = grpc_services(service.clone())
+            .await?
+            .serve_with_incoming_shutdown(
+                tonic::transport::server::TcpIncoming::from(grpc),
+                stopped(),
+            );
+        tracing::info!(%http_addr, %grpc_addr, workers = config.worker_count(),
+            database = %redact(&config.database_url), "eapshape serving");
+
+        let (stopping, drainer) = (service.clone(), pool.drainer());
+        let trigger = tokio::spawn(async move {
+            shutdown.await;
+            tracing::info!(
+                "shutdown requested: no new requests or claims; running jobs get the grace period"
+            );
+            stopping.stop_accepting();
+            drainer.drain();
+        });
+        // After the signal, each front end gets `drain` to finish the
+        // requests and streams in flight; a client holding a connection open
+        // past that must not hold the shutdown (and the jobs' grace) hostage.
+        let drain = config.grace().min(FRONT_END_DRAIN);
+        let bounded = |name: &'static str| {
+            let stopped = stopped();
+            async move {
+                stopped.await;
+                tokio::time::sleep(drain).await;
+                tracing::warn!(
+                    front_end = name,
+                    "connections still open after the drain period; closing them"
+                );
+            }
+        };
+        let (h, g) = tokio::join!(
+            async {
+                let r = tokio::select! {
+                    r = http => r.map_err(|e| ServerError::Serve(format!("HTTP: {e}"))),
+                    () = bounded("HTTP") => Ok(()),
+                };
+                tracing::info!("HTTP front end stopped");
+                r
+            },
+            async {
+                let r = tokio::select! {
+                    r = grpc => r.map_err(|e| ServerError::Serve(format!("gRPC: {e}"))),
+                    () = bounded("gRPC") => Ok(()),
+                };
+                tracing::info!("gRPC front end stopped");
+                r
+            }
+        );
+        trigger.abort();
+        service.stop_accepting();
+        let grace = config.grace();
+        tokio::task::spawn_blocking(move || pool.shutdown(grace))
+            .await
+            .map_err(|e| ServerError::Serve(e.to_string()))?;
+        service.close().await;
+        tracing::info!("stopped");
+        h.and(g)
     }
 }
 
-/// Runs the server until SIGTERM or Ctrl-C.
-pub async fn run(config: ServeConfig) -> Result<(), ServerError> {
-    let store = open_store(&config.database_url).await?;
-    let doorbell = Arc::new(Doorbell::default());
-    let live = Arc::new(LiveJobs::default());
-    let telemetry = Arc::new(Telemetry::default());
-    let workers = config.worker_count();
-    let pool = WorkerPool::start(
-        workers,
-        store.clone(),
-        tokio::runtime::Handle::current(),
-        doorbell.clone(),
-        live.clone(),
-        telemetry.clone(),
-        WorkerSettings {
-            lease: config.lease(),
-            heartbeat: Duration::from_millis(100).min(config.lease() / 4),
-            poll: Duration::from_millis(250).min(config.lease() / 2),
-        },
-    );
-    let limits = Limits {
-        queue_limit: config.queue_limit,
-        max_frames_per_job: config.max_frames_per_job,
-        max_sync_frames: config.max_sync_frames,
-        sync_timeout: config.sync_timeout(),
-        sync_solvers: 2 * workers.max(1),
-    };
-    let service = Arc::new(
-        Service::new(store, limits, doorbell, live, telemetry).with_liveness(pool.liveness()),
-    );
-
-    let bind = |addr| async move {
-        TcpListener::bind(addr)
-            .await
-            .map_err(|source| ServerError::Bind { addr, source })
-    };
-    let http_listener = bind(config.http_addr).await?;
-    let grpc_listener = bind(config.grpc_addr).await?;
-    let http_addr = http_listener
-        .local_addr()
-        .map_err(|e| ServerError::Serve(e.to_string()))?;
-    let grpc_addr = grpc_listener
-        .local_addr()
-        .map_err(|e| ServerError::Serve(e.to_string()))?;
-
+/// The gRPC server's services: the API, health (SERVING for the API) and
+/// reflection in both versions — grpcurl and recent clients speak v1, but
+/// Python's grpcio-reflection, grpc_cli and many GUI clients only v1alpha.
+async fn grpc_services(
+    service: Arc<Service>,
+) -> Result<tonic::transport::server::Router, ServerError> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_serving::<proto::shape_service_server::ShapeServiceServer<GrpcApi>>()
         .await;
-    // Both reflection versions: grpcurl and recent clients speak v1, but
-    // Python's grpcio-reflection, grpc_cli and many GUI clients only v1alpha.
     let reflection = || {
         tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
@@ -123,81 +233,28 @@ pub async fn run(config: ServeConfig) -> Result<(), ServerError> {
     let reflection_v1alpha = reflection()
         .build_v1alpha()
         .map_err(|e| ServerError::Serve(e.to_string()))?;
-
-    let (stop_tx, stop_rx) = watch::channel(false);
-    let stopped = |mut rx: watch::Receiver<bool>| async move {
-        let _ = rx.wait_for(|stop| *stop).await;
-    };
-    let http = axum::serve(
-        http_listener,
-        crate::http::router(service.clone(), config.max_body_bytes),
-    )
-    .with_graceful_shutdown(stopped(stop_rx.clone()));
-    let grpc = tonic::transport::Server::builder()
+    Ok(tonic::transport::Server::builder()
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
-        .add_service(GrpcApi::server(service.clone()))
-        .serve_with_incoming_shutdown(
-            tonic::transport::server::TcpIncoming::from(grpc_listener),
-            stopped(stop_rx.clone()),
-        );
-
-    tracing::info!(%http_addr, %grpc_addr, workers, database = %redact(&config.database_url), "eapshape serving");
-    // A line for scripts and tests that started us on port 0.
-    println!("eapshape listening http={http_addr} grpc={grpc_addr}");
-
-    let (draining, drainer) = (service.clone(), pool.drainer());
-    let signals = tokio::spawn(async move {
-        wait_for_signal().await;
-        tracing::info!(
-            "shutdown requested: no new requests or claims; running jobs get the grace period"
-        );
-        draining.stop_accepting();
-        drainer.drain();
-        let _ = stop_tx.send(true);
-    });
-    // After the signal, each front end gets `drain` to finish the requests
-    // and streams in flight; a client holding a connection open past that
-    // must not hold the shutdown (and the running jobs' grace) hostage.
-    let drain = config.grace().min(FRONT_END_DRAIN);
-    let bounded = |name: &'static str, rx: watch::Receiver<bool>| async move {
-        stopped(rx).await;
-        tokio::time::sleep(drain).await;
-        tracing::warn!(
-            front_end = name,
-            "connections still open after the drain period; closing them"
-        );
-    };
-    let (h, g) = tokio::join!(
-        async {
-            let r = tokio::select! {
-                r = http => r.map_err(|e| ServerError::Serve(format!("HTTP: {e}"))),
-                _ = bounded("HTTP", stop_rx.clone()) => Ok(()),
-            };
-            tracing::info!("HTTP front end stopped");
-            r
-        },
-        async {
-            let r = tokio::select! {
-                r = grpc => r.map_err(|e| ServerError::Serve(format!("gRPC: {e}"))),
-                _ = bounded("gRPC", stop_rx.clone()) => Ok(()),
-            };
-            tracing::info!("gRPC front end stopped");
-            r
-        }
-    );
-    signals.abort();
-    service.stop_accepting();
-    let grace = config.grace();
-    tokio::task::spawn_blocking(move || pool.shutdown(grace))
-        .await
-        .map_err(|e| ServerError::Serve(e.to_string()))?;
-    tracing::info!("stopped");
-    h.and(g)
+        .add_service(GrpcApi::server(service)))
 }
 
-async fn wait_for_signal() {
+/// `eapshape serve`: builds the application, prints its addresses (a line
+/// for scripts and tests that started it on port 0), and runs it until
+/// SIGTERM or Ctrl-C.
+pub async fn run(config: ServeConfig) -> Result<(), ServerError> {
+    let app = App::build(config).await?;
+    println!(
+        "eapshape listening http={} grpc={}",
+        app.http_addr(),
+        app.grpc_addr()
+    );
+    app.run(signal()).await
+}
+
+/// SIGTERM or Ctrl-C.
+pub async fn signal() {
     #[cfg(unix)]
     {
         use tokio::signal::unix::{signal, SignalKind};
@@ -210,13 +267,5 @@ async fn wait_for_signal() {
     #[cfg(not(unix))]
     {
         let _ = tokio::signal::ctrl_c().await;
-    }
-}
-
-/// A database URL without its password, for logs.
-fn redact(url: &str) -> String {
-    match (url.find("://"), url.rfind('@')) {
-        (Some(s), Some(at)) if at > s => format!("{}://***@{}", &url[..s], &url[at + 1..]),
-        _ => url.to_string(),
     }
 }

@@ -7,7 +7,7 @@ use std::fmt::Write;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
-use crate::storage::JobStatus;
+use crate::job::JobStatus;
 
 /// Upper bounds of the solve-time histogram buckets, seconds.
 const BUCKETS_S: [f64; 12] = [

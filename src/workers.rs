@@ -9,19 +9,27 @@
 //! and the solve stops between two frames. On shutdown, workers finish the
 //! job in hand within the grace period; after it, they hand the job back to
 //! the queue between frames, for the next start.
+//!
+//! Nothing here waits by polling what it could be told: idle workers sleep
+//! on a [`Doorbell`] that a submission (or, on PostgreSQL, another
+//! replica's `NOTIFY`) rings, and the pool's shutdown waits on the workers'
+//! own exit. The one timer left is the idle workers' slow look for leases
+//! that ran out, which no one can announce (their holder died).
 
 use std::collections::HashMap;
 use std::ops::ControlFlow;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use tokio::runtime::Handle;
+use tokio::sync::watch;
 
+use crate::job::SolvedJob;
 use crate::kinematics::Chain;
-use crate::service::spec::ResolvedJob;
 use crate::solver::{self, FrameSolution};
+use crate::storage::dialect::QueueEvents;
 use crate::storage::{codec, ClaimedJob, Store};
 use crate::telemetry::Telemetry;
 use crate::track::TipTrack;
@@ -33,9 +41,21 @@ pub struct WorkerSettings {
     pub lease: Duration,
     /// How often a running job records progress and renews its lease.
     pub heartbeat: Duration,
-    /// How often an idle worker looks for work it was not told about
-    /// (jobs of other replicas, expired leases).
+    /// How often an idle worker looks for work no one announced: leases
+    /// that ran out, and (should a `NOTIFY` be missed) other replicas' jobs.
     pub poll: Duration,
+}
+
+impl WorkerSettings {
+    /// The timing that follows from a lease: renewals well inside it, and a
+    /// look for expired leases twice per lease (at most every 5 s).
+    pub fn for_lease(lease: Duration) -> Self {
+        Self {
+            lease,
+            heartbeat: Duration::from_millis(100).min(lease / 4),
+            poll: Duration::from_secs(5).min(lease / 2),
+        }
+    }
 }
 
 /// Wakes idle workers when a job is queued.
@@ -69,31 +89,50 @@ pub struct LiveJob {
     /// The track being solved.
     pub track: TipTrack,
     frames: Mutex<Vec<FrameSolution>>,
-    finished: AtomicBool,
-    changed: tokio::sync::Notify,
+    /// Frames published so far, and whether the solve has ended: a watch,
+    /// so a streamer wakes on each change and never misses the end.
+    progress: watch::Sender<(usize, bool)>,
 }
 
 impl LiveJob {
-    /// Frames `from..` solved so far, and whether the solve has ended.
-    pub fn frames_since(&self, from: usize) -> (Vec<FrameSolution>, bool) {
-        let finished = self.finished.load(Ordering::Acquire);
+    /// Frames `from..` solved so far.
+    pub fn frames_since(&self, from: usize) -> Vec<FrameSolution> {
         let frames = self.frames.lock().unwrap_or_else(|e| e.into_inner());
-        (
-            frames.get(from..).map(<[_]>::to_vec).unwrap_or_default(),
-            finished,
-        )
+        frames.get(from..).map(<[_]>::to_vec).unwrap_or_default()
     }
 
-    /// Waits until a frame is added or the solve ends.
-    pub async fn changed(&self) {
-        self.changed.notified().await;
+    /// A receiver of `(frames published, finished)`.
+    pub fn watch(&self) -> watch::Receiver<(usize, bool)> {
+        self.progress.subscribe()
+    }
+
+    fn publish(&self, frames: &[FrameSolution]) {
+        let mut held = self.frames.lock().unwrap_or_else(|e| e.into_inner());
+        if frames.len() > held.len() {
+            let from = held.len();
+            held.extend_from_slice(&frames[from..]);
+            let n = held.len();
+            drop(held);
+            self.progress.send_modify(|p| p.0 = n);
+        }
     }
 }
 
-/// The jobs being solved in this process.
-#[derive(Debug, Default)]
+/// The jobs being solved in this process, and a signal whenever this
+/// process changes a job (a watch of a job wakes on it instead of polling).
+#[derive(Debug)]
 pub struct LiveJobs {
     jobs: Mutex<HashMap<String, Arc<LiveJob>>>,
+    changes: watch::Sender<u64>,
+}
+
+impl Default for LiveJobs {
+    fn default() -> Self {
+        Self {
+            jobs: Mutex::default(),
+            changes: watch::Sender::new(0),
+        }
+    }
 }
 
 impl LiveJobs {
@@ -106,13 +145,22 @@ impl LiveJobs {
             .cloned()
     }
 
+    /// Says that some job changed (progress, status).
+    pub fn changed(&self) {
+        self.changes.send_modify(|n| *n += 1);
+    }
+
+    /// A receiver that sees every [`Self::changed`].
+    pub fn changes(&self) -> watch::Receiver<u64> {
+        self.changes.subscribe()
+    }
+
     fn start(&self, id: &str, chain: Chain, track: TipTrack) -> Arc<LiveJob> {
         let job = Arc::new(LiveJob {
             chain,
             track,
             frames: Mutex::new(Vec::new()),
-            finished: AtomicBool::new(false),
-            changed: tokio::sync::Notify::new(),
+            progress: watch::Sender::new((0, false)),
         });
         self.jobs
             .lock()
@@ -122,20 +170,20 @@ impl LiveJobs {
     }
 
     fn finish(&self, id: &str) {
-        if let Some(job) = self
+        let job = self
             .jobs
             .lock()
             .unwrap_or_else(|e| e.into_inner())
-            .remove(id)
-        {
-            job.finished.store(true, Ordering::Release);
-            job.changed.notify_waiters();
+            .remove(id);
+        if let Some(job) = job {
+            job.progress.send_modify(|p| p.1 = true);
         }
+        self.changed();
     }
 }
 
 struct Shared {
-    store: Arc<dyn Store>,
+    store: Store,
     runtime: Handle,
     doorbell: Arc<Doorbell>,
     live: Arc<LiveJobs>,
@@ -145,53 +193,82 @@ struct Shared {
     draining: AtomicBool,
     /// Hand the job in hand back to the queue now.
     abort: AtomicBool,
-    alive: AtomicUsize,
+    /// Threads still running, with a condition the last one to end signals.
+    alive: Mutex<usize>,
+    ended: Condvar,
 }
 
 /// The running pool.
 pub struct WorkerPool {
     shared: Arc<Shared>,
     threads: Vec<JoinHandle<()>>,
+    listener: Option<tokio::task::JoinHandle<()>>,
+}
+
+/// What the pool works with.
+pub struct PoolParts {
+    /// Where jobs are claimed and results written.
+    pub store: Store,
+    /// The runtime the store's futures run on.
+    pub runtime: Handle,
+    /// Rung by the service when it queues a job.
+    pub doorbell: Arc<Doorbell>,
+    /// Where running jobs publish their frames.
+    pub live: Arc<LiveJobs>,
+    /// The process's metrics.
+    pub telemetry: Arc<Telemetry>,
+    /// Announcements of other replicas' jobs, if the backend has them.
+    pub queue_events: Option<QueueEvents>,
 }
 
 impl WorkerPool {
     /// Starts `count` worker threads.
-    pub fn start(
-        count: usize,
-        store: Arc<dyn Store>,
-        runtime: Handle,
-        doorbell: Arc<Doorbell>,
-        live: Arc<LiveJobs>,
-        telemetry: Arc<Telemetry>,
-        settings: WorkerSettings,
-    ) -> Self {
+    pub fn start(count: usize, parts: PoolParts, settings: WorkerSettings) -> Self {
         let shared = Arc::new(Shared {
-            store,
-            runtime,
-            doorbell,
-            live,
-            telemetry,
+            store: parts.store,
+            runtime: parts.runtime,
+            doorbell: parts.doorbell,
+            live: parts.live,
+            telemetry: parts.telemetry,
             settings,
             draining: AtomicBool::new(false),
             abort: AtomicBool::new(false),
-            alive: AtomicUsize::new(0),
+            alive: Mutex::new(count),
+            ended: Condvar::new(),
+        });
+        let listener = parts.queue_events.filter(|_| count > 0).map(|mut events| {
+            let doorbell = shared.doorbell.clone();
+            shared.runtime.spawn(async move {
+                loop {
+                    events.next().await;
+                    doorbell.ring();
+                }
+            })
         });
         let instance = uuid::Uuid::now_v7().simple().to_string();
+        // Workers log where the code that started them logs.
+        let dispatch = tracing::dispatcher::get_default(Clone::clone);
         let threads = (0..count)
             .map(|i| {
                 let shared = shared.clone();
                 let name = format!("{}-{i}", &instance[20..]);
-                shared.alive.fetch_add(1, Ordering::SeqCst);
+                let dispatch = dispatch.clone();
                 std::thread::Builder::new()
                     .name(format!("eapshape-worker-{i}"))
                     .spawn(move || {
-                        work(&shared, &name);
-                        shared.alive.fetch_sub(1, Ordering::SeqCst);
+                        tracing::dispatcher::with_default(&dispatch, || work(&shared, &name));
+                        let mut alive = shared.alive.lock().unwrap_or_else(|e| e.into_inner());
+                        *alive -= 1;
+                        shared.ended.notify_all();
                     })
                     .expect("the OS gives us a thread")
             })
             .collect();
-        Self { shared, threads }
+        Self {
+            shared,
+            threads,
+            listener,
+        }
     }
 
     /// A handle that stops the pool from claiming new jobs, for the signal
@@ -214,10 +291,14 @@ impl WorkerPool {
     /// then are handed back to the queue. Blocks until every thread ended.
     pub fn shutdown(self, grace: Duration) {
         self.drainer().drain();
-        let deadline = Instant::now() + grace;
-        while self.shared.alive.load(Ordering::SeqCst) > 0 && Instant::now() < deadline {
-            std::thread::sleep(Duration::from_millis(20));
+        if let Some(l) = &self.listener {
+            l.abort();
         }
+        let alive = self.shared.alive.lock().unwrap_or_else(|e| e.into_inner());
+        let _ = self
+            .shared
+            .ended
+            .wait_timeout_while(alive, grace, |n| *n > 0);
         self.shared.abort.store(true, Ordering::SeqCst);
         for t in self.threads {
             let _ = t.join();
@@ -249,7 +330,8 @@ pub struct Liveness {
 impl Liveness {
     /// (alive, started) worker counts.
     pub fn workers(&self) -> (usize, usize) {
-        (self.shared.alive.load(Ordering::SeqCst), self.expected)
+        let alive = *self.shared.alive.lock().unwrap_or_else(|e| e.into_inner());
+        (alive, self.expected)
     }
 }
 
@@ -279,98 +361,80 @@ fn work(shared: &Shared, worker: &str) {
     }
 }
 
-fn run(shared: &Shared, worker: &str, job: ClaimedJob) {
-    let span = tracing::info_span!("job", id = %job.id, attempt = job.attempts, worker);
+fn run(shared: &Shared, worker: &str, claimed: ClaimedJob) {
+    let span = tracing::info_span!("job", id = %claimed.id, attempt = claimed.attempts, worker);
     let _enter = span.enter();
-    let store = &shared.store;
-    let resolved: Result<ResolvedJob, String> =
-        serde_json::from_str(&job.spec).map_err(|e| e.to_string());
-    let parts = resolved.and_then(|r| r.parts().map(|p| (r, p)).map_err(|e| e.to_string()));
-    let (resolved, (chain, track, tip_rates)) = match parts {
+    let (store, id) = (&shared.store, claimed.id.as_str());
+    let parts = claimed.job.and_then(|job| {
+        job.input()
+            .map(|input| (job, input))
+            .map_err(|e| e.to_string())
+    });
+    let (job, input) = match parts {
         Ok(p) => p,
         Err(e) => {
             tracing::error!(error = %e, "stored job is unreadable");
-            let _ = shared.runtime.block_on(store.fail(
-                &job.id,
-                worker,
-                &format!("stored job is unreadable: {e}"),
-            ));
+            let message = format!("stored job is unreadable: {e}");
+            let _ = shared.runtime.block_on(store.fail(id, worker, &message));
+            shared.live.changed();
             return;
         }
     };
-    tracing::info!(frames = track.len(), method = %resolved.options.method, "solving");
-    let live = shared.live.start(&job.id, chain.clone(), track.clone());
+    tracing::info!(frames = input.track.len(), method = %job.options.method, "solving");
+    let live = shared
+        .live
+        .start(id, input.chain.clone(), input.track.clone());
+    shared.live.changed(); // queued → running
     let started = Instant::now();
     let lease_ms = shared.settings.lease.as_millis() as i64;
     let mut last_beat = Instant::now();
-    let mut streamed = 0;
-    let mut stop: Option<Stop> = None;
-    let solved = solver::solve_track(&chain, &track, &resolved.options, |p| {
+    let solved = solver::solve_track_until(&input.chain, &input.track, &job.options, |c| {
         // Live frames: one by one for the per-frame methods, all at once
         // when `track`'s last pass ends.
-        if p.frames.len() > streamed {
-            live.frames
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .extend_from_slice(&p.frames[streamed..]);
-            streamed = p.frames.len();
-            live.changed.notify_waiters();
-        }
+        live.publish(c.frames);
         if shared.abort.load(Ordering::SeqCst) {
-            stop = Some(Stop::Shutdown);
-            return ControlFlow::Break(());
+            return ControlFlow::Break(Stop::Shutdown);
         }
         if last_beat.elapsed() >= shared.settings.heartbeat {
             last_beat = Instant::now();
             match shared
                 .runtime
-                .block_on(store.heartbeat(&job.id, worker, p.done as u64, lease_ms))
+                .block_on(store.heartbeat(id, worker, c.done as u64, lease_ms))
             {
-                Ok(true) => {}
-                Ok(false) => {
-                    stop = Some(Stop::LeaseLost);
-                    return ControlFlow::Break(());
-                }
+                Ok(true) => shared.live.changed(),
+                Ok(false) => return ControlFlow::Break(Stop::LeaseLost),
                 Err(e) => tracing::warn!(error = %e, "progress update failed; going on"),
             }
         }
         ControlFlow::Continue(())
     });
-    let solution = match solved {
-        Ok(s) => s,
+    let solver::Solved { solution, stopped } = match solved {
+        Ok(solved) => solved,
         Err(e) => {
             let _ = shared
                 .runtime
-                .block_on(store.fail(&job.id, worker, &e.to_string()));
-            shared.live.finish(&job.id);
+                .block_on(store.fail(id, worker, &e.to_string()));
+            shared.live.finish(id);
             return;
         }
     };
-    let frames = &solution.frames;
+    let done = solution.frames.len();
     let elapsed = started.elapsed().as_secs_f64();
-    match stop {
+    match stopped {
         Some(Stop::Shutdown) => {
-            tracing::info!(
-                done = frames.len(),
-                "shutting down: job handed back to the queue"
-            );
-            let _ = shared.runtime.block_on(store.release(&job.id, worker));
+            tracing::info!(done, "shutting down: job handed back to the queue");
+            let _ = shared.runtime.block_on(store.release(id, worker));
         }
         Some(Stop::LeaseLost) => {
-            tracing::info!(
-                done = frames.len(),
-                "job cancelled (or taken over); stopped"
-            );
+            tracing::info!(done, "job cancelled (or taken over); stopped");
         }
         None => {
             shared.telemetry.job_solve_seconds.observe(elapsed);
-            let bytes = codec::encode(&chain, &track, &solution, tip_rates.as_ref());
-            match shared.runtime.block_on(store.complete(
-                &job.id,
-                worker,
-                frames.len() as u64,
-                &bytes,
-            )) {
+            let bytes = codec::encode(&SolvedJob { input, solution });
+            match shared
+                .runtime
+                .block_on(store.complete(id, worker, done as u64, &bytes))
+            {
                 Ok(true) => tracing::info!(seconds = elapsed, bytes = bytes.len(), "job succeeded"),
                 Ok(false) => {
                     tracing::info!("job was cancelled before it completed; result dropped")
@@ -381,5 +445,5 @@ fn run(shared: &Shared, worker: &str, job: ClaimedJob) {
             }
         }
     }
-    shared.live.finish(&job.id);
+    shared.live.finish(id);
 }

@@ -1,8 +1,9 @@
--- eapshape schema, version 1, PostgreSQL: the SQLite schema's tables and
+-- eapshape schema, version 1, PostgreSQL ("IF NOT EXISTS": a database made
+-- before sqlx ran the migrations adopts this one as applied): the SQLite schema's tables and
 -- columns, with BYTEA for binary results and BIGINT for every integer (so
 -- both backends read them as 64-bit).
 
-CREATE TABLE actuators (
+CREATE TABLE IF NOT EXISTS actuators (
     id            TEXT PRIMARY KEY,
     name          TEXT NOT NULL,
     length_mm     DOUBLE PRECISION NOT NULL,
@@ -14,7 +15,7 @@ CREATE TABLE actuators (
     created_at_ms BIGINT NOT NULL
 );
 
-CREATE TABLE jobs (
+CREATE TABLE IF NOT EXISTS jobs (
     id              TEXT PRIMARY KEY,
     status          TEXT NOT NULL,
     kind            TEXT NOT NULL,
@@ -33,16 +34,16 @@ CREATE TABLE jobs (
     updated_at_ms   BIGINT NOT NULL
 );
 
-CREATE INDEX jobs_by_status ON jobs (status, id);
+CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, id);
 
-CREATE TABLE results (
+CREATE TABLE IF NOT EXISTS results (
     job_id TEXT PRIMARY KEY REFERENCES jobs (id),
     -- The encoding of `body`: eapshape.v1.StoredSolution in protobuf.
     format TEXT NOT NULL,
     body   BYTEA NOT NULL
 );
 
-CREATE TABLE models (
+CREATE TABLE IF NOT EXISTS models (
     actuator_id   TEXT NOT NULL REFERENCES actuators (id),
     version       BIGINT NOT NULL,
     -- The VoltageModel document as JSON.

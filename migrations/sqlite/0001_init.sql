@@ -1,8 +1,10 @@
--- eapshape schema, version 1. Portable SQL: TEXT ids (UUID v7, so they
+-- eapshape schema, version 1 ("IF NOT EXISTS": a database made before
+-- sqlx ran the migrations adopts this one as applied).
+-- Portable SQL: TEXT ids (UUID v7, so they
 -- sort by creation), BIGINT milliseconds since the Unix epoch for times,
 -- JSON documents in TEXT, binary results in BLOB (BYTEA on PostgreSQL).
 
-CREATE TABLE actuators (
+CREATE TABLE IF NOT EXISTS actuators (
     id            TEXT PRIMARY KEY,
     name          TEXT NOT NULL,
     length_mm     DOUBLE PRECISION NOT NULL,
@@ -14,7 +16,7 @@ CREATE TABLE actuators (
     created_at_ms BIGINT NOT NULL
 );
 
-CREATE TABLE jobs (
+CREATE TABLE IF NOT EXISTS jobs (
     id              TEXT PRIMARY KEY,
     status          TEXT NOT NULL,
     kind            TEXT NOT NULL,
@@ -33,16 +35,16 @@ CREATE TABLE jobs (
     updated_at_ms   BIGINT NOT NULL
 );
 
-CREATE INDEX jobs_by_status ON jobs (status, id);
+CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, id);
 
-CREATE TABLE results (
+CREATE TABLE IF NOT EXISTS results (
     job_id TEXT PRIMARY KEY REFERENCES jobs (id),
     -- The encoding of `body`: eapshape.v1.StoredSolution in protobuf.
     format TEXT NOT NULL,
     body   BLOB NOT NULL
 );
 
-CREATE TABLE models (
+CREATE TABLE IF NOT EXISTS models (
     actuator_id   TEXT NOT NULL REFERENCES actuators (id),
     version       INTEGER NOT NULL,
     -- The VoltageModel document as JSON.

@@ -213,9 +213,9 @@ pub enum CliError {
     /// A file could not be read or written: exit code 1.
     #[error("{path}: {source}")]
     Io {
-        /// The file.
+        /// The path as given (or `stdin`/`stdout`), so the message names it.
         path: String,
-        /// Why.
+        /// What the OS said.
         source: std::io::Error,
     },
 }
@@ -279,13 +279,13 @@ pub fn write_stdout(text: &str) -> Result<(), CliError> {
 
 /// A progress bar on stderr, drawn only when stderr is a terminal and the
 /// track is long enough to wait for.
-pub(crate) struct Progress {
+pub(crate) struct ProgressBar {
     total: usize,
     shown: Option<usize>,
     enabled: bool,
 }
 
-impl Progress {
+impl ProgressBar {
     pub(crate) fn new(total: usize) -> Self {
         Self {
             total,

@@ -6,9 +6,10 @@ use std::time::Instant;
 
 use clap::Args;
 
-use super::{read_input, write_stdout, CliError, Format, GeometryArgs, MethodArgs, Progress};
+use super::{read_input, write_stdout, CliError, Format, GeometryArgs, MethodArgs, ProgressBar};
 use crate::kinematics::Chain;
-use crate::report::{ShapeReport, TipRates};
+use crate::rates::TipRates;
+use crate::report::ShapeReport;
 use crate::solver::{self, SolveOptions};
 use crate::track::TipTrack;
 
@@ -51,7 +52,7 @@ pub(super) fn solve_report(
     tip_rates: Option<&TipRates>,
     timings: bool,
 ) -> Result<ShapeReport, CliError> {
-    let mut progress = Progress::new(track.len());
+    let mut progress = ProgressBar::new(track.len());
     let started = Instant::now();
     let solution = solver::solve_track(chain, track, options, |p| {
         progress.update(p.done);

@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
-use tokio_stream::Stream;
+use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
 use crate::proto::shape_service_server::{ShapeService, ShapeServiceServer};
@@ -18,9 +18,8 @@ use crate::proto::{self, Frame};
 use crate::service::spec::{
     ActuatorSpec, CalibrationSpec, CalibrationTrack, JobSpec, ScheduleSpec,
 };
-use crate::service::{Actuator, JobInfo, Service, ServiceError, StoredModel};
+use crate::service::{Actuator, JobInfo, Service, ServiceError, ShapeFrame, StoredModel};
 use crate::solver::{AngleOptOptions, BaselineOptions, TrackOptions};
-use crate::storage::JobStatus;
 use crate::track::TipTrackJson;
 
 /// The tonic service over the shared service layer.
@@ -147,35 +146,6 @@ fn actuator(a: Actuator) -> proto::Actuator {
 
 fn model(m: StoredModel) -> proto::VoltageModel {
     proto::VoltageModel::from_model(&m.model, &m.actuator_id, m.version)
-}
-
-/// A live frame: its shape, without the rates that need its neighbours.
-fn live_frame(
-    live: &crate::workers::LiveJob,
-    index: usize,
-    f: &crate::solver::FrameSolution,
-) -> Frame {
-    let chain = &live.chain;
-    let target = live.track.point(index);
-    let v = |p: crate::kinematics::Point| Some(proto::Vec2 { x: p.x, y: p.y });
-    Frame {
-        index: index as u64,
-        t: live.track.times()[index],
-        target: v(target),
-        tip: v(f.tip),
-        residual: f.residual_mm,
-        status: proto::FrameStatus::from(f.status) as i32,
-        iterations: f.iterations,
-        angles: f.angles.clone(),
-        joint_angles: chain.joint_angles(&f.angles),
-        joints: chain
-            .joints(&f.angles)
-            .into_iter()
-            .map(|p| proto::Vec2 { x: p.x, y: p.y })
-            .collect(),
-        curvature: chain.curvature(&f.angles),
-        ..Frame::default()
-    }
 }
 
 #[tonic::async_trait]
@@ -327,76 +297,14 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::StreamShapesRequest>,
     ) -> Result<Response<Self::StreamShapesStream>, Status> {
-        let id = r.into_inner().id;
-        self.service.job(&id).await?;
-        let service = self.service.clone();
-        let (tx, rx) = mpsc::channel(64);
-        tokio::spawn(async move {
-            let mut sent = 0usize;
-            loop {
-                if !service.is_accepting() {
-                    let _ = tx.send(Err(Status::from(ServiceError::Unavailable))).await;
-                    return;
-                }
-                if let Some(live) = service.live().get(&id) {
-                    // Frames as the worker solves them.
-                    loop {
-                        let notified = live.changed();
-                        let (frames, finished) = live.frames_since(sent);
-                        for f in &frames {
-                            if tx.send(Ok(live_frame(&live, sent, f))).await.is_err() {
-                                return;
-                            }
-                            sent += 1;
-                        }
-                        if finished || !service.is_accepting() {
-                            break;
-                        }
-                        let _ =
-                            tokio::time::timeout(std::time::Duration::from_millis(200), notified)
-                                .await;
-                    }
-                }
-                let status = match service.job(&id).await {
-                    Ok(j) => j.status,
-                    Err(e) => {
-                        let _ = tx.send(Err(Status::from(e))).await;
-                        return;
-                    }
-                };
-                match status {
-                    JobStatus::Succeeded => {
-                        // The rest (or all) of the frames, with their rates.
-                        match service.result(&id).await {
-                            Ok(report) => {
-                                for (k, f) in report.frames.iter().enumerate().skip(sent) {
-                                    if tx.send(Ok(Frame::from_report(k, f))).await.is_err() {
-                                        return;
-                                    }
-                                }
-                            }
-                            Err(e) => {
-                                let _ = tx.send(Err(Status::from(e))).await;
-                            }
-                        }
-                        return;
-                    }
-                    JobStatus::Failed | JobStatus::Cancelled => {
-                        let _ = tx
-                            .send(Err(Status::failed_precondition(format!(
-                                "job {id} is {}",
-                                status.name()
-                            ))))
-                            .await;
-                        return;
-                    }
-                    JobStatus::Queued | JobStatus::Running => {
-                        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
-                    }
-                }
-            }
-        });
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+        let frames = self.service.shapes(&r.into_inner().id).await?;
+        Ok(Response::new(Box::pin(frames.map(|item| {
+            item.map(|frame| match frame {
+                ShapeFrame::Live { index, shape } => Frame::from_shape(index, &shape),
+                ShapeFrame::Stored { index, frame } => Frame::from_report(index, &frame),
+            })
+            .map_err(Status::from)
+        }))))
     }
 
     async fn solve(

@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::InputError;
 use crate::kinematics::{Point, DEFAULT_LINKS};
-use crate::report::TipRates;
+use crate::rates::TipRates;
 use crate::track::TipTrack;
 use quintic::Quintic;
 

@@ -7,22 +7,25 @@
 
 pub mod error;
 pub mod spec;
+mod stream;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
-use tokio::sync::Semaphore;
+use tokio::sync::{watch, Semaphore};
 
 pub use error::ServiceError;
-use spec::{ActuatorDefaults, ActuatorSpec, CalibrationSpec, JobSpec, ResolvedJob};
+use spec::{ActuatorDefaults, ActuatorSpec, CalibrationSpec, JobSpec};
+pub use stream::{ShapeFrame, CROSS_REPLICA_POLL};
 
 use crate::error::InputError;
+use crate::job::{JobStatus, Progress, ResolvedJob, SolvedJob};
 use crate::model::{Calibration, FitOptions, VoltageModel};
 use crate::report::ShapeReport;
 use crate::solver::{self, SolveOptions};
-use crate::storage::{self, codec, ActuatorRecord, Inserted, JobRecord, JobStatus, NewJob, Store};
+use crate::storage::{self, codec, ActuatorRecord, Inserted, JobRecord, NewJob, Store};
 use crate::telemetry::Telemetry;
 use crate::track::TipTrack;
 use crate::workers::{Doorbell, LiveJobs, Liveness};
@@ -43,15 +46,6 @@ pub struct Limits {
     /// submit a job instead: frames bound a request's size, this its cost
     /// (many links and a hard SQP can take seconds a frame).
     pub sync_timeout: Duration,
-}
-
-/// Progress of a job.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-pub struct Progress {
-    /// Frames solved.
-    pub done: u64,
-    /// Frames in all.
-    pub total: u64,
 }
 
 /// A job as clients see it.
@@ -117,20 +111,17 @@ pub struct Actuator {
 }
 
 impl Actuator {
-    fn from_record(r: ActuatorRecord) -> Result<Self, ServiceError> {
-        let options = serde_json::from_str(&r.options).map_err(|e| {
-            ServiceError::Internal(format!("stored options of actuator {}: {e}", r.id))
-        })?;
-        Ok(Actuator {
+    fn from_record(r: ActuatorRecord) -> Self {
+        Actuator {
             id: r.id,
             name: r.name,
             length_mm: r.length_mm,
             width_mm: r.width_mm,
             thickness_mm: r.thickness_mm,
             links: r.links,
-            options,
+            options: r.options,
             created_at_ms: r.created_at_ms,
-        })
+        }
     }
 }
 
@@ -187,28 +178,34 @@ impl<T: Serialize> Page<T> {
     }
 }
 
-/// The service.
+/// Every operation of the API, with what it needs: the database, the
+/// limits, the doorbell of the local worker pool and its live jobs. The
+/// front ends hold it in an `Arc` and call nothing else.
 pub struct Service {
-    store: Arc<dyn Store>,
+    store: Store,
     limits: Limits,
     doorbell: Arc<Doorbell>,
     live: Arc<LiveJobs>,
     telemetry: Arc<Telemetry>,
     sync_solvers: Arc<Semaphore>,
     liveness: Option<Liveness>,
-    accepting: AtomicBool,
+    /// `true` from shutdown on: a watch, so waiting streams wake at once.
+    stopping: watch::Sender<bool>,
+    /// How often a watch looks for changes no one announced here.
+    change_poll: Duration,
 }
 
 impl Service {
     /// A service over `store`.
     pub fn new(
-        store: Arc<dyn Store>,
+        store: Store,
         limits: Limits,
         doorbell: Arc<Doorbell>,
         live: Arc<LiveJobs>,
         telemetry: Arc<Telemetry>,
     ) -> Self {
         Self {
+            change_poll: stream::change_poll(store.dialect()),
             store,
             sync_solvers: Arc::new(Semaphore::new(limits.sync_solvers.max(1))),
             limits,
@@ -216,7 +213,7 @@ impl Service {
             live,
             telemetry,
             liveness: None,
-            accepting: AtomicBool::new(true),
+            stopping: watch::Sender::new(false),
         }
     }
 
@@ -231,25 +228,31 @@ impl Service {
         &self.telemetry
     }
 
-    /// The jobs being solved in this process.
-    pub fn live(&self) -> &LiveJobs {
-        &self.live
-    }
-
     /// Refuses new work from now on, and ends open watches and streams
     /// (shutdown): a client watching a job that will only run after the
     /// restart must not hold the server up.
     pub fn stop_accepting(&self) {
-        self.accepting.store(false, Ordering::SeqCst);
+        self.stopping.send_replace(true);
     }
 
     /// False once the server is shutting down.
     pub fn is_accepting(&self) -> bool {
-        self.accepting.load(Ordering::SeqCst)
+        !*self.stopping.borrow()
+    }
+
+    /// Closes the database pool (after shutdown).
+    pub async fn close(&self) {
+        self.store.close().await;
+    }
+
+    /// Resolves when the server starts shutting down.
+    pub async fn stopped(&self) {
+        let mut rx = self.stopping.subscribe();
+        let _ = rx.wait_for(|stop| *stop).await;
     }
 
     fn check_accepting(&self) -> Result<(), ServiceError> {
-        if self.accepting.load(Ordering::SeqCst) {
+        if self.is_accepting() {
             Ok(())
         } else {
             Err(ServiceError::Unavailable)
@@ -266,12 +269,12 @@ impl Service {
             width_mm: spec.width_mm,
             thickness_mm: spec.thickness_mm,
             links: spec.links.unwrap_or(crate::kinematics::DEFAULT_LINKS) as u32,
-            options: serde_json::to_string(&options).expect("options serialise"),
+            options,
             created_at_ms: storage::now_ms(),
         };
         self.store.insert_actuator(&record).await?;
         tracing::info!(id = %record.id, name = %record.name, "actuator registered");
-        Actuator::from_record(record)
+        Ok(Actuator::from_record(record))
     }
 
     /// One actuator.
@@ -285,7 +288,7 @@ impl Service {
                 what: "actuator",
                 id: id.to_string(),
             })?;
-        Actuator::from_record(record)
+        Ok(Actuator::from_record(record))
     }
 
     /// A page of actuators.
@@ -297,10 +300,7 @@ impl Service {
         let limit = page_limit(limit)?;
         let records = self.store.actuators(after, limit).await?;
         let full = records.len() == limit as usize;
-        let items: Vec<Actuator> = records
-            .into_iter()
-            .map(Actuator::from_record)
-            .collect::<Result<_, _>>()?;
+        let items: Vec<Actuator> = records.into_iter().map(Actuator::from_record).collect();
         Ok(Page::within_budget(items, full, |a| &a.id))
     }
 
@@ -350,12 +350,9 @@ impl Service {
         let request_hash = fingerprint(&serde_json::to_string(&spec).expect("specs serialise"));
         let job = NewJob {
             id: uuid::Uuid::now_v7().to_string(),
-            kind: resolved.kind.name().to_string(),
-            actuator_id: resolved.actuator_id.clone(),
-            spec: serde_json::to_string(&resolved).expect("resolved jobs serialise"),
+            job: resolved,
             idempotency_key: idempotency_key.clone(),
             request_hash: request_hash.clone(),
-            frames_total: resolved.frames() as u64,
         };
         match self.store.insert_job(&job, self.limits.queue_limit).await? {
             Inserted::New(record) => {
@@ -409,6 +406,7 @@ impl Service {
                 what: "job",
                 id: id.to_string(),
             })?;
+        self.live.changed();
         tracing::info!(
             id,
             from = before.status.name(),
@@ -457,9 +455,11 @@ impl Service {
         let bytes = self.store.result(id).await?.ok_or_else(|| {
             ServiceError::Internal(format!("job {id} succeeded but has no stored result"))
         })?;
-        Ok(tokio::task::spawn_blocking(move || codec::decode(&bytes))
-            .await
-            .map_err(|e| ServiceError::Internal(e.to_string()))??)
+        Ok(
+            tokio::task::spawn_blocking(move || codec::decode(&bytes).map(|s| s.report()))
+                .await
+                .map_err(|e| ServiceError::Internal(e.to_string()))??,
+        )
     }
 
     /// Solves a short track directly, on a blocking thread, and hands the
@@ -549,8 +549,7 @@ impl Service {
                 }
                 other => other,
             })?;
-        let text = serde_json::to_string(&model).expect("models serialise");
-        let version = self.store.insert_model(actuator_id, &text).await?;
+        let version = self.store.insert_model(actuator_id, &model).await?;
         tracing::info!(actuator = actuator_id, version, voltages = ?model.voltages(), "voltage model stored");
         Ok(StoredModel {
             actuator_id: actuator_id.to_string(),
@@ -575,48 +574,17 @@ impl Service {
         let Some(record) = self.store.model(actuator_id).await? else {
             return Ok(None);
         };
-        let model = VoltageModel::from_json(&record.model).map_err(|e| {
-            ServiceError::Internal(format!("stored model of actuator {actuator_id}: {e}"))
-        })?;
         Ok(Some(StoredModel {
             actuator_id: actuator_id.to_string(),
             version: record.version,
             created_at_ms: record.created_at_ms,
-            model,
+            model: record.model,
         }))
     }
 
     /// Every stored model version of an actuator.
     pub async fn model_versions(&self, actuator_id: &str) -> Result<Vec<u32>, ServiceError> {
-        Ok(self
-            .store
-            .model_history(actuator_id)
-            .await?
-            .iter()
-            .map(|m| m.version)
-            .collect())
-    }
-
-    /// Waits for the next change of a job (progress or status) after
-    /// `last`, polling the database so it works across replicas; ends with
-    /// `Unavailable` when the server shuts down.
-    pub async fn next_change(
-        &self,
-        id: &str,
-        last: Option<&JobInfo>,
-    ) -> Result<JobInfo, ServiceError> {
-        loop {
-            self.check_accepting()?;
-            let now: JobInfo = self.job(id).await?;
-            let changed = match last {
-                None => true,
-                Some(l) => l.status != now.status || l.progress != now.progress,
-            };
-            if changed {
-                return Ok(now);
-            }
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
+        Ok(self.store.model_versions(actuator_id).await?)
     }
 
     /// Readiness: the database answers and every worker is alive.
@@ -631,7 +599,7 @@ impl Service {
                 return Err(format!("{alive} of {expected} workers alive"));
             }
         }
-        if !self.accepting.load(Ordering::SeqCst) {
+        if !self.is_accepting() {
             return Err("shutting down".into());
         }
         Ok(())
@@ -639,7 +607,7 @@ impl Service {
 
     /// The Prometheus exposition text.
     pub async fn metrics_text(&self) -> Result<String, ServiceError> {
-        let counts = storage::full_counts(self.store.job_counts().await?);
+        let counts = self.store.job_counts().await?;
         Ok(self.telemetry.render(&counts))
     }
 }
@@ -652,28 +620,24 @@ pub fn solve_resolved(job: &ResolvedJob) -> Result<ShapeReport, ServiceError> {
 /// [`solve_resolved`], stopping between frames once `stop` is set (the
 /// answer is then of no use and is dropped).
 fn solve_resolved_until(job: &ResolvedJob, stop: &AtomicBool) -> Result<ShapeReport, ServiceError> {
-    let (chain, track, tip_rates) = job.parts()?;
-    let solution = solver::solve_track(&chain, &track, &job.options, |_| {
+    let input = job.input()?;
+    let solution = solver::solve_track(&input.chain, &input.track, &job.options, |_| {
         if stop.load(Ordering::Relaxed) {
             std::ops::ControlFlow::Break(())
         } else {
             std::ops::ControlFlow::Continue(())
         }
     })?;
-    let targets: Vec<_> = (0..track.len()).map(|k| track.point(k)).collect();
-    Ok(ShapeReport::build(
-        &chain,
-        track.times(),
-        &targets,
-        &solution,
-        tip_rates.as_ref(),
-    ))
+    Ok(SolvedJob { input, solution }.report())
 }
 
-/// Ids are UUIDs the service handed out: an empty one is a client's
-/// mistake worth naming, and a very long one is not echoed back whole.
+/// Ids are UUIDs the service handed out: an empty one (gRPC lets a client
+/// forget the field) is a mistake worth naming, and a very long one is not
+/// echoed back whole. Any other id that names nothing — blanks included —
+/// is simply not found: the API documents the id as a string, and every
+/// string is a fair question.
 fn check_id(what: &'static str, id: &str) -> Result<(), ServiceError> {
-    if id.trim().is_empty() {
+    if id.is_empty() {
         return Err(InputError::invalid("id", format!("the {what} id is empty")).into());
     }
     if id.len() > MAX_ID_LEN || id.chars().any(char::is_control) {

@@ -4,9 +4,9 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::InputError;
-use crate::kinematics::{Chain, Point, DEFAULT_LENGTH_MM, DEFAULT_LINKS};
+use crate::job::{JobKind, ResolvedJob, StoredTipRates};
+use crate::kinematics::{Chain, DEFAULT_LENGTH_MM, DEFAULT_LINKS};
 use crate::model::{Sampling, VoltageModel, VoltageSchedule, VoltageStep};
-use crate::report::TipRates;
 use crate::solver::{AngleOptOptions, BaselineOptions, SolveOptions, TrackOptions};
 use crate::track::{TipTrack, TipTrackJson};
 
@@ -308,83 +308,14 @@ pub fn options_from(
     Ok(options)
 }
 
-/// `track` or `schedule`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum JobKind {
-    /// A measured tip track.
-    Track,
-    /// A voltage step predicted by the actuator's model.
-    Schedule,
-}
-
-impl JobKind {
-    /// The stored name.
-    pub fn name(self) -> &'static str {
-        match self {
-            JobKind::Track => "track",
-            JobKind::Schedule => "schedule",
-        }
-    }
-}
-
-/// A job as stored and solved: everything resolved, nothing left to look up.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ResolvedJob {
-    /// What was asked for.
-    pub kind: JobKind,
-    /// The actuator, if any.
-    pub actuator_id: Option<String>,
-    /// The chain's link lengths, mm.
-    pub link_lengths_mm: Vec<f64>,
-    /// The method and its options.
-    pub options: SolveOptions,
-    /// The track to solve (measured, or predicted).
-    pub track: TipTrackJson,
-    /// Analytic tip rates of a predicted track.
-    pub tip_rates: Option<StoredTipRates>,
-    /// The step voltage of a prediction.
-    pub voltage: Option<f64>,
-    /// Whether a prediction extrapolated.
-    pub extrapolated: bool,
-}
-
-/// Tip rates as stored in a resolved job.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct StoredTipRates {
-    /// mm/s per frame.
-    pub velocity: Vec<[f64; 2]>,
-    /// mm/s² per frame.
-    pub acceleration: Vec<[f64; 2]>,
-}
-
-impl ResolvedJob {
-    /// The chain, the track and the tip rates, ready to solve.
-    pub fn parts(&self) -> Result<(Chain, TipTrack, Option<TipRates>), InputError> {
-        let chain = Chain::from_lengths(self.link_lengths_mm.clone())?;
-        let track = TipTrack::try_from(self.track.clone())?;
-        let points = |v: &[[f64; 2]]| v.iter().map(|p| Point::new(p[0], p[1])).collect();
-        let rates = self.tip_rates.as_ref().map(|r| TipRates {
-            velocity: points(&r.velocity),
-            acceleration: points(&r.acceleration),
-        });
-        Ok((chain, track, rates))
-    }
-
-    /// Number of frames.
-    pub fn frames(&self) -> usize {
-        self.track.t.len()
-    }
-}
-
 /// The geometry and defaults of a job's actuator, as the resolver needs them.
 #[derive(Debug, Clone)]
 pub struct ActuatorDefaults {
-    /// Its id.
+    /// Its id, recorded with the job.
     pub id: String,
     /// Length L, mm.
     pub length_mm: f64,
-    /// Links.
+    /// Links of its chain, unless the request overrides them.
     pub links: usize,
     /// Default solve options.
     pub options: SolveOptions,

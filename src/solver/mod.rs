@@ -187,11 +187,12 @@ pub struct TrackSolution {
     pub fit: Option<track::TrackSummary>,
 }
 
-/// Where a solve is: `done` of `total` frames, and the frames solved so
-/// far (the per-frame methods add one a call; `track` gives them all at
-/// once when its last pass ends, and only progress before that).
+/// Where a solve is, at a point where it may be stopped: `done` of `total`
+/// frames, and the frames solved so far (the per-frame methods add one a
+/// call; `track` gives them all at once when its last pass ends, and only
+/// progress before that).
 #[derive(Debug)]
-pub struct Progress<'a> {
+pub struct Checkpoint<'a> {
     /// Frames done (for `track`, the share of its passes done, in frames).
     pub done: usize,
     /// Frames in the track.
@@ -354,7 +355,36 @@ impl TrackSolver {
     }
 }
 
-/// Solves a whole track. `on_progress` is called as the solve goes on
+/// A solve that may have been stopped, and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Solved<S> {
+    /// The frames solved (all of them unless stopped).
+    pub solution: TrackSolution,
+    /// Why the solve stopped early: the reason the callback gave.
+    pub stopped: Option<S>,
+}
+
+/// [`solve_track`] with a callback that stops the solve with a reason of
+/// its own (a cancelled job, a shutdown), returned with the frames solved
+/// so far.
+pub fn solve_track_until<S>(
+    chain: &Chain,
+    track: &TipTrack,
+    options: &SolveOptions,
+    mut on_checkpoint: impl FnMut(Checkpoint<'_>) -> ControlFlow<S>,
+) -> Result<Solved<S>, InputError> {
+    let mut stopped = None;
+    let solution = solve_track(chain, track, options, |c| match on_checkpoint(c) {
+        ControlFlow::Continue(()) => ControlFlow::Continue(()),
+        ControlFlow::Break(reason) => {
+            stopped = Some(reason);
+            ControlFlow::Break(())
+        }
+    })?;
+    Ok(Solved { solution, stopped })
+}
+
+/// Solves a whole track. `on_checkpoint` is called as the solve goes on
 /// (after every frame for the per-frame methods, between passes for
 /// `track`); returning `ControlFlow::Break(())` stops it (a cancelled job)
 /// and the frames solved so far are returned. A `track` solve that cannot
@@ -364,12 +394,12 @@ pub fn solve_track(
     chain: &Chain,
     track: &TipTrack,
     options: &SolveOptions,
-    mut on_progress: impl FnMut(Progress<'_>) -> ControlFlow<()>,
+    mut on_checkpoint: impl FnMut(Checkpoint<'_>) -> ControlFlow<()>,
 ) -> Result<TrackSolution, InputError> {
     options.validate(chain)?;
     track.check_scale(chain.length_mm())?;
     if options.method == Method::Track && track.len() >= options.track.min_frames {
-        if let Some(solution) = track::solve(chain, track, options, &mut on_progress) {
+        if let Some(solution) = track::solve(chain, track, options, &mut on_checkpoint) {
             return Ok(solution);
         }
     }
@@ -382,12 +412,12 @@ pub fn solve_track(
     let mut frames = Vec::with_capacity(total);
     for k in 0..total {
         frames.push(solver.solve_frame(track.times()[k], track.point(k)));
-        let progress = Progress {
+        let progress = Checkpoint {
             done: k + 1,
             total,
             frames: &frames,
         };
-        if on_progress(progress).is_break() {
+        if on_checkpoint(progress).is_break() {
             break;
         }
     }

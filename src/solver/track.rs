@@ -85,7 +85,8 @@ use super::constraints::{self, BendDirection, FrameConstraints};
 use super::qp::{self, Cone, Outcome};
 use super::smoothing::{self, TipSmoothing};
 use super::{
-    FrameFit, FrameSolution, FrameStatus, Method, Progress, SolveOptions, TrackSolution, REACHED_MM,
+    Checkpoint, FrameFit, FrameSolution, FrameStatus, Method, SolveOptions, TrackSolution,
+    REACHED_MM,
 };
 use crate::error::InputError;
 use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
@@ -194,7 +195,7 @@ pub(crate) fn solve(
     chain: &Chain,
     track: &TipTrack,
     options: &SolveOptions,
-    mut on_progress: impl FnMut(Progress<'_>) -> ControlFlow<()>,
+    mut on_checkpoint: impl FnMut(Checkpoint<'_>) -> ControlFlow<()>,
 ) -> Option<TrackSolution> {
     let total = track.len();
     let stopped = || TrackSolution {
@@ -219,7 +220,7 @@ pub(crate) fn solve(
         given.is_none(),
         options.track.profile_terms,
         |(done, passes)| {
-            on_progress(Progress {
+            on_checkpoint(Checkpoint {
                 done: done * total / passes,
                 total,
                 frames: &[],
@@ -276,12 +277,12 @@ pub(crate) fn solve(
         });
         frames.push(solution);
     }
-    let progress = Progress {
+    let progress = Checkpoint {
         done: total,
         total,
         frames: &frames,
     };
-    if on_progress(progress).is_break() {
+    if on_checkpoint(progress).is_break() {
         return Some(stopped());
     }
     let summary = TrackSummary {
@@ -570,7 +571,8 @@ pub struct FittedFrame {
     pub outlier: bool,
 }
 
-/// The whole fit.
+/// The joint fit of a whole track: every frame's shape parameters with
+/// their uncertainties, and what the fit learnt about the track.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrackFit {
     /// The frames, in time order.

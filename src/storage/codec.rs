@@ -2,20 +2,20 @@
 //!
 //! A result is stored as the protobuf `eapshape.v1.StoredSolution`: the
 //! track, the solved angles and each frame's iterations and status, and
-//! nothing derived. A 9,000-frame, 16-link job is 9,000 × (16 + 3) doubles
+//! nothing derived (a [`SolvedJob`]). A 9,000-frame, 16-link job is 9,000 × (16 + 3) doubles
 //! plus a few bytes a frame, about 1.4 MB, where the full JSON report is
 //! about 31 MB; encoding and decoding are memcpy-like (packed doubles), and
-//! rebuilding the report on load is a few milliseconds of arithmetic. The
-//! report's tips, residuals, joints, curvatures and rates are recomputed from
-//! the stored angles by the same code that computed them at solve time, so a
-//! stored result can never disagree with itself. Doubles round-trip exactly.
+//! rebuilding the report from it ([`SolvedJob::report`], the service's
+//! business, not storage's) is a few milliseconds of arithmetic. Doubles
+//! round-trip exactly.
 
 use prost::Message;
 
 use super::StoreError;
+use crate::job::{JobInput, SolvedJob};
 use crate::kinematics::{Chain, Point};
 use crate::proto;
-use crate::report::{ShapeReport, TipRates};
+use crate::rates::TipRates;
 use crate::solver::track::TrackSummary;
 use crate::solver::{FrameFit, FrameSolution, Method, TrackSolution};
 use crate::track::TipTrack;
@@ -23,13 +23,14 @@ use crate::track::TipTrack;
 /// The `format` column value of results written by this module.
 pub const FORMAT: &str = "eapshape.v1.StoredSolution";
 
-/// Encodes a solved track.
-pub fn encode(
-    chain: &Chain,
-    track: &TipTrack,
-    solution: &TrackSolution,
-    tip_rates: Option<&TipRates>,
-) -> Vec<u8> {
+/// Encodes a solved job.
+pub fn encode(solved: &SolvedJob) -> Vec<u8> {
+    let JobInput {
+        chain,
+        track,
+        tip_rates,
+    } = &solved.input;
+    let solution = &solved.solution;
     let flat = |points: &[Point]| points.iter().flat_map(|p| [p.x, p.y]).collect::<Vec<_>>();
     let frames = &solution.frames;
     let fits = || frames.iter().filter_map(|f| f.fit.as_ref());
@@ -48,8 +49,14 @@ pub fn encode(
             .iter()
             .map(|f| proto::FrameStatus::from(f.status) as i32)
             .collect(),
-        tip_velocity: tip_rates.map(|r| flat(&r.velocity)).unwrap_or_default(),
-        tip_acceleration: tip_rates.map(|r| flat(&r.acceleration)).unwrap_or_default(),
+        tip_velocity: tip_rates
+            .as_ref()
+            .map(|r| flat(&r.velocity))
+            .unwrap_or_default(),
+        tip_acceleration: tip_rates
+            .as_ref()
+            .map(|r| flat(&r.acceleration))
+            .unwrap_or_default(),
         fit_parameters: fits().flat_map(|f| f.parameters.iter().copied()).collect(),
         joints_sd_mm: fits().flat_map(|f| flat(&f.joints_sd_mm)).collect(),
         track_fit: solution.fit.as_ref().map(proto::TrackFit::from),
@@ -57,8 +64,8 @@ pub fn encode(
     stored.encode_to_vec()
 }
 
-/// Decodes a stored result and rebuilds its report.
-pub fn decode(bytes: &[u8]) -> Result<ShapeReport, StoreError> {
+/// Decodes a stored result.
+pub fn decode(bytes: &[u8]) -> Result<SolvedJob, StoreError> {
     let corrupt = |m: &str| StoreError::Corrupt(format!("stored solution: {m}"));
     let s = proto::StoredSolution::decode(bytes).map_err(|e| corrupt(&e.to_string()))?;
     let method: Method = s.method.parse().map_err(|_| corrupt("unknown method"))?;
@@ -68,11 +75,7 @@ pub fn decode(bytes: &[u8]) -> Result<ShapeReport, StoreError> {
     if s.angles.len() != frames * n || s.status.len() != frames || s.t.len() < frames {
         return Err(corrupt("inconsistent lengths"));
     }
-    let targets: Vec<Point> =
-        s.x.iter()
-            .zip(&s.y)
-            .map(|(x, y)| Point::new(*x, *y))
-            .collect();
+    let track = TipTrack::new(s.t, s.x, s.y).map_err(|e| corrupt(&e.to_string()))?;
     let summary = s.track_fit.as_ref().map(TrackSummary::from);
     let per_frame = summary.as_ref().map(|f| (f.profile_terms + 1, 2 * (n + 1)));
     if let Some((p, j)) = per_frame {
@@ -89,7 +92,7 @@ pub fn decode(bytes: &[u8]) -> Result<ShapeReport, StoreError> {
             let mut solution = FrameSolution::new(
                 &chain,
                 s.angles[k * n..(k + 1) * n].to_vec(),
-                targets[k],
+                track.point(k),
                 s.iterations[k],
                 status,
             );
@@ -112,16 +115,16 @@ pub fn decode(bytes: &[u8]) -> Result<ShapeReport, StoreError> {
         velocity: points(&s.tip_velocity),
         acceleration: points(&s.tip_acceleration),
     });
-    let solution = TrackSolution {
-        method,
-        frames: solutions,
-        fit: summary,
-    };
-    Ok(ShapeReport::build(
-        &chain,
-        &s.t,
-        &targets,
-        &solution,
-        tip_rates.as_ref(),
-    ))
+    Ok(SolvedJob {
+        input: JobInput {
+            chain,
+            track,
+            tip_rates,
+        },
+        solution: TrackSolution {
+            method,
+            frames: solutions,
+            fit: summary,
+        },
+    })
 }

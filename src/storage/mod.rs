@@ -1,9 +1,14 @@
-//! Persistence of actuators, jobs, results and voltage models.
+//! Persistence of actuators, jobs, results and voltage models: domain
+//! values in, domain values out. Storage decides how a value is kept, never
+//! what a client sees (reports are the service's business).
 //!
-//! [`Store`] is the seam between the service and SQL: the service never
-//! writes SQL, and each backend keeps its own dialect and migrations
-//! (`migrations/<backend>/`). SQLite ([`sqlite::SqliteStore`]) is the
-//! default: embedded, one file, nothing to install.
+//! [`Store`] is the one seam between the service and SQL, written once for
+//! both backends through sqlx's `Any` driver: SQLite (the default —
+//! embedded, one file, nothing to install) and PostgreSQL (several replicas
+//! sharing the work). Both accept `$n` placeholders, so every statement is
+//! shared except what truly differs, which [`dialect`] keeps: connecting,
+//! the column types of the schema (`migrations/<backend>/`), taking a job,
+//! replica locks, and JSON (JSONB on PostgreSQL).
 //!
 //! Jobs are claimed with a *lease*: a worker marks a job `running` with
 //! its id and a deadline, and renews the deadline as it makes progress. A
@@ -11,60 +16,27 @@
 //! again, so a restart resumes everything; a worker whose lease was lost
 //! (cancelled, or taken over) finds out on its next renewal and stops, and
 //! only the lease holder can complete a job, so every job completes once.
+//!
+//! A voltage model is kept as rows — one per model version, one per
+//! calibrated voltage (its validity window and fit quality), one per
+//! coefficient (`axis` `x` for `A_k`, `y` for `B_k`, `power` k) — so a lab
+//! can ask SQL for "A_3 of actuator 7 at 0.75 V".
 
 pub mod codec;
-mod migrate;
-pub mod postgres;
-pub mod sqlite;
-
-/// The row-to-record mappings, one copy for every backend's row type (the
-/// column names and value types are the same in both schemas).
-macro_rules! row_mappers {
-    ($row:ty) => {
-        fn job_from_row(row: &$row) -> Result<JobRecord, StoreError> {
-            let status: String = row.try_get("status")?;
-            Ok(JobRecord {
-                id: row.try_get("id")?,
-                status: JobStatus::from_str(&status).map_err(StoreError::Corrupt)?,
-                kind: row.try_get("kind")?,
-                actuator_id: row.try_get("actuator_id")?,
-                frames_done: row.try_get::<i64, _>("frames_done")? as u64,
-                frames_total: row.try_get::<i64, _>("frames_total")? as u64,
-                error: row.try_get("error")?,
-                created_at_ms: row.try_get("created_at_ms")?,
-                updated_at_ms: row.try_get("updated_at_ms")?,
-            })
-        }
-
-        fn actuator_from_row(row: &$row) -> Result<ActuatorRecord, StoreError> {
-            Ok(ActuatorRecord {
-                id: row.try_get("id")?,
-                name: row.try_get("name")?,
-                length_mm: row.try_get("length_mm")?,
-                width_mm: row.try_get("width_mm")?,
-                thickness_mm: row.try_get("thickness_mm")?,
-                links: row.try_get::<i64, _>("links")? as u32,
-                options: row.try_get("options")?,
-                created_at_ms: row.try_get("created_at_ms")?,
-            })
-        }
-
-        fn model_from_row(row: &$row) -> Result<ModelRecord, StoreError> {
-            Ok(ModelRecord {
-                version: row.try_get::<i64, _>("version")? as u32,
-                model: row.try_get("model")?,
-                created_at_ms: row.try_get("created_at_ms")?,
-            })
-        }
-    };
-}
-pub(crate) use row_mappers;
+pub mod dialect;
 
 use std::collections::HashMap;
 use std::str::FromStr;
 
-use async_trait::async_trait;
-use serde::{Deserialize, Serialize};
+use sqlx::any::AnyRow;
+use sqlx::{AnyPool, AssertSqlSafe, Row};
+
+pub use dialect::Dialect;
+
+use crate::job::{JobStatus, ResolvedJob};
+use crate::model::quintic::Quintic;
+use crate::model::{StepFit, VoltageModel};
+use crate::solver::SolveOptions;
 
 /// A failure of the database itself (not of the caller's input).
 #[derive(Debug, thiserror::Error)]
@@ -72,65 +44,15 @@ pub enum StoreError {
     /// The driver reported an error.
     #[error("database error: {0}")]
     Database(#[from] sqlx::Error),
+    /// The schema could not be brought up to date.
+    #[error("migrating the database: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
     /// A stored value could not be read back.
     #[error("corrupt stored value: {0}")]
     Corrupt(String),
-}
-
-/// The life of a job.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum JobStatus {
-    /// Stored, waiting for a worker.
-    Queued,
-    /// A worker holds its lease and is solving.
-    Running,
-    /// Solved; the result is stored.
-    Succeeded,
-    /// The solve could not run (the error says why).
-    Failed,
-    /// Cancelled by a client.
-    Cancelled,
-}
-
-impl JobStatus {
-    /// Every status, in life order.
-    pub const ALL: [JobStatus; 5] = [
-        JobStatus::Queued,
-        JobStatus::Running,
-        JobStatus::Succeeded,
-        JobStatus::Failed,
-        JobStatus::Cancelled,
-    ];
-
-    /// The stored and public name.
-    pub fn name(self) -> &'static str {
-        match self {
-            JobStatus::Queued => "queued",
-            JobStatus::Running => "running",
-            JobStatus::Succeeded => "succeeded",
-            JobStatus::Failed => "failed",
-            JobStatus::Cancelled => "cancelled",
-        }
-    }
-
-    /// True once the job can no longer change.
-    pub fn is_final(self) -> bool {
-        matches!(
-            self,
-            JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled
-        )
-    }
-}
-
-impl FromStr for JobStatus {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        JobStatus::ALL
-            .into_iter()
-            .find(|j| j.name() == s)
-            .ok_or_else(|| format!("unknown job status \"{s}\"; expected queued, running, succeeded, failed or cancelled"))
-    }
+    /// The database URL names no backend this build has.
+    #[error("{0}")]
+    Url(String),
 }
 
 /// A registered actuator.
@@ -148,13 +70,13 @@ pub struct ActuatorRecord {
     pub thickness_mm: f64,
     /// Links of its chain model.
     pub links: u32,
-    /// Default solve options, JSON.
-    pub options: String,
+    /// Default solve options of its jobs.
+    pub options: SolveOptions,
     /// Creation time, ms since the epoch.
     pub created_at_ms: i64,
 }
 
-/// A job as stored, without its (possibly large) spec.
+/// A job as stored, without its (possibly large) input.
 #[derive(Debug, Clone, PartialEq)]
 pub struct JobRecord {
     /// UUID v7.
@@ -182,18 +104,12 @@ pub struct JobRecord {
 pub struct NewJob {
     /// UUID v7.
     pub id: String,
-    /// `track` or `schedule`.
-    pub kind: String,
-    /// The actuator, if any.
-    pub actuator_id: Option<String>,
-    /// The resolved job, JSON.
-    pub spec: String,
+    /// What to solve.
+    pub job: ResolvedJob,
     /// The client's idempotency key, if any.
     pub idempotency_key: Option<String>,
     /// A hash of the request body, to tell a retry from a reuse of a key.
     pub request_hash: String,
-    /// Frames in all.
-    pub frames_total: u64,
 }
 
 /// What inserting a job did.
@@ -213,89 +129,635 @@ pub enum Inserted {
 pub struct ClaimedJob {
     /// The job.
     pub id: String,
-    /// The resolved job, JSON.
-    pub spec: String,
+    /// What to solve, or why the stored input could not be read (the
+    /// worker then fails the job rather than retry it forever).
+    pub job: Result<ResolvedJob, String>,
     /// How many times it has been claimed (1 on the first run).
     pub attempts: u32,
 }
 
-/// A stored voltage model of an actuator.
+/// One stored version of an actuator's voltage model.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelRecord {
     /// 1 for the first calibration, +1 per refit.
     pub version: u32,
-    /// The model document, JSON.
-    pub model: String,
+    /// The model.
+    pub model: VoltageModel,
     /// ms since the epoch.
     pub created_at_ms: i64,
 }
 
-/// The storage operations the service needs.
-#[async_trait]
-pub trait Store: Send + Sync + 'static {
+/// The database: every statement the service and the pool need.
+#[derive(Clone)]
+pub struct Store {
+    pool: AnyPool,
+    dialect: Dialect,
+    /// For the listener connection of [`Store::queue_events`].
+    url: String,
+}
+
+impl std::fmt::Debug for Store {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // The URL may hold a password.
+        f.debug_struct("Store")
+            .field("dialect", &self.dialect)
+            .field("url", &redact(&self.url))
+            .finish_non_exhaustive()
+    }
+}
+
+const JOB_COLUMNS: &str =
+    "id, status, kind, actuator_id, frames_done, frames_total, error, created_at_ms, updated_at_ms";
+
+impl Store {
+    /// Opens the database `url` names (`sqlite://FILE`, created if missing,
+    /// or `postgres://USER@HOST:PORT/DATABASE`) and brings its schema up to
+    /// date; replicas starting together migrate one at a time.
+    pub async fn open(url: &str) -> Result<Self, StoreError> {
+        let dialect = Dialect::of(url)?;
+        let pool = dialect.connect(url).await?;
+        dialect.migrator().run(&pool).await?;
+        Ok(Self {
+            pool,
+            dialect,
+            url: url.to_string(),
+        })
+    }
+
+    /// Which backend this is.
+    pub fn dialect(&self) -> Dialect {
+        self.dialect
+    }
+
     /// Whether the database answers.
-    async fn ping(&self) -> Result<(), StoreError>;
+    pub async fn ping(&self) -> Result<(), StoreError> {
+        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// Closes every connection (the pool waits for those in use).
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
 
     /// Stores a new actuator.
-    async fn insert_actuator(&self, actuator: &ActuatorRecord) -> Result<(), StoreError>;
+    pub async fn insert_actuator(&self, a: &ActuatorRecord) -> Result<(), StoreError> {
+        let options = serde_json::to_string(&a.options).expect("options serialise");
+        sqlx::query(AssertSqlSafe(format!(
+            "INSERT INTO actuators (id, name, length_mm, width_mm, thickness_mm, links, options, created_at_ms)
+             VALUES ($1, $2, $3, $4, $5, $6, {}, $8)",
+            self.dialect.json_in(7)
+        )))
+        .bind(&a.id)
+        .bind(&a.name)
+        .bind(a.length_mm)
+        .bind(a.width_mm)
+        .bind(a.thickness_mm)
+        .bind(a.links as i64)
+        .bind(options)
+        .bind(a.created_at_ms)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    fn actuator_select(&self) -> String {
+        format!(
+            "SELECT id, name, length_mm, width_mm, thickness_mm, links, {}, created_at_ms FROM actuators",
+            self.dialect.json_out("options")
+        )
+    }
+
     /// One actuator.
-    async fn actuator(&self, id: &str) -> Result<Option<ActuatorRecord>, StoreError>;
+    pub async fn actuator(&self, id: &str) -> Result<Option<ActuatorRecord>, StoreError> {
+        sqlx::query(AssertSqlSafe(format!(
+            "{} WHERE id = $1",
+            self.actuator_select()
+        )))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?
+        .as_ref()
+        .map(actuator_from_row)
+        .transpose()
+    }
+
     /// Actuators by id (creation order), after a cursor.
-    async fn actuators(
+    pub async fn actuators(
         &self,
         after: Option<&str>,
         limit: u32,
-    ) -> Result<Vec<ActuatorRecord>, StoreError>;
+    ) -> Result<Vec<ActuatorRecord>, StoreError> {
+        sqlx::query(AssertSqlSafe(format!(
+            "{} WHERE id > $1 ORDER BY id LIMIT $2",
+            self.actuator_select()
+        )))
+        .bind(after.unwrap_or(""))
+        .bind(limit as i64)
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(actuator_from_row)
+        .collect()
+    }
 
     /// Stores a job unless its idempotency key is known or the queue is full.
-    async fn insert_job(&self, job: &NewJob, queue_limit: u64) -> Result<Inserted, StoreError>;
+    pub async fn insert_job(&self, new: &NewJob, queue_limit: u64) -> Result<Inserted, StoreError> {
+        if let Some(key) = &new.idempotency_key {
+            if let Some(found) = self.job_by_key(key).await? {
+                return Ok(found);
+            }
+        }
+        let spec = serde_json::to_string(&new.job).expect("resolved jobs serialise");
+        let now = now_ms();
+        let mut tx = self.pool.begin().await?;
+        if let Some(lock) = self.dialect.queue_lock() {
+            lock.execute(&mut *tx).await?;
+        }
+        // One statement: the queue check and the insert are atomic.
+        let inserted = sqlx::query(AssertSqlSafe(format!(
+            "INSERT INTO jobs (id, status, kind, actuator_id, spec, idempotency_key, request_hash,
+                               frames_total, created_at_ms, updated_at_ms)
+             SELECT $1, 'queued', $2, $3, {}, $5, $6, $7, $8, $8
+             WHERE (SELECT COUNT(*) FROM jobs WHERE status = 'queued') < $9
+             ON CONFLICT (idempotency_key) DO NOTHING",
+            self.dialect.json_in(4)
+        )))
+        .bind(&new.id)
+        .bind(new.job.kind.name())
+        .bind(&new.job.actuator_id)
+        .bind(spec)
+        .bind(&new.idempotency_key)
+        .bind(&new.request_hash)
+        .bind(new.job.frames() as i64)
+        .bind(now)
+        .bind(queue_limit as i64)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if inserted == 1 {
+            self.dialect.notify_queued(&mut tx).await?;
+        }
+        tx.commit().await?;
+        if inserted == 1 {
+            let record = self
+                .job(&new.id)
+                .await?
+                .ok_or_else(|| StoreError::Corrupt("inserted job vanished".into()))?;
+            return Ok(Inserted::New(record));
+        }
+        // Either a concurrent retry took the key, or the queue is full.
+        if let Some(key) = &new.idempotency_key {
+            if let Some(found) = self.job_by_key(key).await? {
+                return Ok(found);
+            }
+        }
+        Ok(Inserted::QueueFull)
+    }
+
+    async fn job_by_key(&self, key: &str) -> Result<Option<Inserted>, StoreError> {
+        let row = sqlx::query(AssertSqlSafe(format!(
+            "SELECT {JOB_COLUMNS}, request_hash FROM jobs WHERE idempotency_key = $1"
+        )))
+        .bind(key)
+        .fetch_optional(&self.pool)
+        .await?;
+        row.map(|r| {
+            Ok(Inserted::Existing(
+                job_from_row(&r)?,
+                r.try_get::<Option<String>, _>("request_hash")?
+                    .unwrap_or_default(),
+            ))
+        })
+        .transpose()
+    }
+
     /// One job.
-    async fn job(&self, id: &str) -> Result<Option<JobRecord>, StoreError>;
+    pub async fn job(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+        sqlx::query(AssertSqlSafe(format!(
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1"
+        )))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?
+        .as_ref()
+        .map(job_from_row)
+        .transpose()
+    }
+
     /// Jobs by id (creation order), optionally of one status, after a cursor.
-    async fn jobs(
+    pub async fn jobs(
         &self,
         status: Option<JobStatus>,
         after: Option<&str>,
         limit: u32,
-    ) -> Result<Vec<JobRecord>, StoreError>;
+    ) -> Result<Vec<JobRecord>, StoreError> {
+        sqlx::query(AssertSqlSafe(format!(
+            "SELECT {JOB_COLUMNS} FROM jobs
+             WHERE id > $1 AND (CAST($2 AS TEXT) IS NULL OR status = $2)
+             ORDER BY id LIMIT $3"
+        )))
+        .bind(after.unwrap_or(""))
+        .bind(status.map(JobStatus::name))
+        .bind(limit as i64)
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(job_from_row)
+        .collect()
+    }
+
     /// Takes the oldest queued job (or one whose lease ran out) for `worker`.
-    async fn claim(&self, worker: &str, lease_ms: i64) -> Result<Option<ClaimedJob>, StoreError>;
+    pub async fn claim(
+        &self,
+        worker: &str,
+        lease_ms: i64,
+    ) -> Result<Option<ClaimedJob>, StoreError> {
+        let now = now_ms();
+        let row = sqlx::query(AssertSqlSafe(self.dialect.claim_sql()))
+            .bind(worker)
+            .bind(now + lease_ms)
+            .bind(now)
+            .fetch_optional(&self.pool)
+            .await?;
+        row.map(|r| {
+            let spec: String = r.try_get("spec")?;
+            Ok(ClaimedJob {
+                id: r.try_get("id")?,
+                job: serde_json::from_str(&spec).map_err(|e| e.to_string()),
+                attempts: r.try_get::<i64, _>("attempts")? as u32,
+            })
+        })
+        .transpose()
+    }
+
     /// Records progress and renews the lease; false when the lease is lost
     /// (the job was cancelled or taken over) and the worker must stop.
-    async fn heartbeat(
+    pub async fn heartbeat(
         &self,
         id: &str,
         worker: &str,
         done: u64,
         lease_ms: i64,
-    ) -> Result<bool, StoreError>;
+    ) -> Result<bool, StoreError> {
+        let now = now_ms();
+        let n = sqlx::query(
+            "UPDATE jobs SET frames_done = $1, lease_until_ms = $2, updated_at_ms = $3
+             WHERE id = $4 AND worker = $5 AND status = 'running'",
+        )
+        .bind(done as i64)
+        .bind(now + lease_ms)
+        .bind(now)
+        .bind(id)
+        .bind(worker)
+        .execute(&self.pool)
+        .await?
+        .rows_affected();
+        Ok(n == 1)
+    }
+
     /// Stores the result and marks the job succeeded, if `worker` still
     /// holds it; false otherwise (nothing is written).
-    async fn complete(
+    pub async fn complete(
         &self,
         id: &str,
         worker: &str,
         done: u64,
         result: &[u8],
-    ) -> Result<bool, StoreError>;
+    ) -> Result<bool, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let n = sqlx::query(
+            "UPDATE jobs SET status = 'succeeded', frames_done = $1, worker = NULL,
+                             lease_until_ms = NULL, updated_at_ms = $2
+             WHERE id = $3 AND worker = $4 AND status = 'running'",
+        )
+        .bind(done as i64)
+        .bind(now_ms())
+        .bind(id)
+        .bind(worker)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if n != 1 {
+            tx.rollback().await?;
+            return Ok(false);
+        }
+        sqlx::query("INSERT INTO results (job_id, format, body) VALUES ($1, $2, $3)")
+            .bind(id)
+            .bind(codec::FORMAT)
+            .bind(result.to_vec())
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(true)
+    }
+
     /// Marks the job failed, if `worker` still holds it.
-    async fn fail(&self, id: &str, worker: &str, error: &str) -> Result<bool, StoreError>;
+    pub async fn fail(&self, id: &str, worker: &str, error: &str) -> Result<bool, StoreError> {
+        let n = sqlx::query(
+            "UPDATE jobs SET status = 'failed', error = $1, worker = NULL, lease_until_ms = NULL,
+                             updated_at_ms = $2
+             WHERE id = $3 AND worker = $4 AND status = 'running'",
+        )
+        .bind(error)
+        .bind(now_ms())
+        .bind(id)
+        .bind(worker)
+        .execute(&self.pool)
+        .await?
+        .rows_affected();
+        Ok(n == 1)
+    }
+
     /// Gives a held job back to the queue (a worker shutting down).
-    async fn release(&self, id: &str, worker: &str) -> Result<(), StoreError>;
+    pub async fn release(&self, id: &str, worker: &str) -> Result<(), StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let n = sqlx::query(
+            "UPDATE jobs SET status = 'queued', worker = NULL, lease_until_ms = NULL, frames_done = 0,
+                             updated_at_ms = $1
+             WHERE id = $2 AND worker = $3 AND status = 'running'",
+        )
+        .bind(now_ms())
+        .bind(id)
+        .bind(worker)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if n == 1 {
+            self.dialect.notify_queued(&mut tx).await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
     /// Cancels a queued or running job; the job after it, or `None` if
     /// there is no such job.
-    async fn cancel(&self, id: &str) -> Result<Option<JobRecord>, StoreError>;
+    pub async fn cancel(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+        sqlx::query(
+            "UPDATE jobs SET status = 'cancelled', worker = NULL, lease_until_ms = NULL,
+                             updated_at_ms = $1
+             WHERE id = $2 AND status IN ('queued', 'running')",
+        )
+        .bind(now_ms())
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
+        self.job(id).await
+    }
+
     /// The stored result of a succeeded job.
-    async fn result(&self, id: &str) -> Result<Option<Vec<u8>>, StoreError>;
-    /// How many jobs are in each status.
-    async fn job_counts(&self) -> Result<HashMap<JobStatus, u64>, StoreError>;
+    pub async fn result(&self, id: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        Ok(sqlx::query("SELECT body FROM results WHERE job_id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .map(|r| r.try_get("body"))
+            .transpose()?)
+    }
+
+    /// How many jobs are in each status (every status present).
+    pub async fn job_counts(&self) -> Result<Vec<(JobStatus, u64)>, StoreError> {
+        let rows = sqlx::query("SELECT status, COUNT(*) AS n FROM jobs GROUP BY status")
+            .fetch_all(&self.pool)
+            .await?;
+        let mut counts = HashMap::new();
+        for r in rows {
+            let status: String = r.try_get("status")?;
+            let n: i64 = r.try_get("n")?;
+            counts.insert(
+                JobStatus::from_str(&status).map_err(StoreError::Corrupt)?,
+                n as u64,
+            );
+        }
+        Ok(JobStatus::ALL
+            .iter()
+            .map(|s| (*s, counts.get(s).copied().unwrap_or(0)))
+            .collect())
+    }
 
     /// Stores a new model version for an actuator; returns the version.
-    async fn insert_model(&self, actuator_id: &str, model: &str) -> Result<u32, StoreError>;
+    pub async fn insert_model(
+        &self,
+        actuator_id: &str,
+        model: &VoltageModel,
+    ) -> Result<u32, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        if let Some(lock) = self.dialect.model_lock(actuator_id) {
+            lock.execute(&mut *tx).await?;
+        }
+        let version: i64 = sqlx::query(
+            "INSERT INTO voltage_models (actuator_id, version, format, length_mm, links,
+                                         window_start_s, window_end_s, starts_at_neutral, created_at_ms)
+             SELECT $1, COALESCE(MAX(version), 0) + 1, $2, $3, $4, $5, $6, $7, $8
+             FROM voltage_models WHERE actuator_id = $1
+             RETURNING version",
+        )
+        .bind(actuator_id)
+        .bind(&model.format)
+        .bind(model.length_mm)
+        .bind(model.links as i64)
+        .bind(model.window_s[0])
+        .bind(model.window_s[1])
+        .bind(model.starts_at_neutral as i64)
+        .bind(now_ms())
+        .fetch_one(&mut *tx)
+        .await?
+        .try_get("version")?;
+        for step in &model.steps {
+            sqlx::query(
+                "INSERT INTO model_steps (actuator_id, version, voltage_v, window_start_s, window_end_s,
+                                          rms_x_mm, rms_y_mm, samples)
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
+            )
+            .bind(actuator_id)
+            .bind(version)
+            .bind(step.voltage)
+            .bind(step.window_s[0])
+            .bind(step.window_s[1])
+            .bind(step.rms_x_mm)
+            .bind(step.rms_y_mm)
+            .bind(step.samples as i64)
+            .execute(&mut *tx)
+            .await?;
+            for (axis, quintic) in [("x", &step.a), ("y", &step.b)] {
+                for (power, value) in quintic.0.iter().enumerate() {
+                    sqlx::query(
+                        "INSERT INTO model_coefficients (actuator_id, version, voltage_v, axis, power, value)
+                         VALUES ($1, $2, $3, $4, $5, $6)",
+                    )
+                    .bind(actuator_id)
+                    .bind(version)
+                    .bind(step.voltage)
+                    .bind(axis)
+                    .bind(power as i64)
+                    .bind(*value)
+                    .execute(&mut *tx)
+                    .await?;
+                }
+            }
+        }
+        tx.commit().await?;
+        Ok(version as u32)
+    }
+
     /// The current (latest) model of an actuator.
-    async fn model(&self, actuator_id: &str) -> Result<Option<ModelRecord>, StoreError>;
-    /// Every model version of an actuator, oldest first.
-    async fn model_history(&self, actuator_id: &str) -> Result<Vec<ModelRecord>, StoreError>;
+    pub async fn model(&self, actuator_id: &str) -> Result<Option<ModelRecord>, StoreError> {
+        let latest: Option<i64> = sqlx::query(
+            "SELECT MAX(version) AS version FROM voltage_models WHERE actuator_id = $1",
+        )
+        .bind(actuator_id)
+        .fetch_one(&self.pool)
+        .await?
+        .try_get("version")?;
+        match latest {
+            Some(version) => self.model_version(actuator_id, version).await,
+            None => Ok(None),
+        }
+    }
+
+    /// Model `version` of an actuator, rebuilt from its rows.
+    pub async fn model_version(
+        &self,
+        actuator_id: &str,
+        version: i64,
+    ) -> Result<Option<ModelRecord>, StoreError> {
+        let Some(head) = sqlx::query(
+            "SELECT format, length_mm, links, window_start_s, window_end_s, starts_at_neutral, created_at_ms
+             FROM voltage_models WHERE actuator_id = $1 AND version = $2",
+        )
+        .bind(actuator_id)
+        .bind(version)
+        .fetch_optional(&self.pool)
+        .await?
+        else {
+            return Ok(None);
+        };
+        let steps = sqlx::query(
+            "SELECT voltage_v, window_start_s, window_end_s, rms_x_mm, rms_y_mm, samples
+             FROM model_steps WHERE actuator_id = $1 AND version = $2 ORDER BY voltage_v",
+        )
+        .bind(actuator_id)
+        .bind(version)
+        .fetch_all(&self.pool)
+        .await?;
+        let coefficients = sqlx::query(
+            "SELECT voltage_v, axis, power, value FROM model_coefficients
+             WHERE actuator_id = $1 AND version = $2",
+        )
+        .bind(actuator_id)
+        .bind(version)
+        .fetch_all(&self.pool)
+        .await?;
+        let corrupt = |m: String| {
+            StoreError::Corrupt(format!("model {version} of actuator {actuator_id}: {m}"))
+        };
+        let mut fits = Vec::with_capacity(steps.len());
+        for s in &steps {
+            fits.push(StepFit {
+                voltage: s.try_get("voltage_v")?,
+                a: Quintic([0.0; 6]),
+                b: Quintic([0.0; 6]),
+                rms_x_mm: s.try_get("rms_x_mm")?,
+                rms_y_mm: s.try_get("rms_y_mm")?,
+                window_s: [s.try_get("window_start_s")?, s.try_get("window_end_s")?],
+                samples: s.try_get::<i64, _>("samples")? as usize,
+            });
+        }
+        let mut seen = 0;
+        for c in &coefficients {
+            let voltage: f64 = c.try_get("voltage_v")?;
+            let axis: String = c.try_get("axis")?;
+            let power: i64 = c.try_get("power")?;
+            let step = fits
+                .iter_mut()
+                .find(|s| s.voltage == voltage)
+                .ok_or_else(|| corrupt(format!("a coefficient of {voltage} V has no step")))?;
+            let quintic = match axis.as_str() {
+                "x" => &mut step.a,
+                "y" => &mut step.b,
+                _ => return Err(corrupt(format!("unknown axis {axis:?}"))),
+            };
+            *quintic
+                .0
+                .get_mut(power as usize)
+                .ok_or_else(|| corrupt(format!("power {power} is not 0..=5")))? =
+                c.try_get("value")?;
+            seen += 1;
+        }
+        if seen != fits.len() * 12 {
+            return Err(corrupt(format!(
+                "{seen} coefficients for {} voltages (12 each expected)",
+                fits.len()
+            )));
+        }
+        let model = VoltageModel {
+            format: head.try_get("format")?,
+            length_mm: head.try_get("length_mm")?,
+            links: head.try_get::<i64, _>("links")? as usize,
+            window_s: [
+                head.try_get("window_start_s")?,
+                head.try_get("window_end_s")?,
+            ],
+            starts_at_neutral: head.try_get::<i64, _>("starts_at_neutral")? != 0,
+            steps: fits,
+        };
+        model.validate().map_err(|e| corrupt(e.to_string()))?;
+        Ok(Some(ModelRecord {
+            version: version as u32,
+            model,
+            created_at_ms: head.try_get("created_at_ms")?,
+        }))
+    }
+
+    /// The model versions of an actuator, oldest first.
+    pub async fn model_versions(&self, actuator_id: &str) -> Result<Vec<u32>, StoreError> {
+        sqlx::query("SELECT version FROM voltage_models WHERE actuator_id = $1 ORDER BY version")
+            .bind(actuator_id)
+            .fetch_all(&self.pool)
+            .await?
+            .iter()
+            .map(|r| Ok(r.try_get::<i64, _>("version")? as u32))
+            .collect()
+    }
+
+    /// Waits for jobs queued by any replica, where the backend can say so
+    /// (PostgreSQL `LISTEN`); `None` where it cannot (SQLite, whose only
+    /// writer is this process).
+    pub async fn queue_events(&self) -> Option<dialect::QueueEvents> {
+        self.dialect.queue_events(&self.url).await
+    }
+}
+
+fn job_from_row(row: &AnyRow) -> Result<JobRecord, StoreError> {
+    let status: String = row.try_get("status")?;
+    Ok(JobRecord {
+        id: row.try_get("id")?,
+        status: JobStatus::from_str(&status).map_err(StoreError::Corrupt)?,
+        kind: row.try_get("kind")?,
+        actuator_id: row.try_get("actuator_id")?,
+        frames_done: row.try_get::<i64, _>("frames_done")? as u64,
+        frames_total: row.try_get::<i64, _>("frames_total")? as u64,
+        error: row.try_get("error")?,
+        created_at_ms: row.try_get("created_at_ms")?,
+        updated_at_ms: row.try_get("updated_at_ms")?,
+    })
+}
+
+fn actuator_from_row(row: &AnyRow) -> Result<ActuatorRecord, StoreError> {
+    let id: String = row.try_get("id")?;
+    let options: String = row.try_get("options")?;
+    let options = serde_json::from_str(&options)
+        .map_err(|e| StoreError::Corrupt(format!("options of actuator {id}: {e}")))?;
+    Ok(ActuatorRecord {
+        name: row.try_get("name")?,
+        length_mm: row.try_get("length_mm")?,
+        width_mm: row.try_get("width_mm")?,
+        thickness_mm: row.try_get("thickness_mm")?,
+        links: row.try_get::<i64, _>("links")? as u32,
+        options,
+        created_at_ms: row.try_get("created_at_ms")?,
+        id,
+    })
 }
 
 /// Milliseconds since the Unix epoch, now.
@@ -306,10 +768,10 @@ pub fn now_ms() -> i64 {
         .unwrap_or(0)
 }
 
-/// Jobs counted by status, every status present.
-pub fn full_counts(partial: HashMap<JobStatus, u64>) -> Vec<(JobStatus, u64)> {
-    JobStatus::ALL
-        .iter()
-        .map(|s| (*s, partial.get(s).copied().unwrap_or(0)))
-        .collect()
+/// A database URL without its password, for logs and errors.
+pub fn redact(url: &str) -> String {
+    match (url.find("://"), url.rfind('@')) {
+        (Some(s), Some(at)) if at > s => format!("{}://***@{}", &url[..s], &url[at + 1..]),
+        _ => url.to_string(),
+    }
 }

@@ -1,14 +1,18 @@
-//! A real `eapshape serve` process for the service tests: its own
-//! temporary SQLite file, ephemeral HTTP and gRPC ports, and the means to
-//! kill it (SIGKILL) or stop it (SIGTERM) and start it again on the same
-//! database.
+//! The application for the service tests: started in-process on its own
+//! runtime, or as a real `eapshape serve` process where a test kills it
+//! (SIGKILL) or stops it (SIGTERM) and starts it again on the same
+//! database; its own temporary SQLite file and ephemeral ports either way.
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::mpsc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{mpsc, Mutex, Once};
 use std::time::{Duration, Instant};
+
+use eapshape::config::ServeConfig;
+use eapshape::server::App;
 
 use serde_json::Value;
 
@@ -40,26 +44,153 @@ impl Drop for Scratch {
     }
 }
 
-/// A running server.
+/// A running server: the real application, in-process on its own runtime
+/// ([`Server::start`]), or as a real `eapshape serve` process
+/// ([`Server::spawn`]) for the tests that SIGKILL or SIGTERM it.
 pub struct Server {
-    child: Option<Child>,
     pub http: String,
     pub grpc: String,
     log: PathBuf,
+    running: Running,
+}
+
+enum Running {
+    InProcess {
+        stop: Option<tokio::sync::oneshot::Sender<()>>,
+        ended: mpsc::Receiver<()>,
+        threads: String,
+    },
+    Process(Option<Child>),
+    Gone,
+}
+
+/// Panics seen on server threads (in-process servers), by thread name.
+static PANICS: Mutex<Vec<String>> = Mutex::new(Vec::new());
+static SERVERS: AtomicUsize = AtomicUsize::new(0);
+
+fn record_panics() {
+    static HOOK: Once = Once::new();
+    HOOK.call_once(|| {
+        let default = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            let thread = std::thread::current().name().unwrap_or("").to_string();
+            if thread.starts_with("srv") || thread.starts_with("eapshape-worker") {
+                PANICS
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .push(format!("{thread} panicked: {info}"));
+            }
+            default(info)
+        }));
+    });
 }
 
 impl Server {
-    /// Starts the server on the scratch folder's SQLite file.
+    /// Starts the application in-process on the scratch folder's SQLite file.
     pub fn start(scratch: &Scratch, extra: &[&str]) -> Self {
         Self::start_on(scratch, &scratch.database_url(), extra)
     }
 
-    /// Starts the server on `database_url`, logging into the scratch folder.
+    /// Starts the application in-process on `database_url`, on a runtime of
+    /// its own (so a test's runtime cannot starve it), logging into the
+    /// scratch folder. Unless the flags say otherwise the grace period is 0:
+    /// dropping the server hands its running jobs back at once.
     pub fn start_on(scratch: &Scratch, database_url: &str, extra: &[&str]) -> Self {
-        let log = scratch.0.join(format!(
-            "server-{}.log",
-            Instant::now().elapsed().as_nanos()
-        ));
+        record_panics();
+        let n = SERVERS.fetch_add(1, Ordering::SeqCst);
+        let log = scratch.0.join(format!("server-{n}.log"));
+        let mut flags = vec![
+            "--database-url",
+            database_url,
+            "--http-addr",
+            "127.0.0.1:0",
+            "--grpc-addr",
+            "127.0.0.1:0",
+        ];
+        if !extra.contains(&"--grace-s") {
+            flags.extend(["--grace-s", "0"]);
+        }
+        flags.extend_from_slice(extra);
+        let config =
+            ServeConfig::from_flags(&flags).unwrap_or_else(|e| panic!("flags {flags:?}: {e}"));
+        let file = std::fs::File::create(&log).unwrap();
+        let dispatch = tracing::Dispatch::new(
+            tracing_subscriber::fmt()
+                .with_ansi(false)
+                .with_env_filter(tracing_subscriber::EnvFilter::new("info"))
+                .with_writer(Mutex::new(file))
+                .finish(),
+        );
+        let threads = format!("srv{n}");
+        let (addrs_tx, addrs_rx) = mpsc::channel();
+        let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let (ended_tx, ended) = mpsc::channel();
+        let name = threads.clone();
+        std::thread::Builder::new()
+            .name(threads.clone())
+            .spawn(move || {
+                let _log = tracing::dispatcher::set_default(&dispatch);
+                let on_start = dispatch.clone();
+                let runtime = tokio::runtime::Builder::new_multi_thread()
+                    .worker_threads(2)
+                    .thread_name(name)
+                    .on_thread_start(move || {
+                        // Lives as long as the thread: every runtime thread
+                        // logs into this server's file.
+                        std::mem::forget(tracing::dispatcher::set_default(&on_start));
+                    })
+                    .enable_all()
+                    .build()
+                    .unwrap();
+                runtime.block_on(async move {
+                    match App::build(config).await {
+                        Ok(app) => {
+                            let _ = addrs_tx.send(Ok((app.http_addr(), app.grpc_addr())));
+                            if let Err(e) = app
+                                .run(async {
+                                    let _ = stop_rx.await;
+                                })
+                                .await
+                            {
+                                tracing::error!(error = %e, "server failed");
+                            }
+                        }
+                        Err(e) => {
+                            let _ = addrs_tx.send(Err(e.to_string()));
+                        }
+                    }
+                });
+                runtime.shutdown_timeout(Duration::from_secs(5));
+                let _ = ended_tx.send(());
+            })
+            .unwrap();
+        let (http, grpc) = addrs_rx
+            .recv_timeout(Duration::from_secs(60))
+            .expect("the application was built within 60 s")
+            .unwrap_or_else(|e| panic!("server did not start: {e}"));
+        Self {
+            http: format!("http://{http}"),
+            grpc: format!("http://{grpc}"),
+            log,
+            running: Running::InProcess {
+                stop: Some(stop),
+                ended,
+                threads,
+            },
+        }
+    }
+
+    /// Starts a real `eapshape serve` process on the scratch folder's
+    /// SQLite file.
+    pub fn spawn(scratch: &Scratch, extra: &[&str]) -> Self {
+        Self::spawn_on(scratch, &scratch.database_url(), extra)
+    }
+
+    /// Starts a real `eapshape serve` process on `database_url`, logging
+    /// into the scratch folder.
+    pub fn spawn_on(scratch: &Scratch, database_url: &str, extra: &[&str]) -> Self {
+        let n = SERVERS.fetch_add(1, Ordering::SeqCst);
+        let log = scratch.0.join(format!("server-{n}.log"));
         let stderr = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -100,8 +231,8 @@ impl Server {
         Self {
             http: format!("http://{}", field("http=")),
             grpc: format!("http://{}", field("grpc=")),
-            child: Some(child),
             log,
+            running: Running::Process(Some(child)),
         }
     }
 
@@ -111,15 +242,23 @@ impl Server {
 
     /// SIGKILL: the process dies mid-work, as in a crash.
     pub fn kill(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
+        match &mut self.running {
+            Running::Process(child) => {
+                if let Some(mut c) = child.take() {
+                    let _ = c.kill();
+                    let _ = c.wait();
+                }
+            }
+            _ => panic!("only a server process can be killed"),
         }
     }
 
     /// SIGTERM, then waits for the process to exit.
     pub fn terminate(&mut self) -> ExitStatus {
-        let mut c = self.child.take().expect("running");
+        let Running::Process(child) = &mut self.running else {
+            panic!("only a server process takes signals")
+        };
+        let mut c = child.take().expect("running");
         Command::new("kill")
             .args(["-TERM", &c.id().to_string()])
             .status()
@@ -129,17 +268,46 @@ impl Server {
 
     /// Marks the server as gone (after `terminate`), so it can be replaced.
     pub fn child_for_restart(&mut self) -> Option<Child> {
-        self.child.take()
+        match std::mem::replace(&mut self.running, Running::Gone) {
+            Running::Process(child) => child,
+            _ => None,
+        }
     }
 
+    /// The server's log, and (in-process) any panic on its threads.
     pub fn log(&self) -> String {
-        std::fs::read_to_string(&self.log).unwrap_or_default()
+        let mut log = std::fs::read_to_string(&self.log).unwrap_or_default();
+        if let Running::InProcess { threads, .. } = &self.running {
+            for p in PANICS.lock().unwrap_or_else(|e| e.into_inner()).iter() {
+                if p.starts_with(threads.as_str()) || p.starts_with("eapshape-worker") {
+                    log.push_str(p);
+                    log.push('\n');
+                }
+            }
+        }
+        log
     }
 }
 
 impl Drop for Server {
     fn drop(&mut self) {
-        self.kill();
+        match &mut self.running {
+            Running::InProcess { stop, ended, .. } => {
+                if let Some(stop) = stop.take() {
+                    let _ = stop.send(());
+                }
+                // Bounded: a frame in a solve finishes before the job is
+                // handed back, and a test must not hang on it.
+                let _ = ended.recv_timeout(Duration::from_secs(30));
+            }
+            Running::Process(child) => {
+                if let Some(mut c) = child.take() {
+                    let _ = c.kill();
+                    let _ = c.wait();
+                }
+            }
+            Running::Gone => {}
+        }
     }
 }
 
@@ -153,23 +321,10 @@ pub fn client() -> reqwest::Client {
 
 /// Polls a job until it reaches a final status.
 pub async fn wait_final(http: &reqwest::Client, server: &Server, id: &str) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(120);
-    loop {
-        let job: Value = http
-            .get(server.url(&format!("/v1/jobs/{id}")))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        let status = job["status"].as_str().unwrap().to_string();
-        if ["succeeded", "failed", "cancelled"].contains(&status.as_str()) {
-            return job;
-        }
-        assert!(Instant::now() < deadline, "job {id} still {status}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    wait_until(http, server, id, |job| {
+        ["succeeded", "failed", "cancelled"].contains(&job["status"].as_str().unwrap_or(""))
+    })
+    .await
 }
 
 /// Polls a job until `pred` holds for it.
@@ -181,14 +336,7 @@ pub async fn wait_until(
 ) -> Value {
     let deadline = Instant::now() + Duration::from_secs(120);
     loop {
-        let job: Value = http
-            .get(server.url(&format!("/v1/jobs/{id}")))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let job = get_json(http, server, &format!("/v1/jobs/{id}")).await;
         if pred(&job) {
             return job;
         }

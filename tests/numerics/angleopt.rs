@@ -2,7 +2,7 @@
 //! agreeing, reproducibility, adaptive bounds, unreachable targets and bad
 //! constraint sets.
 
-mod common;
+use crate::common;
 
 use std::f64::consts::FRAC_PI_2;
 

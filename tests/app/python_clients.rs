@@ -9,7 +9,7 @@
 //! installed from PyPI into a virtual environment under `target/` on the
 //! first run; set `EAPSHAPE_PYTHON` to use an interpreter that has them.
 
-mod support;
+use crate::support;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -158,7 +158,12 @@ fn schemathesis_finds_nothing_wrong_with_the_api() {
         // deleted resource is gone does not apply, and is the one left out.
         .args(["--exclude-checks", "use_after_free"])
         .args(["--max-examples", "25", "--max-time", "180", "--seed", "7"])
-        .args(["--workers", "2", "--request-timeout", "20", "--no-color"])
+        // One worker: with two, hypothesis (which moves the recursion
+        // limit while it draws) and CPython 3.11.7's AST constructor race,
+        // and schemathesis stops an operation with "AST constructor
+        // recursion depth mismatch" (CPython gh-106905, fixed in 3.11.8) —
+        // a tool crash that says nothing about the API.
+        .args(["--workers", "1", "--request-timeout", "20", "--no-color"])
         .current_dir(root())
         .output()
         .unwrap();

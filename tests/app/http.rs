@@ -1,8 +1,8 @@
 //! The HTTP API against a real server process over a real socket, with a
 //! temporary SQLite file.
 
-mod common;
-mod support;
+use crate::common;
+use crate::support;
 
 use std::time::Duration;
 
@@ -185,7 +185,7 @@ async fn json_and_protobuf_results_carry_identical_numbers() {
     let pb = proto::ShapeReport::decode(r.bytes().await.unwrap()).unwrap();
     assert_eq!(pb, proto::ShapeReport::from(&json));
     assert_eq!(pb.frames.len(), 81);
-    assert_eq!(pb.frames[80].angles, json.frames[80].angles);
+    assert_eq!(pb.frames[80].angles, json.frames[80].shape.angles);
     assert_eq!(pb.rms.unwrap().x, json.rms.x);
 }
 
@@ -485,7 +485,7 @@ async fn a_full_queue_answers_429_with_retry_after() {
 #[tokio::test]
 async fn a_killed_server_resumes_every_job_exactly_once_on_restart() {
     let scratch = Scratch::new("restart");
-    let mut server = Server::start(&scratch, &["--workers", "1", "--lease-s", "1"]);
+    let mut server = Server::spawn(&scratch, &["--workers", "1", "--lease-s", "1"]);
     let http = client();
     let slow_id = submit_json(&http, &server, &slow_job(1_500)).await;
     let mut quick = Vec::new();
@@ -531,7 +531,7 @@ async fn a_killed_server_resumes_every_job_exactly_once_on_restart() {
 #[tokio::test]
 async fn sigterm_lets_the_running_job_finish_and_keeps_the_queue() {
     let scratch = Scratch::new("sigterm");
-    let mut server = Server::start(&scratch, &["--workers", "1", "--grace-s", "60"]);
+    let mut server = Server::spawn(&scratch, &["--workers", "1", "--grace-s", "60"]);
     let http = client();
     let running_id = submit_json(&http, &server, &slow_job(600)).await;
     let waiting_id = submit_json(&http, &server, &slow_job(600)).await;
@@ -1034,9 +1034,14 @@ async fn lab_files_and_client_mistakes_get_precise_answers() {
             .unwrap();
         assert_eq!(r.status(), status, "{path} Accept: {accept}");
     }
-    let (status, e) = error_of(http.get(server.url("/v1/jobs/%20")).send().await.unwrap()).await;
-    assert_eq!(status, StatusCode::BAD_REQUEST);
-    assert_eq!(e["message"], "id: the job id is empty");
+    // A blank id is an id like any other: it names no job. (Schemathesis
+    // holds us to that: the document says an id is a string.)
+    for blank in ["%20", "%C2%A0"] {
+        let path = format!("/v1/jobs/{blank}");
+        let (status, e) = error_of(http.get(server.url(&path)).send().await.unwrap()).await;
+        assert_eq!(status, StatusCode::NOT_FOUND, "{path}");
+        assert_eq!(e["code"], "not_found", "{path}");
+    }
     assert!(!server.log().contains("panicked"));
 }
 

@@ -8,7 +8,7 @@
 //! recovered; glitches flagged as outliers; every constraint held on every
 //! frame. Run with `--nocapture` for the table the README quotes.
 
-mod common;
+use crate::common;
 
 use std::f64::consts::{FRAC_PI_2, PI};
 use std::ops::ControlFlow;

@@ -161,7 +161,7 @@ fn solved_tracks_carry_the_true_rates() {
     // The Jacobian method gives the minimum-norm rates that move the tip
     // the same way: the tip velocity they imply matches.
     for (k, f) in report.frames.iter().enumerate().skip(1).take(t.len() - 2) {
-        let jac = m.chain.jacobian(&f.angles);
+        let jac = m.chain.jacobian(&f.shape.angles);
         let implied = &jac * nalgebra::DVector::from_column_slice(&f.angular_velocity_jacobian);
         let tip_v = Point::new(f.tip_velocity[0], f.tip_velocity[1]);
         assert!(

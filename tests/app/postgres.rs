@@ -1,8 +1,8 @@
 //! The service on PostgreSQL: two replicas sharing one database share the
 //! work, and when one is killed mid-job the other finishes it.
 
-mod common;
-mod support;
+use crate::common;
+use crate::support;
 
 use serde_json::{json, Value};
 use support::{
@@ -15,7 +15,8 @@ async fn two_replicas_share_the_queue_and_survive_each_other() {
     let db = PostgresDatabase::create("replicas").await;
     let scratch = Scratch::new("pg-replicas");
     let flags = ["--workers", "1", "--lease-s", "1"];
-    let mut a = Server::start_on(&scratch, &db.url, &flags);
+    // A is a real process: it is killed mid-job below.
+    let mut a = Server::spawn_on(&scratch, &db.url, &flags);
     let b = Server::start_on(&scratch, &db.url, &flags);
     let http = client();
 

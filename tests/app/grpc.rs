@@ -1,8 +1,8 @@
 //! The gRPC API against a real server process: the generated tonic client
 //! over a real socket, health and reflection, streaming, and error codes.
 
-mod common;
-mod support;
+use crate::common;
+use crate::support;
 
 use eapshape::proto::shape_service_client::ShapeServiceClient;
 use eapshape::proto::{self, job_spec::Input};
@@ -467,7 +467,7 @@ async fn health_and_reflection_answer() {
 #[tokio::test]
 async fn shutdown_ends_open_watches_instead_of_waiting_on_them() {
     let scratch = Scratch::new("grpc-shutdown");
-    let mut server = Server::start(&scratch, &["--workers", "1", "--grace-s", "60"]);
+    let mut server = Server::spawn(&scratch, &["--workers", "1", "--grace-s", "60"]);
     let mut grpc = connect(&server).await;
     let running = submit_slow(&mut grpc, 300).await;
     let queued = submit_slow(&mut grpc, 300).await;

@@ -1,6 +1,6 @@
 //! `eapshape fit` and `eapshape predict`, run as processes.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

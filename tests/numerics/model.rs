@@ -2,7 +2,7 @@
 //! voltages against an independent actuator model, extrapolation rules and
 //! bad input.
 
-mod common;
+use crate::common;
 
 use common::{step_response, Noise};
 use eapshape::model::quintic::{basis_condition, Quintic};

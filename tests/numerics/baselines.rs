@@ -1,7 +1,7 @@
 //! The paper's baselines: the analytic two-link solution against the law
 //! of cosines, and the open-loop Jacobian's drift on a long track.
 
-mod common;
+use crate::common;
 
 use std::ops::ControlFlow;
 

@@ -6,7 +6,7 @@
 //! `--nocapture` to see the table) and bounds it. The target for AngleOPT
 //! is 1 % of L on every case, clean and with 0.05 mm tip noise.
 
-mod common;
+use crate::common;
 
 use common::{backbone_rms, example, track_of, Arc, Backbone, Elastica};
 use eapshape::solver::{solve_track, Method, SolveOptions};

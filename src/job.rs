@@ -1,0 +1,199 @@
+//! Jobs as values: what a job is asked to solve ([`ResolvedJob`]), where it
+//! is in its life ([`JobStatus`], [`Progress`]), and what it produced
+//! ([`SolvedJob`]).
+//!
+//! These are the nouns every layer above the solvers shares — storage
+//! stores them, the pool runs them, the service reports them — so they live
+//! here, below all of those, and know nothing of SQL, threads or protocols.
+
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::InputError;
+use crate::kinematics::{Chain, Point};
+use crate::rates::TipRates;
+use crate::report::ShapeReport;
+use crate::solver::{SolveOptions, TrackSolution};
+use crate::track::{TipTrack, TipTrackJson};
+
+/// The life of a job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobStatus {
+    /// Stored, waiting for a worker.
+    Queued,
+    /// A worker holds its lease and is solving.
+    Running,
+    /// Solved; the result is stored.
+    Succeeded,
+    /// The solve could not run (the error says why).
+    Failed,
+    /// Cancelled by a client.
+    Cancelled,
+}
+
+impl JobStatus {
+    /// Every status, in life order.
+    pub const ALL: [JobStatus; 5] = [
+        JobStatus::Queued,
+        JobStatus::Running,
+        JobStatus::Succeeded,
+        JobStatus::Failed,
+        JobStatus::Cancelled,
+    ];
+
+    /// The stored and public name.
+    pub fn name(self) -> &'static str {
+        match self {
+            JobStatus::Queued => "queued",
+            JobStatus::Running => "running",
+            JobStatus::Succeeded => "succeeded",
+            JobStatus::Failed => "failed",
+            JobStatus::Cancelled => "cancelled",
+        }
+    }
+
+    /// True once the job can no longer change.
+    pub fn is_final(self) -> bool {
+        matches!(
+            self,
+            JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled
+        )
+    }
+}
+
+impl FromStr for JobStatus {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        JobStatus::ALL
+            .into_iter()
+            .find(|j| j.name() == s)
+            .ok_or_else(|| format!("unknown job status \"{s}\"; expected queued, running, succeeded, failed or cancelled"))
+    }
+}
+
+/// How far a job has come, in frames: what a client polling a long job
+/// wants to see move.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Progress {
+    /// Frames solved.
+    pub done: u64,
+    /// Frames in all.
+    pub total: u64,
+}
+
+/// `track` or `schedule`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobKind {
+    /// A measured tip track.
+    Track,
+    /// A voltage step predicted by the actuator's model.
+    Schedule,
+}
+
+impl JobKind {
+    /// The stored name.
+    pub fn name(self) -> &'static str {
+        match self {
+            JobKind::Track => "track",
+            JobKind::Schedule => "schedule",
+        }
+    }
+}
+
+/// A job as stored and solved: everything resolved (the actuator's
+/// geometry and defaults, a schedule's predicted track), nothing left to
+/// look up, so a worker of any replica can solve it years later.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResolvedJob {
+    /// What was asked for.
+    pub kind: JobKind,
+    /// The actuator, if any.
+    pub actuator_id: Option<String>,
+    /// The chain's link lengths, mm.
+    pub link_lengths_mm: Vec<f64>,
+    /// The method and its options.
+    pub options: SolveOptions,
+    /// The track to solve (measured, or predicted).
+    pub track: TipTrackJson,
+    /// Analytic tip rates of a predicted track.
+    pub tip_rates: Option<StoredTipRates>,
+    /// The step voltage of a prediction.
+    pub voltage: Option<f64>,
+    /// Whether a prediction extrapolated.
+    pub extrapolated: bool,
+}
+
+/// Tip rates as a resolved job keeps them (plain pairs, for JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StoredTipRates {
+    /// mm/s per frame.
+    pub velocity: Vec<[f64; 2]>,
+    /// mm/s² per frame.
+    pub acceleration: Vec<[f64; 2]>,
+}
+
+/// A resolved job's values, checked and ready for the solver.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobInput {
+    /// The chain.
+    pub chain: Chain,
+    /// The track.
+    pub track: TipTrack,
+    /// Analytic tip rates (a prediction's), if any.
+    pub tip_rates: Option<TipRates>,
+}
+
+impl ResolvedJob {
+    /// The chain, the track and the tip rates, ready to solve.
+    pub fn input(&self) -> Result<JobInput, InputError> {
+        let chain = Chain::from_lengths(self.link_lengths_mm.clone())?;
+        let track = TipTrack::try_from(self.track.clone())?;
+        let points = |v: &[[f64; 2]]| v.iter().map(|p| Point::new(p[0], p[1])).collect();
+        let tip_rates = self.tip_rates.as_ref().map(|r| TipRates {
+            velocity: points(&r.velocity),
+            acceleration: points(&r.acceleration),
+        });
+        Ok(JobInput {
+            chain,
+            track,
+            tip_rates,
+        })
+    }
+
+    /// Number of frames.
+    pub fn frames(&self) -> usize {
+        self.track.t.len()
+    }
+}
+
+/// What a solve produced, as it is stored: the input it answers and the
+/// solver's raw answer, nothing derived. The report (joints, curvatures,
+/// rates, accuracy) is rebuilt from it by [`SolvedJob::report`], by the
+/// same code at solve time and at load time, so a stored result can never
+/// disagree with itself.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SolvedJob {
+    /// The chain, the track and any analytic tip rates.
+    pub input: JobInput,
+    /// The solver's answer (possibly fewer frames than the track, if the
+    /// solve was stopped).
+    pub solution: TrackSolution,
+}
+
+impl SolvedJob {
+    /// The shape report of this solve.
+    pub fn report(&self) -> ShapeReport {
+        let track = &self.input.track;
+        let targets: Vec<Point> = (0..track.len()).map(|k| track.point(k)).collect();
+        ShapeReport::build(
+            &self.input.chain,
+            track.times(),
+            &targets,
+            &self.solution,
+            self.input.tip_rates.as_ref(),
+        )
+    }
+}
