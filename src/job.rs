@@ -83,6 +83,30 @@ pub struct Progress {
     pub total: u64,
 }
 
+/// A job as stored and as clients see it, without its (possibly large)
+/// input.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct JobInfo {
+    /// UUID v7, time-ordered (listings page by it).
+    pub id: String,
+    /// queued, running, succeeded, failed, cancelled.
+    pub status: JobStatus,
+    /// Frames solved of all.
+    pub progress: Progress,
+    /// Why it failed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    /// `track` or `schedule` ([`JobKind::name`]).
+    pub kind: String,
+    /// The actuator it was submitted for, if any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub actuator_id: Option<String>,
+    /// ms since the epoch.
+    pub created_at_ms: i64,
+    /// ms since the epoch.
+    pub updated_at_ms: i64,
+}
+
 /// `track` or `schedule`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -14,8 +14,15 @@
 //! The numerical modules are pure: no I/O, no async, no global state.
 //! Units: millimetres, seconds, radians. Angles are absolute from +x; the
 //! neutral actuator lies along +y.
+//!
+//! The service is built on them in layers that each use only those below
+//! (the README draws them; a test enforces them): the domain values
+//! ([`job`], [`actuator`]), [`storage`], the job pool ([`workers`]), the one
+//! [`service`] layer, the [`http`] and [`grpc`] front ends, and the
+//! application ([`server::App`]) that assembles them.
 
 pub mod accuracy;
+pub mod actuator;
 pub mod cli;
 pub mod config;
 pub mod error;

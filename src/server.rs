@@ -129,14 +129,14 @@ impl App {
         self,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> Result<(), ServerError> {
+        let (http_addr, grpc_addr) = (self.http_addr, self.grpc_addr);
         let Self {
             config,
             service,
             pool,
             http,
             grpc,
-            http_addr,
-            grpc_addr,
+            ..
         } = self;
         // One signal for everything: the service's own stop, which also
         // ends open watches and streams.

@@ -120,19 +120,10 @@ impl LiveJob {
 
 /// The jobs being solved in this process, and a signal whenever this
 /// process changes a job (a watch of a job wakes on it instead of polling).
-#[derive(Debug)]
+#[derive(Debug, Default)]
 pub struct LiveJobs {
     jobs: Mutex<HashMap<String, Arc<LiveJob>>>,
-    changes: watch::Sender<u64>,
-}
-
-impl Default for LiveJobs {
-    fn default() -> Self {
-        Self {
-            jobs: Mutex::default(),
-            changes: watch::Sender::new(0),
-        }
-    }
+    changes: watch::Sender<()>,
 }
 
 impl LiveJobs {
@@ -147,11 +138,11 @@ impl LiveJobs {
 
     /// Says that some job changed (progress, status).
     pub fn changed(&self) {
-        self.changes.send_modify(|n| *n += 1);
+        self.changes.send_replace(());
     }
 
     /// A receiver that sees every [`Self::changed`].
-    pub fn changes(&self) -> watch::Receiver<u64> {
+    pub fn changes(&self) -> watch::Receiver<()> {
         self.changes.subscribe()
     }
 

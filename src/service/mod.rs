@@ -20,12 +20,14 @@ pub use error::ServiceError;
 use spec::{ActuatorDefaults, ActuatorSpec, CalibrationSpec, JobSpec};
 pub use stream::{ShapeFrame, CROSS_REPLICA_POLL};
 
+pub use crate::actuator::{Actuator, StoredModel};
 use crate::error::InputError;
-use crate::job::{JobStatus, Progress, ResolvedJob, SolvedJob};
+pub use crate::job::JobInfo;
+use crate::job::{JobStatus, ResolvedJob, SolvedJob};
 use crate::model::{Calibration, FitOptions, VoltageModel};
 use crate::report::ShapeReport;
-use crate::solver::{self, SolveOptions};
-use crate::storage::{self, codec, ActuatorRecord, Inserted, JobRecord, NewJob, Store};
+use crate::solver;
+use crate::storage::{self, codec, Inserted, NewJob, Store};
 use crate::telemetry::Telemetry;
 use crate::track::TipTrack;
 use crate::workers::{Doorbell, LiveJobs, Liveness};
@@ -46,96 +48,6 @@ pub struct Limits {
     /// submit a job instead: frames bound a request's size, this its cost
     /// (many links and a hard SQP can take seconds a frame).
     pub sync_timeout: Duration,
-}
-
-/// A job as clients see it.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct JobInfo {
-    /// UUID v7.
-    pub id: String,
-    /// queued, running, succeeded, failed, cancelled.
-    pub status: JobStatus,
-    /// Frames solved of all.
-    pub progress: Progress,
-    /// Why it failed.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub error: Option<String>,
-    /// `track` or `schedule`.
-    pub kind: String,
-    /// The actuator, if any.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub actuator_id: Option<String>,
-    /// ms since the epoch.
-    pub created_at_ms: i64,
-    /// ms since the epoch.
-    pub updated_at_ms: i64,
-}
-
-impl From<JobRecord> for JobInfo {
-    fn from(r: JobRecord) -> Self {
-        JobInfo {
-            id: r.id,
-            status: r.status,
-            progress: Progress {
-                done: r.frames_done,
-                total: r.frames_total,
-            },
-            error: r.error,
-            kind: r.kind,
-            actuator_id: r.actuator_id,
-            created_at_ms: r.created_at_ms,
-            updated_at_ms: r.updated_at_ms,
-        }
-    }
-}
-
-/// A registered actuator as clients see it.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Actuator {
-    /// UUID v7.
-    pub id: String,
-    /// The lab's name.
-    pub name: String,
-    /// Length L, mm.
-    pub length_mm: f64,
-    /// Width, mm.
-    pub width_mm: f64,
-    /// Thickness, mm.
-    pub thickness_mm: f64,
-    /// Links of its chain.
-    pub links: u32,
-    /// Default solve options.
-    pub options: SolveOptions,
-    /// ms since the epoch.
-    pub created_at_ms: i64,
-}
-
-impl Actuator {
-    fn from_record(r: ActuatorRecord) -> Self {
-        Actuator {
-            id: r.id,
-            name: r.name,
-            length_mm: r.length_mm,
-            width_mm: r.width_mm,
-            thickness_mm: r.thickness_mm,
-            links: r.links,
-            options: r.options,
-            created_at_ms: r.created_at_ms,
-        }
-    }
-}
-
-/// A stored voltage model.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct StoredModel {
-    /// Its actuator.
-    pub actuator_id: String,
-    /// 1 for the first calibration, +1 per refit.
-    pub version: u32,
-    /// ms since the epoch.
-    pub created_at_ms: i64,
-    /// The model.
-    pub model: VoltageModel,
 }
 
 /// One page of a listing.
@@ -213,7 +125,7 @@ impl Service {
             live,
             telemetry,
             liveness: None,
-            stopping: watch::Sender::new(false),
+            stopping: watch::Sender::default(),
         }
     }
 
@@ -262,7 +174,7 @@ impl Service {
     /// Registers an actuator.
     pub async fn create_actuator(&self, spec: ActuatorSpec) -> Result<Actuator, ServiceError> {
         let options = spec.validate()?;
-        let record = ActuatorRecord {
+        let record = Actuator {
             id: uuid::Uuid::now_v7().to_string(),
             name: spec.name.trim().to_string(),
             length_mm: spec.length_mm,
@@ -274,7 +186,7 @@ impl Service {
         };
         self.store.insert_actuator(&record).await?;
         tracing::info!(id = %record.id, name = %record.name, "actuator registered");
-        Ok(Actuator::from_record(record))
+        Ok(record)
     }
 
     /// One actuator.
@@ -288,7 +200,7 @@ impl Service {
                 what: "actuator",
                 id: id.to_string(),
             })?;
-        Ok(Actuator::from_record(record))
+        Ok(record)
     }
 
     /// A page of actuators.
@@ -298,9 +210,8 @@ impl Service {
         limit: Option<u32>,
     ) -> Result<Page<Actuator>, ServiceError> {
         let limit = page_limit(limit)?;
-        let records = self.store.actuators(after, limit).await?;
-        let full = records.len() == limit as usize;
-        let items: Vec<Actuator> = records.into_iter().map(Actuator::from_record).collect();
+        let items = self.store.actuators(after, limit).await?;
+        let full = items.len() == limit as usize;
         Ok(Page::within_budget(items, full, |a| &a.id))
     }
 
@@ -356,11 +267,11 @@ impl Service {
         };
         match self.store.insert_job(&job, self.limits.queue_limit).await? {
             Inserted::New(record) => {
-                tracing::info!(id = %record.id, frames = record.frames_total, "job queued");
+                tracing::info!(id = %record.id, frames = record.progress.total, "job queued");
                 self.doorbell.ring();
-                Ok(record.into())
+                Ok(record)
             }
-            Inserted::Existing(record, hash) if hash == request_hash => Ok(record.into()),
+            Inserted::Existing(record, hash) if hash == request_hash => Ok(record),
             Inserted::Existing(record, _) => Err(ServiceError::Conflict(format!(
                 "Idempotency-Key {:?} was used for a different request (job {})",
                 idempotency_key.unwrap_or_default(),
@@ -375,10 +286,6 @@ impl Service {
 
     /// One job.
     pub async fn job(&self, id: &str) -> Result<JobInfo, ServiceError> {
-        Ok(self.job_record(id).await?.into())
-    }
-
-    async fn job_record(&self, id: &str) -> Result<JobRecord, ServiceError> {
         check_id("job", id)?;
         self.store
             .job(id)
@@ -391,7 +298,7 @@ impl Service {
 
     /// Cancels a queued or running job.
     pub async fn cancel(&self, id: &str) -> Result<JobInfo, ServiceError> {
-        let before = self.job_record(id).await?;
+        let before = self.job(id).await?;
         if before.status.is_final() {
             return Err(ServiceError::Conflict(format!(
                 "job {id} already {}; only queued or running jobs can be cancelled",
@@ -413,7 +320,7 @@ impl Service {
             to = after.status.name(),
             "job cancel requested"
         );
-        Ok(after.into())
+        Ok(after)
     }
 
     /// A page of jobs, optionally of one status.
@@ -430,20 +337,19 @@ impl Service {
             })
             .transpose()?;
         let limit = page_limit(limit)?;
-        let records = self.store.jobs(status, after, limit).await?;
-        let full = records.len() == limit as usize;
-        let items = records.into_iter().map(JobInfo::from).collect();
+        let items = self.store.jobs(status, after, limit).await?;
+        let full = items.len() == limit as usize;
         Ok(Page::within_budget(items, full, |j: &JobInfo| &j.id))
     }
 
     /// The shapes of a succeeded job.
     pub async fn result(&self, id: &str) -> Result<ShapeReport, ServiceError> {
-        let job = self.job_record(id).await?;
+        let job = self.job(id).await?;
         if job.status != JobStatus::Succeeded {
             let detail = match (&job.status, &job.error) {
                 (JobStatus::Failed, Some(e)) => format!(": {e}"),
                 (JobStatus::Running | JobStatus::Queued, _) => {
-                    format!(" ({}/{} frames)", job.frames_done, job.frames_total)
+                    format!(" ({}/{} frames)", job.progress.done, job.progress.total)
                 }
                 _ => String::new(),
             };
@@ -549,14 +455,10 @@ impl Service {
                 }
                 other => other,
             })?;
-        let version = self.store.insert_model(actuator_id, &model).await?;
-        tracing::info!(actuator = actuator_id, version, voltages = ?model.voltages(), "voltage model stored");
-        Ok(StoredModel {
-            actuator_id: actuator_id.to_string(),
-            version,
-            created_at_ms: storage::now_ms(),
-            model,
-        })
+        let stored = self.store.insert_model(actuator_id, model).await?;
+        tracing::info!(actuator = actuator_id, version = stored.version,
+            voltages = ?stored.model.voltages(), "voltage model stored");
+        Ok(stored)
     }
 
     /// The current voltage model of an actuator.
@@ -571,15 +473,7 @@ impl Service {
     }
 
     async fn current_model(&self, actuator_id: &str) -> Result<Option<StoredModel>, ServiceError> {
-        let Some(record) = self.store.model(actuator_id).await? else {
-            return Ok(None);
-        };
-        Ok(Some(StoredModel {
-            actuator_id: actuator_id.to_string(),
-            version: record.version,
-            created_at_ms: record.created_at_ms,
-            model: record.model,
-        }))
+        Ok(self.store.model(actuator_id).await?)
     }
 
     /// Every stored model version of an actuator.

@@ -33,10 +33,10 @@ use sqlx::{AnyPool, AssertSqlSafe, Row};
 
 pub use dialect::Dialect;
 
-use crate::job::{JobStatus, ResolvedJob};
+use crate::actuator::{Actuator, StoredModel};
+use crate::job::{JobInfo, JobStatus, Progress, ResolvedJob};
 use crate::model::quintic::Quintic;
 use crate::model::{StepFit, VoltageModel};
-use crate::solver::SolveOptions;
 
 /// A failure of the database itself (not of the caller's input).
 #[derive(Debug, thiserror::Error)]
@@ -53,50 +53,6 @@ pub enum StoreError {
     /// The database URL names no backend this build has.
     #[error("{0}")]
     Url(String),
-}
-
-/// A registered actuator.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ActuatorRecord {
-    /// UUID v7.
-    pub id: String,
-    /// The lab's name for it.
-    pub name: String,
-    /// Length L, mm.
-    pub length_mm: f64,
-    /// Width, mm.
-    pub width_mm: f64,
-    /// Thickness, mm.
-    pub thickness_mm: f64,
-    /// Links of its chain model.
-    pub links: u32,
-    /// Default solve options of its jobs.
-    pub options: SolveOptions,
-    /// Creation time, ms since the epoch.
-    pub created_at_ms: i64,
-}
-
-/// A job as stored, without its (possibly large) input.
-#[derive(Debug, Clone, PartialEq)]
-pub struct JobRecord {
-    /// UUID v7.
-    pub id: String,
-    /// Where it is in its life.
-    pub status: JobStatus,
-    /// `track` or `schedule`.
-    pub kind: String,
-    /// The actuator it was submitted for, if any.
-    pub actuator_id: Option<String>,
-    /// Frames solved so far.
-    pub frames_done: u64,
-    /// Frames in all.
-    pub frames_total: u64,
-    /// Why it failed.
-    pub error: Option<String>,
-    /// ms since the epoch.
-    pub created_at_ms: i64,
-    /// ms since the epoch.
-    pub updated_at_ms: i64,
 }
 
 /// A job to insert.
@@ -116,10 +72,10 @@ pub struct NewJob {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Inserted {
     /// A new job was stored.
-    New(JobRecord),
+    New(JobInfo),
     /// The idempotency key was seen before: the earlier job, and the hash
     /// of the request that created it.
-    Existing(JobRecord, String),
+    Existing(JobInfo, String),
     /// The queue holds its limit of queued jobs.
     QueueFull,
 }
@@ -134,17 +90,6 @@ pub struct ClaimedJob {
     pub job: Result<ResolvedJob, String>,
     /// How many times it has been claimed (1 on the first run).
     pub attempts: u32,
-}
-
-/// One stored version of an actuator's voltage model.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ModelRecord {
-    /// 1 for the first calibration, +1 per refit.
-    pub version: u32,
-    /// The model.
-    pub model: VoltageModel,
-    /// ms since the epoch.
-    pub created_at_ms: i64,
 }
 
 /// The database: every statement the service and the pool need.
@@ -201,7 +146,7 @@ impl Store {
     }
 
     /// Stores a new actuator.
-    pub async fn insert_actuator(&self, a: &ActuatorRecord) -> Result<(), StoreError> {
+    pub async fn insert_actuator(&self, a: &Actuator) -> Result<(), StoreError> {
         let options = serde_json::to_string(&a.options).expect("options serialise");
         sqlx::query(AssertSqlSafe(format!(
             "INSERT INTO actuators (id, name, length_mm, width_mm, thickness_mm, links, options, created_at_ms)
@@ -229,7 +174,7 @@ impl Store {
     }
 
     /// One actuator.
-    pub async fn actuator(&self, id: &str) -> Result<Option<ActuatorRecord>, StoreError> {
+    pub async fn actuator(&self, id: &str) -> Result<Option<Actuator>, StoreError> {
         sqlx::query(AssertSqlSafe(format!(
             "{} WHERE id = $1",
             self.actuator_select()
@@ -247,7 +192,7 @@ impl Store {
         &self,
         after: Option<&str>,
         limit: u32,
-    ) -> Result<Vec<ActuatorRecord>, StoreError> {
+    ) -> Result<Vec<Actuator>, StoreError> {
         sqlx::query(AssertSqlSafe(format!(
             "{} WHERE id > $1 ORDER BY id LIMIT $2",
             self.actuator_select()
@@ -333,7 +278,7 @@ impl Store {
     }
 
     /// One job.
-    pub async fn job(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+    pub async fn job(&self, id: &str) -> Result<Option<JobInfo>, StoreError> {
         sqlx::query(AssertSqlSafe(format!(
             "SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1"
         )))
@@ -351,7 +296,7 @@ impl Store {
         status: Option<JobStatus>,
         after: Option<&str>,
         limit: u32,
-    ) -> Result<Vec<JobRecord>, StoreError> {
+    ) -> Result<Vec<JobInfo>, StoreError> {
         sqlx::query(AssertSqlSafe(format!(
             "SELECT {JOB_COLUMNS} FROM jobs
              WHERE id > $1 AND (CAST($2 AS TEXT) IS NULL OR status = $2)
@@ -492,7 +437,7 @@ impl Store {
 
     /// Cancels a queued or running job; the job after it, or `None` if
     /// there is no such job.
-    pub async fn cancel(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+    pub async fn cancel(&self, id: &str) -> Result<Option<JobInfo>, StoreError> {
         sqlx::query(
             "UPDATE jobs SET status = 'cancelled', worker = NULL, lease_until_ms = NULL,
                              updated_at_ms = $1
@@ -535,12 +480,13 @@ impl Store {
             .collect())
     }
 
-    /// Stores a new model version for an actuator; returns the version.
+    /// Stores `model` as the next version of an actuator's model.
     pub async fn insert_model(
         &self,
         actuator_id: &str,
-        model: &VoltageModel,
-    ) -> Result<u32, StoreError> {
+        model: VoltageModel,
+    ) -> Result<StoredModel, StoreError> {
+        let created_at_ms = now_ms();
         let mut tx = self.pool.begin().await?;
         if let Some(lock) = self.dialect.model_lock(actuator_id) {
             lock.execute(&mut *tx).await?;
@@ -559,7 +505,7 @@ impl Store {
         .bind(model.window_s[0])
         .bind(model.window_s[1])
         .bind(model.starts_at_neutral as i64)
-        .bind(now_ms())
+        .bind(created_at_ms)
         .fetch_one(&mut *tx)
         .await?
         .try_get("version")?;
@@ -597,11 +543,16 @@ impl Store {
             }
         }
         tx.commit().await?;
-        Ok(version as u32)
+        Ok(StoredModel {
+            actuator_id: actuator_id.to_string(),
+            version: version as u32,
+            created_at_ms,
+            model,
+        })
     }
 
     /// The current (latest) model of an actuator.
-    pub async fn model(&self, actuator_id: &str) -> Result<Option<ModelRecord>, StoreError> {
+    pub async fn model(&self, actuator_id: &str) -> Result<Option<StoredModel>, StoreError> {
         let latest: Option<i64> = sqlx::query(
             "SELECT MAX(version) AS version FROM voltage_models WHERE actuator_id = $1",
         )
@@ -620,7 +571,7 @@ impl Store {
         &self,
         actuator_id: &str,
         version: i64,
-    ) -> Result<Option<ModelRecord>, StoreError> {
+    ) -> Result<Option<StoredModel>, StoreError> {
         let Some(head) = sqlx::query(
             "SELECT format, length_mm, links, window_start_s, window_end_s, starts_at_neutral, created_at_ms
              FROM voltage_models WHERE actuator_id = $1 AND version = $2",
@@ -702,10 +653,11 @@ impl Store {
             steps: fits,
         };
         model.validate().map_err(|e| corrupt(e.to_string()))?;
-        Ok(Some(ModelRecord {
+        Ok(Some(StoredModel {
+            actuator_id: actuator_id.to_string(),
             version: version as u32,
-            model,
             created_at_ms: head.try_get("created_at_ms")?,
+            model,
         }))
     }
 
@@ -728,27 +680,29 @@ impl Store {
     }
 }
 
-fn job_from_row(row: &AnyRow) -> Result<JobRecord, StoreError> {
+fn job_from_row(row: &AnyRow) -> Result<JobInfo, StoreError> {
     let status: String = row.try_get("status")?;
-    Ok(JobRecord {
+    Ok(JobInfo {
         id: row.try_get("id")?,
         status: JobStatus::from_str(&status).map_err(StoreError::Corrupt)?,
         kind: row.try_get("kind")?,
         actuator_id: row.try_get("actuator_id")?,
-        frames_done: row.try_get::<i64, _>("frames_done")? as u64,
-        frames_total: row.try_get::<i64, _>("frames_total")? as u64,
+        progress: Progress {
+            done: row.try_get::<i64, _>("frames_done")? as u64,
+            total: row.try_get::<i64, _>("frames_total")? as u64,
+        },
         error: row.try_get("error")?,
         created_at_ms: row.try_get("created_at_ms")?,
         updated_at_ms: row.try_get("updated_at_ms")?,
     })
 }
 
-fn actuator_from_row(row: &AnyRow) -> Result<ActuatorRecord, StoreError> {
+fn actuator_from_row(row: &AnyRow) -> Result<Actuator, StoreError> {
     let id: String = row.try_get("id")?;
     let options: String = row.try_get("options")?;
     let options = serde_json::from_str(&options)
         .map_err(|e| StoreError::Corrupt(format!("options of actuator {id}: {e}")))?;
-    Ok(ActuatorRecord {
+    Ok(Actuator {
         name: row.try_get("name")?,
         length_mm: row.try_get("length_mm")?,
         width_mm: row.try_get("width_mm")?,

@@ -19,7 +19,7 @@ const LAYERS: &[(&str, Peers, &[&str])] = &[
         Peers::Ordered,
         &["solver", "rates", "accuracy", "model"],
     ),
-    ("documents", Peers::Ordered, &["report", "job"]),
+    ("documents", Peers::Ordered, &["report", "job", "actuator"]),
     ("wire", Peers::Ordered, &["proto", "telemetry"]),
     ("storage", Peers::Ordered, &["storage"]),
     ("pool", Peers::Ordered, &["workers"]),

@@ -6,11 +6,12 @@
 use crate::common::step_response;
 use crate::support;
 
+use eapshape::actuator::Actuator;
 use eapshape::job::{JobKind, JobStatus, ResolvedJob};
 use eapshape::model::{Calibration, FitOptions, VoltageModel};
 use eapshape::solver::SolveOptions;
 use eapshape::storage::dialect::QueueEvents;
-use eapshape::storage::{ActuatorRecord, Dialect, Inserted, NewJob, Store};
+use eapshape::storage::{Dialect, Inserted, NewJob, Store};
 use eapshape::track::TipTrackJson;
 use sqlx::Row;
 use support::{PostgresDatabase, Scratch};
@@ -43,8 +44,8 @@ fn job(id: &str, key: Option<&str>, hash: &str) -> NewJob {
     }
 }
 
-fn actuator(id: &str) -> ActuatorRecord {
-    ActuatorRecord {
+fn actuator(id: &str) -> Actuator {
+    Actuator {
         id: id.to_string(),
         name: format!("actuator {id}"),
         length_mm: 20.0,
@@ -106,7 +107,7 @@ async fn contract(store: Store) {
         panic!("j1 not inserted");
     };
     assert_eq!(
-        (j1.status, j1.frames_total, j1.frames_done),
+        (j1.status, j1.progress.total, j1.progress.done),
         (JobStatus::Queued, 81, 0)
     );
     match store
@@ -142,7 +143,7 @@ async fn contract(store: Store) {
     assert_eq!(c1.job.as_ref().unwrap(), &job("j1", None, "").job);
     assert_eq!(c1.attempts, 1);
     assert!(store.heartbeat("j1", "w1", 40, 60_000).await.unwrap());
-    assert_eq!(store.job("j1").await.unwrap().unwrap().frames_done, 40);
+    assert_eq!(store.job("j1").await.unwrap().unwrap().progress.done, 40);
     // Only the holder renews or completes.
     assert!(!store.heartbeat("j1", "w2", 41, 60_000).await.unwrap());
     assert!(!store.complete("j1", "w2", 81, b"x").await.unwrap());
@@ -156,7 +157,10 @@ async fn contract(store: Store) {
         "completed twice"
     );
     let done = store.job("j1").await.unwrap().unwrap();
-    assert_eq!((done.status, done.frames_done), (JobStatus::Succeeded, 81));
+    assert_eq!(
+        (done.status, done.progress.done),
+        (JobStatus::Succeeded, 81)
+    );
 
     // Cancelling a running job makes its worker's next renewal fail.
     let cancelled = store.cancel("j2").await.unwrap().unwrap();
@@ -216,11 +220,20 @@ async fn contract(store: Store) {
     // back exactly as it went in.
     let (first, refit) = (model(&[0.5, 1.0]), model(&[0.25, 0.75, 1.0]));
     assert!(store.model("a1").await.unwrap().is_none());
-    assert_eq!(store.insert_model("a1", &first).await.unwrap(), 1);
-    assert_eq!(store.insert_model("a1", &refit).await.unwrap(), 2);
-    assert_eq!(store.insert_model("a2", &first).await.unwrap(), 1);
+    let stored = store.insert_model("a1", first.clone()).await.unwrap();
+    assert_eq!((stored.actuator_id.as_str(), stored.version), ("a1", 1));
+    let version = |m: eapshape::actuator::StoredModel| m.version;
+    assert_eq!(
+        version(store.insert_model("a1", refit.clone()).await.unwrap()),
+        2
+    );
+    assert_eq!(
+        version(store.insert_model("a2", first.clone()).await.unwrap()),
+        1
+    );
     let current = store.model("a1").await.unwrap().unwrap();
     assert_eq!((current.version, &current.model), (2, &refit));
+    assert_eq!(current.actuator_id, "a1");
     let old = store.model_version("a1", 1).await.unwrap().unwrap();
     assert_eq!(old.model, first);
     assert_eq!(store.model_versions("a1").await.unwrap(), [1, 2]);
@@ -369,7 +382,10 @@ async fn an_old_database_is_migrated(url: &str, old_schema: &str) {
     assert_eq!(moved.model, original);
     let a = store.actuator("old").await.unwrap().unwrap();
     assert_eq!(a.options, SolveOptions::default());
-    assert_eq!(store.insert_model("old", &original).await.unwrap(), 2);
+    assert_eq!(
+        store.insert_model("old", original).await.unwrap().version,
+        2
+    );
     store.close().await;
 }
 
