@@ -1,5 +1,7 @@
 //! Errors as HTTP responses: the status from [`ServiceError::http_status`]
-//! and a JSON body that says what and where.
+//! and a JSON body that says what and where, with the request's id (also
+//! in the `x-request-id` header; an internal error's detail is logged under
+//! it and never sent).
 //!
 //! ```json
 //! {"error": {"code": "invalid_argument", "message": "line 3: column 2 (\"x\"): not a number: \"abc\"", "line": 3}}
@@ -29,6 +31,10 @@ impl IntoResponse for ApiError {
         let status =
             StatusCode::from_u16(e.http_status()).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
         let mut body = json!({"code": e.code_name(), "message": e.to_string()});
+        if let Some(id) = super::request_id() {
+            e.log_internal(&id);
+            body["request_id"] = json!(id);
+        }
         match &e {
             ServiceError::Invalid(InputError::Invalid { field, .. }) => {
                 body["field"] = json!(field)

@@ -146,17 +146,53 @@ async fn negotiate(request: Request, next: Next) -> Response {
     response
 }
 
-/// A span per request (method, route, a request id), its outcome logged,
-/// and counted for `/metrics`.
+// The id of the request being handled (its span's `id`).
+tokio::task_local! {
+    static REQUEST_ID: String;
+}
+
+/// The id of the request this task is handling, if any.
+fn request_id() -> Option<String> {
+    REQUEST_ID.try_with(Clone::clone).ok()
+}
+
+/// The method as a metric label: the standard ones by name, anything else
+/// as `other`, so made-up methods cannot add series without bound.
+fn method_label(method: &axum::http::Method) -> &'static str {
+    use axum::http::Method;
+    [
+        Method::GET,
+        Method::POST,
+        Method::PUT,
+        Method::DELETE,
+        Method::PATCH,
+        Method::HEAD,
+        Method::OPTIONS,
+    ]
+    .into_iter()
+    .zip(["GET", "POST", "PUT", "DELETE", "PATCH", "HEAD", "OPTIONS"])
+    .find_map(|(m, name)| (m == method).then_some(name))
+    .unwrap_or("other")
+}
+
+/// A span per request (method, route, a request id, also sent back as
+/// `x-request-id`), its outcome logged, and counted for `/metrics`.
 async fn observe(State(state): State<AppState>, request: Request, next: Next) -> Response {
+    // A matched route is one of ROUTES; anything else is one label.
     let route = request
         .extensions()
         .get::<MatchedPath>()
         .map_or("unmatched".to_string(), |m| m.as_str().to_string());
     let method = request.method().clone();
-    let span = tracing::info_span!("request", %method, %route, id = %uuid::Uuid::now_v7());
+    let id = uuid::Uuid::now_v7().simple().to_string();
+    let span = tracing::info_span!("request", %method, %route, %id);
     let started = Instant::now();
-    let response = next.run(request).instrument(span.clone()).await;
+    let mut response = REQUEST_ID
+        .scope(id.clone(), next.run(request).instrument(span.clone()))
+        .await;
+    if let Ok(value) = header::HeaderValue::from_str(&id) {
+        response.headers_mut().insert("x-request-id", value);
+    }
     let status = response.status().as_u16();
     span.in_scope(|| {
         tracing::info!(
@@ -168,6 +204,6 @@ async fn observe(State(state): State<AppState>, request: Request, next: Next) ->
     state
         .service
         .telemetry()
-        .request(&route, method.as_str(), status);
+        .request(&route, method_label(&method), status);
     response
 }

@@ -46,15 +46,17 @@ pub enum ServiceError {
     /// The server is shutting down and takes no new work.
     #[error("the server is shutting down; retry against another replica or later")]
     Unavailable,
-    /// Something failed on our side (the database); details are logged.
-    #[error("internal error: {0}")]
+    /// Something failed on our side (the database, a stored value). The
+    /// detail is for the log only: it can name hosts, users and queries, so
+    /// clients get a generic message and an id to quote (see
+    /// [`ServiceError::log_internal`]).
+    #[error("internal error; the server's log has the details")]
     Internal(String),
 }
 
 impl From<StoreError> for ServiceError {
     fn from(e: StoreError) -> Self {
-        tracing::error!(error = %e, "storage failure");
-        ServiceError::Internal(e.to_string())
+        ServiceError::Internal(format!("storage: {e}"))
     }
 }
 
@@ -108,6 +110,16 @@ impl ServiceError {
         }
     }
 
+    /// For an internal error: logs its detail under `request_id`, which the
+    /// client is given instead of the detail. The front ends call this as
+    /// the error leaves, so every internal failure is logged once, with the
+    /// id the client can quote.
+    pub fn log_internal(&self, request_id: &str) {
+        if let ServiceError::Internal(detail) = self {
+            tracing::error!(request_id, detail = %detail, "internal error");
+        }
+    }
+
     /// Seconds a client should wait before retrying, when that is known.
     pub fn retry_after_s(&self) -> Option<u64> {
         match self {
@@ -120,6 +132,13 @@ impl ServiceError {
 
 impl From<ServiceError> for tonic::Status {
     fn from(e: ServiceError) -> Self {
-        tonic::Status::new(e.grpc_code(), e.to_string())
+        match &e {
+            ServiceError::Internal(_) => {
+                let request_id = uuid::Uuid::now_v7().simple().to_string();
+                e.log_internal(&request_id);
+                tonic::Status::new(e.grpc_code(), format!("{e} (request {request_id})"))
+            }
+            _ => tonic::Status::new(e.grpc_code(), e.to_string()),
+        }
     }
 }

@@ -483,10 +483,12 @@ impl Service {
 
     /// Readiness: the database answers and every worker is alive.
     pub async fn ready(&self) -> Result<(), String> {
-        self.store
-            .ping()
-            .await
-            .map_err(|e| format!("database unreachable: {e}"))?;
+        // The driver's words can name hosts and users: they go to the log,
+        // and the open `/readyz` says only what is wrong.
+        self.store.ping().await.map_err(|e| {
+            tracing::warn!(error = %e, "readiness: database unreachable");
+            "database unreachable".to_string()
+        })?;
         if let Some(l) = &self.liveness {
             let (alive, expected) = l.workers();
             if alive < expected {

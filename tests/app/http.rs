@@ -1,5 +1,6 @@
-//! The HTTP API against a real server process over a real socket, with a
-//! temporary SQLite file.
+//! The HTTP API against the real application over a real socket (started
+//! in-process, or as a process where a test signals it), with a temporary
+//! SQLite file.
 
 use crate::common;
 use crate::support;
@@ -11,8 +12,8 @@ use prost::Message;
 use reqwest::StatusCode;
 use serde_json::{json, Value};
 use support::{
-    client, example_csv, get_json, post_body, post_json, slow_job, submit_example_csv, submit_json,
-    wait_final, wait_until, Scratch, Server,
+    client, example_csv, get_json, get_text, post_body, post_json, slow_job, submit_example_csv,
+    submit_json, wait_final, wait_until, Scratch, Server,
 };
 
 fn track_json(csv: &str) -> Value {
@@ -510,14 +511,7 @@ async fn a_killed_server_resumes_every_job_exactly_once_on_restart() {
             .unwrap();
         assert_eq!(r.status(), StatusCode::OK);
     }
-    let metrics = http
-        .get(server.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = get_text(&http, &server, "/metrics").await;
     assert!(
         metrics.contains("eapshape_jobs{status=\"succeeded\"} 4"),
         "{metrics}"
@@ -614,14 +608,7 @@ async fn operations_endpoints_and_the_openapi_document_match_the_routes() {
     let (status, e) = error_of(http.get(server.url("/v1/nothing")).send().await.unwrap()).await;
     assert_eq!(status, StatusCode::NOT_FOUND);
     assert_eq!(e["code"], "no_route");
-    let metrics = http
-        .get(server.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = get_text(&http, &server, "/metrics").await;
     for needle in [
         "eapshape_queue_depth 0",
         "eapshape_job_solve_seconds_bucket",
@@ -1050,4 +1037,90 @@ async fn error_free(response: reqwest::Response) -> Value {
     let text = response.text().await.unwrap();
     assert_eq!(status, StatusCode::OK, "{text}");
     serde_json::from_str(&text).unwrap()
+}
+
+/// An internal failure (here a stored result made unreadable behind the
+/// server's back) answers a generic message and a request id over both
+/// protocols; the detail is in the log under that id and nowhere in the
+/// answer. Made-up methods are counted as `other`, not as new series.
+#[tokio::test]
+async fn internal_errors_answer_an_id_and_keep_their_detail_in_the_log() {
+    let scratch = Scratch::new("internal");
+    let server = Server::start(&scratch, &[]);
+    let http = client();
+    let id = submit_example_csv(&http, &server).await;
+    assert_eq!(wait_final(&http, &server, &id).await["status"], "succeeded");
+    let db = sqlx::SqlitePool::connect(&scratch.database_url())
+        .await
+        .unwrap();
+    sqlx::query("UPDATE results SET body = x'' WHERE job_id = $1")
+        .bind(&id)
+        .execute(&db)
+        .await
+        .unwrap();
+    db.close().await;
+
+    let r = http
+        .get(server.url(&format!("/v1/jobs/{id}/result")))
+        .send()
+        .await
+        .unwrap();
+    let header = r.headers()["x-request-id"].to_str().unwrap().to_string();
+    let (status, e) = error_of(r).await;
+    assert_eq!(status, StatusCode::INTERNAL_SERVER_ERROR);
+    assert_eq!(e["code"], "internal");
+    assert_eq!(e["request_id"], header.as_str());
+    let message = e["message"].as_str().unwrap();
+    assert!(
+        !message.contains("corrupt") && !message.contains("stored"),
+        "{message}"
+    );
+    let log = server.log();
+    let logged = log
+        .lines()
+        .find(|l| l.contains(&header) && l.contains("internal error"))
+        .unwrap_or_else(|| panic!("no log line for request {header}:\n{log}"));
+    assert!(logged.contains("corrupt stored value"), "{logged}");
+
+    let mut grpc =
+        eapshape::proto::shape_service_client::ShapeServiceClient::connect(server.grpc.clone())
+            .await
+            .unwrap();
+    let status = grpc
+        .get_result(proto::GetResultRequest { id: id.clone() })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), tonic::Code::Internal);
+    let grpc_id = status
+        .message()
+        .split("(request ")
+        .nth(1)
+        .and_then(|rest| rest.strip_suffix(')'))
+        .unwrap_or_else(|| panic!("no request id in {:?}", status.message()));
+    assert!(
+        !status.message().contains("corrupt"),
+        "{}",
+        status.message()
+    );
+    assert!(server
+        .log()
+        .lines()
+        .any(|l| l.contains(grpc_id) && l.contains("corrupt stored value")));
+
+    // Every answer carries its id; made-up methods share one label.
+    let r = http
+        .request(
+            reqwest::Method::from_bytes(b"BREW").unwrap(),
+            server.url("/v1/jobs"),
+        )
+        .send()
+        .await
+        .unwrap();
+    assert!(r.headers().contains_key("x-request-id"));
+    let metrics = get_text(&http, &server, "/metrics").await;
+    assert!(!metrics.contains("BREW"), "{metrics}");
+    assert!(
+        metrics.contains("route=\"/v1/jobs\",method=\"other\""),
+        "{metrics}"
+    );
 }

@@ -6,8 +6,8 @@ use crate::support;
 
 use serde_json::{json, Value};
 use support::{
-    client, get_json, post_json, slow_job, submit_json, wait_final, wait_until, PostgresDatabase,
-    Scratch, Server,
+    client, get_json, get_text, post_json, slow_job, submit_json, wait_final, wait_until,
+    PostgresDatabase, Scratch, Server,
 };
 
 #[tokio::test]
@@ -55,14 +55,7 @@ async fn two_replicas_share_the_queue_and_survive_each_other() {
             "{id}"
         );
     }
-    let metrics = http
-        .get(b.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = get_text(&http, &b, "/metrics").await;
     assert!(
         metrics.contains("eapshape_jobs{status=\"succeeded\"} 8"),
         "{metrics}"

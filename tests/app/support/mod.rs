@@ -435,6 +435,17 @@ pub async fn get_json(http: &reqwest::Client, server: &Server, path: &str) -> Va
         .unwrap()
 }
 
+/// `GET path`, its body as text.
+pub async fn get_text(http: &reqwest::Client, server: &Server, path: &str) -> String {
+    http.get(server.url(path))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap()
+}
+
 /// `POST path` with a JSON body.
 pub async fn post_json(
     http: &reqwest::Client,
