@@ -16,8 +16,8 @@ x-eapshape: &eapshape
   # Longer than EAPSHAPE_GRACE_S, so running jobs can finish on shutdown.
   stop_grace_period: 40s
   healthcheck:
-    # The slim image has no curl: ask /readyz through bash's /dev/tcp.
-    test: ["CMD", "bash", "-c", "exec 3<>/dev/tcp/127.0.0.1/8080 && printf 'GET /readyz HTTP/1.0\\r\\n\\r\\n' >&3 && grep -q '200 OK' <&3"]
+    # Ready: the database answers and every worker is alive.
+    test: ["CMD", "eapshape", "probe", "http://127.0.0.1:8080/readyz"]
     interval: 10s
     timeout: 3s
     retries: 3

@@ -75,6 +75,17 @@ impl ServeConfig {
         Ok(ServeFlags::try_parse_from(args)?.config)
     }
 
+    /// Every environment variable `eapshape serve` reads: what deployment
+    /// manifests may set (their test holds them to this list).
+    pub fn env_names() -> Vec<String> {
+        use clap::CommandFactory;
+        ServeFlags::command()
+            .get_arguments()
+            .filter_map(|a| a.get_env())
+            .map(|e| e.to_string_lossy().into_owned())
+            .collect()
+    }
+
     /// The worker count in force.
     pub fn worker_count(&self) -> usize {
         self.workers

@@ -26,8 +26,9 @@ use crate::telemetry::Telemetry;
 use crate::workers::{Doorbell, LiveJobs, PoolParts, WorkerPool, WorkerSettings};
 
 /// The longest the front ends may take to finish what is in flight after
-/// a shutdown signal (less if the grace period is shorter).
-const FRONT_END_DRAIN: Duration = Duration::from_secs(10);
+/// a shutdown signal (less if the grace period is shorter). A supervisor's
+/// stop timeout must exceed this plus the grace period.
+pub const FRONT_END_DRAIN: Duration = Duration::from_secs(10);
 
 /// Why the server could not run.
 #[derive(Debug, thiserror::Error)]

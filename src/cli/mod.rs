@@ -1,10 +1,12 @@
 //! The `eapshape` command line: offline solves of tip tracks (`solve`),
-//! and the parametric voltage model (`fit`, `predict`).
+//! the parametric voltage model (`fit`, `predict`), the service (`serve`)
+//! and its health check (`probe`).
 //!
 //! Exit codes: 0 success, 2 bad input (the message names field, line or
 //! frame), 1 an I/O failure.
 
 mod model;
+mod probe;
 mod serve;
 mod solve;
 
@@ -36,6 +38,9 @@ enum Command {
     Predict(model::PredictArgs),
     /// Run the service: HTTP and gRPC APIs, the job pool, the database.
     Serve(crate::config::ServeConfig),
+    /// Ask a running server's health endpoint (exit 0 on 200): the
+    /// container's health check.
+    Probe(probe::ProbeArgs),
 }
 
 /// Output format.
@@ -241,6 +246,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Fit(args) => model::fit(args),
         Command::Predict(args) => model::predict(args),
         Command::Serve(config) => serve::run(config),
+        Command::Probe(args) => probe::run(args),
     }
 }
 

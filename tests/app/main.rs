@@ -2,7 +2,8 @@
 //! sockets (the application started in-process on port 0, or as a real
 //! process where a test needs to SIGKILL or SIGTERM it), the storage
 //! contract on a real SQLite file and a real PostgreSQL, clients written
-//! in Python, the CLI run as a process, and the layering of the source.
+//! in Python, the CLI run as a process, the deployment files against the
+//! binary, and the layering of the source.
 //!
 //! One test binary rather than one per file: each binary links the whole
 //! crate, and on two cores the links cost more than the tests.
@@ -13,6 +14,7 @@ mod support;
 
 mod cli;
 mod cli_model;
+mod deploy;
 mod grpc;
 mod http;
 mod layers;
