@@ -43,6 +43,19 @@ pub struct ServeConfig {
     /// job): frames bound a request's size, this its cost.
     #[arg(long, env = "EAPSHAPE_SYNC_TIMEOUT_S", default_value_t = 10.0)]
     pub sync_timeout_s: f64,
+    /// Seconds a client has to send a request's headers (HTTP/1; also how
+    /// long an idle keep-alive connection stays open): past it the
+    /// connection is closed, so a slow or idle client costs a bounded time.
+    #[arg(long, env = "EAPSHAPE_HEADER_TIMEOUT_S", default_value_t = 30.0)]
+    pub header_timeout_s: f64,
+    /// Seconds a request body may go without sending a byte (HTTP) before
+    /// the request is refused.
+    #[arg(long, env = "EAPSHAPE_BODY_TIMEOUT_S", default_value_t = 30.0)]
+    pub body_timeout_s: f64,
+    /// Open connections at most, per front end; beyond, new connections
+    /// wait in the OS's accept queue until one closes.
+    #[arg(long, env = "EAPSHAPE_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
     /// Seconds running jobs get to finish on SIGTERM before they are handed
     /// back to the queue.
     #[arg(long, env = "EAPSHAPE_GRACE_S", default_value_t = 30.0)]
@@ -100,6 +113,16 @@ impl ServeConfig {
     /// The grace period as a duration.
     pub fn grace(&self) -> Duration {
         seconds(self.grace_s, 0.0)
+    }
+
+    /// The header read (and keep-alive idle) timeout.
+    pub fn header_timeout(&self) -> Duration {
+        seconds(self.header_timeout_s, 0.05)
+    }
+
+    /// The body idle timeout.
+    pub fn body_timeout(&self) -> Duration {
+        seconds(self.body_timeout_s, 0.05)
     }
 
     /// The time limit of a synchronous solve as a duration.

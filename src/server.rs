@@ -19,6 +19,7 @@ use tokio::net::TcpListener;
 
 use crate::config::ServeConfig;
 use crate::grpc::GrpcApi;
+use crate::http::serve::ConnectionLimits;
 use crate::proto;
 use crate::service::{Limits, Service};
 use crate::storage::{redact, Store, StoreError};
@@ -29,6 +30,9 @@ use crate::workers::{Doorbell, LiveJobs, PoolParts, WorkerPool, WorkerSettings};
 /// a shutdown signal (less if the grace period is shorter). A supervisor's
 /// stop timeout must exceed this plus the grace period.
 pub const FRONT_END_DRAIN: Duration = Duration::from_secs(10);
+
+/// Concurrent HTTP/2 (and gRPC) streams per connection.
+const MAX_STREAMS_PER_CONNECTION: u32 = 128;
 
 /// Why the server could not run.
 #[derive(Debug, thiserror::Error)]
@@ -145,12 +149,19 @@ impl App {
             let service = service.clone();
             async move { service.stopped().await }
         };
-        let http = axum::serve(
+        let limits = ConnectionLimits {
+            header_timeout: config.header_timeout(),
+            body_timeout: config.body_timeout(),
+            max_connections: config.max_connections,
+            max_streams: MAX_STREAMS_PER_CONNECTION,
+        };
+        let http = crate::http::serve::serve(
             http,
             crate::http::router(service.clone(), config.max_body_bytes),
-        )
-        .with_graceful_shutdown(stopped());
-        let grpc = grpc_services(service.clone())
+            limits,
+            stopped(),
+        );
+        let grpc = grpc_services(service.clone(), limits)
             .await?
             .serve_with_incoming_shutdown(
                 tonic::transport::server::TcpIncoming::from(grpc),
@@ -185,12 +196,12 @@ impl App {
         };
         let (h, g) = tokio::join!(
             async {
-                let r = tokio::select! {
-                    r = http => r.map_err(|e| ServerError::Serve(format!("HTTP: {e}"))),
-                    () = bounded("HTTP") => Ok(()),
+                tokio::select! {
+                    () = http => {}
+                    () = bounded("HTTP") => {}
                 };
                 tracing::info!("HTTP front end stopped");
-                r
+                Ok::<(), ServerError>(())
             },
             async {
                 let r = tokio::select! {
@@ -218,6 +229,7 @@ impl App {
 /// Python's grpcio-reflection, grpc_cli and many GUI clients only v1alpha.
 async fn grpc_services(
     service: Arc<Service>,
+    limits: ConnectionLimits,
 ) -> Result<tonic::transport::server::Router, ServerError> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health
@@ -234,7 +246,14 @@ async fn grpc_services(
     let reflection_v1alpha = reflection()
         .build_v1alpha()
         .map_err(|e| ServerError::Serve(e.to_string()))?;
+    // HTTP/2's own bounds: streams and in-flight requests per connection,
+    // and pings that close a connection whose peer stopped answering.
     Ok(tonic::transport::Server::builder()
+        .max_concurrent_streams(Some(limits.max_streams))
+        .concurrency_limit_per_connection(limits.max_streams as usize)
+        .http2_keepalive_interval(Some(limits.header_timeout))
+        .http2_keepalive_timeout(Some(limits.header_timeout))
+        .tcp_keepalive(Some(Duration::from_secs(60)))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)

@@ -9,6 +9,7 @@ pub mod body;
 pub mod error;
 pub mod jobs;
 pub mod ops;
+pub mod serve;
 
 use std::sync::Arc;
 use std::time::Instant;

@@ -1124,3 +1124,87 @@ async fn internal_errors_answer_an_id_and_keep_their_detail_in_the_log() {
         "{metrics}"
     );
 }
+
+/// Reads until the server closes the connection (or `limit` passes); what
+/// it sent, and whether it closed.
+async fn read_until_closed(stream: &mut tokio::net::TcpStream, limit: Duration) -> (String, bool) {
+    use tokio::io::AsyncReadExt;
+    let mut got = Vec::new();
+    let deadline = tokio::time::Instant::now() + limit;
+    loop {
+        let mut buf = [0u8; 4096];
+        match tokio::time::timeout_at(deadline, stream.read(&mut buf)).await {
+            Ok(Ok(0)) | Ok(Err(_)) => return (String::from_utf8_lossy(&got).into_owned(), true),
+            Ok(Ok(n)) => got.extend_from_slice(&buf[..n]),
+            Err(_) => return (String::from_utf8_lossy(&got).into_owned(), false),
+        }
+    }
+}
+
+/// A slow or idle client costs a bounded time: a client that never finishes
+/// its headers, an idle keep-alive connection and a body that stops coming
+/// are all closed (or answered) within the timeout, and with every
+/// connection slot held by such clients a normal request is served as soon
+/// as the timeout frees one.
+#[tokio::test]
+async fn slow_and_idle_clients_are_closed_within_the_timeouts() {
+    use tokio::io::AsyncWriteExt;
+    let scratch = Scratch::new("slowloris");
+    let flags = [
+        "--header-timeout-s",
+        "1",
+        "--body-timeout-s",
+        "1",
+        "--max-connections",
+        "3",
+    ];
+    let server = Server::start(&scratch, &flags);
+    let addr = server.http.trim_start_matches("http://").to_string();
+    // Far above the 1 s timeouts, so only a missing bound fails.
+    let bound = Duration::from_secs(15);
+
+    // Headers that never end.
+    let mut headers = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    headers
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+        .await
+        .unwrap();
+    // A keep-alive connection left idle after one request.
+    let mut idle = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    idle.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await
+        .unwrap();
+    // A body announced as 1000 bytes of which 6 come.
+    let mut body = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    body.write_all(
+        b"POST /v1/solve HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 1000\r\n\r\n{\"trac",
+    )
+    .await
+    .unwrap();
+
+    // Every slot is held: a normal request waits for the first to close.
+    let http = client();
+    let started = std::time::Instant::now();
+    let r = http.get(server.url("/healthz")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    assert!(started.elapsed() < bound, "{:?}", started.elapsed());
+
+    let (sent, closed) = read_until_closed(&mut headers, bound).await;
+    assert!(closed, "unfinished headers kept open: {sent:?}");
+    let (sent, closed) = read_until_closed(&mut idle, bound).await;
+    assert!(closed, "an idle keep-alive connection kept open");
+    assert!(sent.starts_with("HTTP/1.1 200"), "{sent}");
+    let (sent, closed) = read_until_closed(&mut body, bound).await;
+    assert!(closed, "a stalled body kept open: {sent:?}");
+    assert!(sent.starts_with("HTTP/1.1 400"), "{sent}");
+    assert!(sent.contains("body"), "{sent}");
+    // And the server serves on.
+    assert_eq!(
+        http.get(server.url("/healthz"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        StatusCode::OK
+    );
+}
