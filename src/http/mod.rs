@@ -159,21 +159,18 @@ fn request_id() -> Option<String> {
 
 /// The method as a metric label: the standard ones by name, anything else
 /// as `other`, so made-up methods cannot add series without bound.
-fn method_label(method: &axum::http::Method) -> &'static str {
+fn method_label(method: &axum::http::Method) -> &str {
     use axum::http::Method;
-    [
-        Method::GET,
-        Method::POST,
-        Method::PUT,
-        Method::DELETE,
-        Method::PATCH,
-        Method::HEAD,
-        Method::OPTIONS,
-    ]
-    .into_iter()
-    .zip(["GET", "POST", "PUT", "DELETE", "PATCH", "HEAD", "OPTIONS"])
-    .find_map(|(m, name)| (m == method).then_some(name))
-    .unwrap_or("other")
+    match *method {
+        Method::GET
+        | Method::POST
+        | Method::PUT
+        | Method::DELETE
+        | Method::PATCH
+        | Method::HEAD
+        | Method::OPTIONS => method.as_str(),
+        _ => "other",
+    }
 }
 
 /// A span per request (method, route, a request id, also sent back as
