@@ -75,23 +75,32 @@ impl Telemetry {
     }
 
     /// The exposition text.
-    pub fn render(&self, jobs: &[(JobStatus, u64)]) -> String {
+    pub fn render(&self, jobs: Option<&[(JobStatus, u64)]>) -> String {
         let mut out = String::new();
         let _ = writeln!(
             out,
-            "# HELP eapshape_jobs Jobs in the database by status.\n# TYPE eapshape_jobs gauge"
+            "# HELP eapshape_database_up Whether the database answered this scrape's job count.\n# TYPE eapshape_database_up gauge\neapshape_database_up {}",
+            u8::from(jobs.is_some())
         );
-        for (status, n) in jobs {
-            let _ = writeln!(out, "eapshape_jobs{{status=\"{}\"}} {n}", status.name());
+        // Without the database there are no counts: absent, not zero, so
+        // a dashboard does not read an outage as an empty queue.
+        if let Some(jobs) = jobs {
+            let _ = writeln!(
+                out,
+                "# HELP eapshape_jobs Jobs in the database by status.\n# TYPE eapshape_jobs gauge"
+            );
+            for (status, n) in jobs {
+                let _ = writeln!(out, "eapshape_jobs{{status=\"{}\"}} {n}", status.name());
+            }
+            let queued = jobs
+                .iter()
+                .find(|(s, _)| *s == JobStatus::Queued)
+                .map_or(0, |(_, n)| *n);
+            let _ = writeln!(
+                out,
+                "# HELP eapshape_queue_depth Jobs waiting for a worker.\n# TYPE eapshape_queue_depth gauge\neapshape_queue_depth {queued}"
+            );
         }
-        let queued = jobs
-            .iter()
-            .find(|(s, _)| *s == JobStatus::Queued)
-            .map_or(0, |(_, n)| *n);
-        let _ = writeln!(
-            out,
-            "# HELP eapshape_queue_depth Jobs waiting for a worker.\n# TYPE eapshape_queue_depth gauge\neapshape_queue_depth {queued}"
-        );
         self.job_solve_seconds.render(
             &mut out,
             "eapshape_job_solve_seconds",

@@ -10,6 +10,12 @@
 //! job in hand within the grace period; after it, they hand the job back to
 //! the queue between frames, for the next start.
 //!
+//! Through a database outage workers back off (100 ms, doubling up to the
+//! poll interval) rather than spin; a job in hand goes on solving, and its
+//! end is written once the database is back. That write is conditional on
+//! the worker's lease, so whether it lands or another worker took the job
+//! over meanwhile, the job ends once.
+//!
 //! Nothing here waits by polling what it could be told: idle workers sleep
 //! on a [`Doorbell`] that a submission (or, on PostgreSQL, another
 //! replica's `NOTIFY`) rings, and the pool's shutdown waits on the workers'
@@ -30,7 +36,7 @@ use crate::job::SolvedJob;
 use crate::kinematics::Chain;
 use crate::solver::{self, FrameSolution};
 use crate::storage::dialect::QueueEvents;
-use crate::storage::{codec, ClaimedJob, Store};
+use crate::storage::{codec, ClaimedJob, Store, StoreError};
 use crate::telemetry::Telemetry;
 use crate::track::TipTrack;
 
@@ -337,16 +343,105 @@ enum Stop {
 
 fn work(shared: &Shared, worker: &str) {
     let lease_ms = shared.settings.lease.as_millis() as i64;
+    let mut outage = Outage::new(shared.settings.poll);
     while !shared.draining.load(Ordering::SeqCst) {
         match shared
             .runtime
             .block_on(shared.store.claim(worker, lease_ms))
         {
-            Ok(Some(job)) => run(shared, worker, job),
-            Ok(None) => shared.doorbell.wait(shared.settings.poll),
+            Ok(claimed) => {
+                outage.over();
+                match claimed {
+                    Some(job) => run(shared, worker, job),
+                    None => shared.doorbell.wait(shared.settings.poll),
+                }
+            }
             Err(e) => {
-                tracing::error!(error = %e, "claiming a job failed");
-                shared.doorbell.wait(shared.settings.poll);
+                let pause = outage.failed(&e, "claiming a job");
+                shared.doorbell.wait(pause);
+            }
+        }
+    }
+}
+
+/// A worker's view of a database outage: how long to wait before the next
+/// try (doubling from 100 ms up to a cap, so an outage costs a few
+/// statements, not a spin), and one log line when it starts and one when
+/// it ends instead of one per try.
+struct Outage {
+    next: Duration,
+    cap: Duration,
+    since: Option<Instant>,
+}
+
+impl Outage {
+    const FIRST: Duration = Duration::from_millis(100);
+
+    fn new(cap: Duration) -> Self {
+        Self {
+            next: Self::FIRST,
+            cap: cap.max(Self::FIRST),
+            since: None,
+        }
+    }
+
+    /// Records a failed statement; the pause before the next try.
+    fn failed(&mut self, e: &StoreError, doing: &str) -> Duration {
+        if self.since.is_none() {
+            self.since = Some(Instant::now());
+            if e.is_outage() {
+                tracing::warn!(error = %e, "{doing} failed: the database is unavailable; retrying with back-off");
+            } else {
+                tracing::error!(error = %e, "{doing} failed; retrying with back-off");
+            }
+        } else {
+            tracing::debug!(error = %e, "{doing} failed again");
+        }
+        let pause = self.next;
+        self.next = (self.next * 2).min(self.cap);
+        pause
+    }
+
+    /// Records a statement that went through.
+    fn over(&mut self) {
+        if let Some(since) = self.since.take() {
+            tracing::info!(
+                seconds = since.elapsed().as_secs_f64(),
+                "the database answers again"
+            );
+        }
+        self.next = Self::FIRST;
+    }
+}
+
+/// Writes a job's end (`complete`, `fail`, `release`): through an outage
+/// it tries again with back-off until the database takes it, for as long
+/// as the pool is not aborting, so a job solved during an outage is stored
+/// once the database is back. The write itself is conditional on this
+/// worker's lease, so a retry after a lost lease writes nothing: a job
+/// ends once. `None` when the write failed for good (the lease then runs
+/// out and the job is claimed again).
+fn settle(
+    shared: &Shared,
+    doing: &str,
+    write: impl Fn() -> Result<bool, StoreError>,
+) -> Option<bool> {
+    let mut outage = Outage::new(Duration::from_secs(1));
+    loop {
+        match write() {
+            Ok(held) => {
+                outage.over();
+                return Some(held);
+            }
+            Err(e) if e.is_outage() && !shared.abort.load(Ordering::SeqCst) => {
+                let until = Instant::now() + outage.failed(&e, doing);
+                while Instant::now() < until && !shared.abort.load(Ordering::SeqCst) {
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "{doing} failed");
+                return None;
             }
         }
     }
@@ -366,7 +461,9 @@ fn run(shared: &Shared, worker: &str, claimed: ClaimedJob) {
         Err(e) => {
             tracing::error!(error = %e, "stored job is unreadable");
             let message = format!("stored job is unreadable: {e}");
-            let _ = shared.runtime.block_on(store.fail(id, worker, &message));
+            settle(shared, "failing the job", || {
+                shared.runtime.block_on(store.fail(id, worker, &message))
+            });
             shared.live.changed();
             return;
         }
@@ -379,6 +476,7 @@ fn run(shared: &Shared, worker: &str, claimed: ClaimedJob) {
     let started = Instant::now();
     let lease_ms = shared.settings.lease.as_millis() as i64;
     let mut last_beat = Instant::now();
+    let mut beat_outage = Outage::new(shared.settings.lease);
     let solved = solver::solve_track_until(&input.chain, &input.track, &job.options, |c| {
         // Live frames: one by one for the per-frame methods, all at once
         // when `track`'s last pass ends.
@@ -392,9 +490,16 @@ fn run(shared: &Shared, worker: &str, claimed: ClaimedJob) {
                 .runtime
                 .block_on(store.heartbeat(id, worker, c.done as u64, lease_ms))
             {
-                Ok(true) => shared.live.changed(),
-                Ok(false) => return ControlFlow::Break(Stop::LeaseLost),
-                Err(e) => tracing::warn!(error = %e, "progress update failed; going on"),
+                Ok(held) => {
+                    beat_outage.over();
+                    if !held {
+                        return ControlFlow::Break(Stop::LeaseLost);
+                    }
+                    shared.live.changed();
+                }
+                // The solve goes on; its end is stored once the database
+                // is back (see `settle`).
+                Err(e) => last_beat += beat_outage.failed(&e, "renewing the lease"),
             }
         }
         ControlFlow::Continue(())
@@ -402,9 +507,10 @@ fn run(shared: &Shared, worker: &str, claimed: ClaimedJob) {
     let solver::Solved { solution, stopped } = match solved {
         Ok(solved) => solved,
         Err(e) => {
-            let _ = shared
-                .runtime
-                .block_on(store.fail(id, worker, &e.to_string()));
+            let message = e.to_string();
+            settle(shared, "failing the job", || {
+                shared.runtime.block_on(store.fail(id, worker, &message))
+            });
             shared.live.finish(id);
             return;
         }
@@ -414,7 +520,12 @@ fn run(shared: &Shared, worker: &str, claimed: ClaimedJob) {
     match stopped {
         Some(Stop::Shutdown) => {
             tracing::info!(done, "shutting down: job handed back to the queue");
-            let _ = shared.runtime.block_on(store.release(id, worker));
+            settle(shared, "handing the job back", || {
+                shared
+                    .runtime
+                    .block_on(store.release(id, worker))
+                    .map(|()| true)
+            });
         }
         Some(Stop::LeaseLost) => {
             tracing::info!(done, "job cancelled (or taken over); stopped");
@@ -422,16 +533,25 @@ fn run(shared: &Shared, worker: &str, claimed: ClaimedJob) {
         None => {
             shared.telemetry.job_solve_seconds.observe(elapsed);
             let bytes = codec::encode(&SolvedJob { input, solution });
-            match shared
-                .runtime
-                .block_on(store.complete(id, worker, done as u64, &bytes))
-            {
-                Ok(true) => tracing::info!(seconds = elapsed, bytes = bytes.len(), "job succeeded"),
-                Ok(false) => {
-                    tracing::info!("job was cancelled before it completed; result dropped")
+            let stored = settle(shared, "storing the result", || {
+                shared
+                    .runtime
+                    .block_on(store.complete(id, worker, done as u64, &bytes))
+            });
+            match stored {
+                Some(true) => tracing::info!(seconds = elapsed, bytes = bytes.len(), "job succeeded"),
+                Some(false) => tracing::info!(
+                    "job no longer held (cancelled, or its lease ran out and another worker took it); result dropped"
+                ),
+                None if shared.abort.load(Ordering::SeqCst) => {
+                    tracing::warn!("shutting down before the result could be stored; the job will run again")
                 }
-                Err(e) => {
-                    tracing::error!(error = %e, "storing the result failed; the job will be retried")
+                None => {
+                    // Not an outage: storing it again would fail again.
+                    let message = "the result could not be stored; the server's log has the details";
+                    settle(shared, "failing the job", || {
+                        shared.runtime.block_on(store.fail(id, worker, message))
+                    });
                 }
             }
         }

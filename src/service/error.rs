@@ -45,7 +45,13 @@ pub enum ServiceError {
     MethodNotAllowed(String),
     /// The server is shutting down and takes no new work.
     #[error("the server is shutting down; retry against another replica or later")]
-    Unavailable,
+    ShuttingDown,
+    /// The database is out of reach or cannot write just now (an outage,
+    /// a full disk, a read-only file). Nothing was changed; the same
+    /// request can be sent again. The detail is for the log only, as for
+    /// [`ServiceError::Internal`].
+    #[error("the database is unavailable; retry in {DATABASE_RETRY_AFTER_S} s")]
+    DatabaseUnavailable(String),
     /// Something failed on our side (the database, a stored value). The
     /// detail is for the log only: it can name hosts, users and queries, so
     /// clients get a generic message and an id to quote (see
@@ -54,9 +60,18 @@ pub enum ServiceError {
     Internal(String),
 }
 
+/// The wait suggested to clients while the database is unavailable: long
+/// enough for a restart or fail-over to show, short enough that a client
+/// retrying does not notice much of a blip.
+pub const DATABASE_RETRY_AFTER_S: u64 = 2;
+
 impl From<StoreError> for ServiceError {
     fn from(e: StoreError) -> Self {
-        ServiceError::Internal(format!("storage: {e}"))
+        if e.is_outage() {
+            ServiceError::DatabaseUnavailable(e.to_string())
+        } else {
+            ServiceError::Internal(format!("storage: {e}"))
+        }
     }
 }
 
@@ -73,7 +88,7 @@ impl ServiceError {
             ServiceError::MethodNotAllowed(_) => 405,
             ServiceError::QueueFull { .. } => 429,
             ServiceError::Internal(_) => 500,
-            ServiceError::Unavailable => 503,
+            ServiceError::ShuttingDown | ServiceError::DatabaseUnavailable(_) => 503,
         }
     }
 
@@ -90,7 +105,9 @@ impl ServiceError {
                 tonic::Code::ResourceExhausted
             }
             ServiceError::Internal(_) => tonic::Code::Internal,
-            ServiceError::Unavailable => tonic::Code::Unavailable,
+            ServiceError::ShuttingDown | ServiceError::DatabaseUnavailable(_) => {
+                tonic::Code::Unavailable
+            }
         }
     }
 
@@ -106,25 +123,41 @@ impl ServiceError {
             ServiceError::MethodNotAllowed(_) => "method_not_allowed",
             ServiceError::QueueFull { .. } => "resource_exhausted",
             ServiceError::Internal(_) => "internal",
-            ServiceError::Unavailable => "unavailable",
+            ServiceError::ShuttingDown | ServiceError::DatabaseUnavailable(_) => "unavailable",
         }
     }
 
-    /// For an internal error: logs its detail under `request_id`, which the
-    /// client is given instead of the detail. The front ends call this as
-    /// the error leaves, so every internal failure is logged once, with the
-    /// id the client can quote.
+    /// For an error whose detail clients are not given (internal, or the
+    /// database unavailable): logs the detail under `request_id`, which the
+    /// client is given instead. The front ends call this as the error
+    /// leaves, so every such failure is logged once, with the id the client
+    /// can quote.
     pub fn log_internal(&self, request_id: &str) {
-        if let ServiceError::Internal(detail) = self {
-            tracing::error!(request_id, detail = %detail, "internal error");
+        match self {
+            ServiceError::Internal(detail) => {
+                tracing::error!(request_id, detail = %detail, "internal error")
+            }
+            ServiceError::DatabaseUnavailable(detail) => {
+                tracing::warn!(request_id, detail = %detail, "database unavailable")
+            }
+            _ => {}
         }
+    }
+
+    /// Whether the client gets a request id to quote instead of a detail.
+    fn has_hidden_detail(&self) -> bool {
+        matches!(
+            self,
+            ServiceError::Internal(_) | ServiceError::DatabaseUnavailable(_)
+        )
     }
 
     /// Seconds a client should wait before retrying, when that is known.
     pub fn retry_after_s(&self) -> Option<u64> {
         match self {
             ServiceError::QueueFull { retry_after_s, .. } => Some(*retry_after_s),
-            ServiceError::Unavailable => Some(1),
+            ServiceError::ShuttingDown => Some(1),
+            ServiceError::DatabaseUnavailable(_) => Some(DATABASE_RETRY_AFTER_S),
             _ => None,
         }
     }
@@ -132,13 +165,12 @@ impl ServiceError {
 
 impl From<ServiceError> for tonic::Status {
     fn from(e: ServiceError) -> Self {
-        match &e {
-            ServiceError::Internal(_) => {
-                let request_id = uuid::Uuid::now_v7().simple().to_string();
-                e.log_internal(&request_id);
-                tonic::Status::new(e.grpc_code(), format!("{e} (request {request_id})"))
-            }
-            _ => tonic::Status::new(e.grpc_code(), e.to_string()),
+        if e.has_hidden_detail() {
+            let request_id = uuid::Uuid::now_v7().simple().to_string();
+            e.log_internal(&request_id);
+            tonic::Status::new(e.grpc_code(), format!("{e} (request {request_id})"))
+        } else {
+            tonic::Status::new(e.grpc_code(), e.to_string())
         }
     }
 }

@@ -63,6 +63,10 @@ pub struct Page<T> {
 /// Largest page.
 pub const MAX_PAGE: u32 = 1000;
 
+/// How long `/readyz` and `/metrics` wait for the database: a probe must
+/// answer within a load balancer's patience, outage or not.
+pub const READY_TIMEOUT: Duration = Duration::from_millis(800);
+
 /// Largest encoded page, bytes: a page stops early (with a `next` cursor)
 /// rather than grow past it, so a listing stays well inside the 4 MiB a
 /// default gRPC client takes, whatever the items hold.
@@ -167,7 +171,7 @@ impl Service {
         if self.is_accepting() {
             Ok(())
         } else {
-            Err(ServiceError::Unavailable)
+            Err(ServiceError::ShuttingDown)
         }
     }
 
@@ -400,7 +404,7 @@ impl Service {
         let permit = tokio::time::timeout_at(deadline, self.sync_solvers.clone().acquire_owned())
             .await
             .map_err(|_| too_long())?
-            .map_err(|_| ServiceError::Unavailable)?;
+            .map_err(|_| ServiceError::ShuttingDown)?;
         let started = Instant::now();
         // Past the deadline the client gets its answer at once and the
         // solve stops after its current frame; the permit is held until
@@ -485,10 +489,17 @@ impl Service {
     pub async fn ready(&self) -> Result<(), String> {
         // The driver's words can name hosts and users: they go to the log,
         // and the open `/readyz` says only what is wrong.
-        self.store.ping().await.map_err(|e| {
-            tracing::warn!(error = %e, "readiness: database unreachable");
-            "database unreachable".to_string()
-        })?;
+        match tokio::time::timeout(READY_TIMEOUT, self.store.ping()).await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                tracing::warn!(error = %e, "readiness: the database takes no write");
+                return Err("database unavailable".into());
+            }
+            Err(_) => {
+                tracing::warn!("readiness: the database did not answer within {READY_TIMEOUT:?}");
+                return Err("database unavailable".into());
+            }
+        }
         if let Some(l) = &self.liveness {
             let (alive, expected) = l.workers();
             if alive < expected {
@@ -501,10 +512,22 @@ impl Service {
         Ok(())
     }
 
-    /// The Prometheus exposition text.
-    pub async fn metrics_text(&self) -> Result<String, ServiceError> {
-        let counts = self.store.job_counts().await?;
-        Ok(self.telemetry.render(&counts))
+    /// The Prometheus exposition text. It is served during a database
+    /// outage too — an outage is when it is wanted most — without the job
+    /// counts, and with `eapshape_database_up 0`.
+    pub async fn metrics_text(&self) -> String {
+        let counts = match tokio::time::timeout(READY_TIMEOUT, self.store.job_counts()).await {
+            Ok(Ok(counts)) => Some(counts),
+            Ok(Err(e)) => {
+                tracing::warn!(error = %e, "metrics: job counts unavailable");
+                None
+            }
+            Err(_) => {
+                tracing::warn!("metrics: job counts took longer than {READY_TIMEOUT:?}");
+                None
+            }
+        };
+        self.telemetry.render(counts.as_deref())
     }
 }
 

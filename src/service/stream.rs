@@ -54,7 +54,7 @@ pub(super) fn change_poll(dialect: Dialect) -> Duration {
 
 impl Service {
     /// Waits for the next change of a job (progress or status) after
-    /// `last`; ends with `Unavailable` when the server shuts down. It wakes
+    /// `last`; ends with `ShuttingDown` when the server shuts down. It wakes
     /// as soon as this process changes any job; changes made by other
     /// replicas (PostgreSQL) are seen within [`CROSS_REPLICA_POLL`].
     pub async fn next_change(
@@ -85,7 +85,7 @@ impl Service {
     /// The shapes of a job, frame by frame: live from this process's
     /// worker while it solves (without the rates, which need neighbouring
     /// frames), then the rest from the stored result with every rate.
-    /// Ends with `Unavailable` at shutdown and `Conflict` if the job
+    /// Ends with `ShuttingDown` at shutdown and `Conflict` if the job
     /// failed or was cancelled.
     pub async fn shapes(
         self: &Arc<Self>,
@@ -99,7 +99,7 @@ impl Service {
             tokio::select! {
                 () = service.stream_shapes(&id, &tx) => {}
                 () = service.stopped() => {
-                    let _ = tx.send(Err(ServiceError::Unavailable)).await;
+                    let _ = tx.send(Err(ServiceError::ShuttingDown)).await;
                 }
                 () = tx.closed() => {}
             }

@@ -32,6 +32,11 @@ const QUEUE_LOCK: i64 = 0x6561_7073_0000_0001;
 /// (PostgreSQL).
 const MODEL_LOCK: i32 = 0x6561_7073;
 
+/// How long a statement waits for a connection: during an outage every
+/// request that needs the database answers within this (plus its own
+/// work), rather than hanging while the pool retries the connection.
+pub const ACQUIRE_TIMEOUT: Duration = Duration::from_millis(1500);
+
 /// The channel on which PostgreSQL replicas announce queued jobs.
 const QUEUE_CHANNEL: &str = "eapshape_jobs";
 
@@ -78,10 +83,12 @@ type Embedded = &'static [(i64, &'static str, &'static str)];
 const SQLITE_MIGRATIONS: Embedded = migrations!("sqlite":
     1 "0001_init",
     2 "0002_model_coefficients",
+    3 "0003_readiness_probe",
 );
 const POSTGRES_MIGRATIONS: Embedded = migrations!("postgres":
     1 "0001_init",
     2 "0002_model_coefficients",
+    3 "0003_readiness_probe",
 );
 
 impl Dialect {
@@ -117,6 +124,7 @@ impl Dialect {
                 // and a writer waits its turn instead of failing.
                 Ok(AnyPoolOptions::new()
                     .max_connections(8)
+                    .acquire_timeout(ACQUIRE_TIMEOUT)
                     .after_connect(|conn, _| {
                         Box::pin(async move {
                             conn.execute(
@@ -132,9 +140,45 @@ impl Dialect {
             }
             Dialect::Postgres => Ok(AnyPoolOptions::new()
                 .max_connections(16)
-                .acquire_timeout(Duration::from_secs(10))
+                .acquire_timeout(ACQUIRE_TIMEOUT)
                 .connect_with(AnyConnectOptions::from_str(url)?)
                 .await?),
+        }
+    }
+
+    /// Whether `e` says the database is out of reach or cannot write just
+    /// now: an outage to wait out (503 and `Retry-After` for clients, a
+    /// back-off for workers), not a fault in a request or in our SQL.
+    pub(super) fn is_outage(e: &sqlx::Error) -> bool {
+        use sqlx::Error;
+        match e {
+            // The connection failed or broke, or none came in time.
+            Error::Io(_) | Error::Tls(_) | Error::PoolTimedOut | Error::WorkerCrashed => true,
+            Error::Database(db) => {
+                if let Some(pg) = db.try_downcast_ref::<sqlx::postgres::PgDatabaseError>() {
+                    let code = pg.code();
+                    // 08: connection exception; 57P01-03: the server is
+                    // shutting down, crashed, or not yet accepting; 53:
+                    // disk full, out of memory, too many connections;
+                    // 25006: a read-only (standby) server.
+                    code.starts_with("08")
+                        || code.starts_with("57P0")
+                        || code.starts_with("53")
+                        || code == "25006"
+                } else if let Some(code) = db
+                    .try_downcast_ref::<sqlx::sqlite::SqliteError>()
+                    .and(db.code())
+                    .and_then(|c| c.parse::<i32>().ok())
+                {
+                    // The primary result code, under the extended one:
+                    // BUSY (the busy timeout ran out), READONLY, IOERR,
+                    // FULL, CANTOPEN.
+                    matches!(code & 0xff, 5 | 8 | 10 | 13 | 14)
+                } else {
+                    false
+                }
+            }
+            _ => false,
         }
     }
 

@@ -55,6 +55,19 @@ pub enum StoreError {
     Url(String),
 }
 
+impl StoreError {
+    /// Whether this is an outage — the database unreachable, or unable to
+    /// write (a full disk, a read-only file or server) — that clears by
+    /// itself, so callers should retry later rather than give up.
+    pub fn is_outage(&self) -> bool {
+        match self {
+            StoreError::Database(e) => Dialect::is_outage(e),
+            StoreError::Migrate(sqlx::migrate::MigrateError::Execute(e)) => Dialect::is_outage(e),
+            _ => false,
+        }
+    }
+}
+
 /// A job to insert.
 #[derive(Debug, Clone)]
 pub struct NewJob {
@@ -134,9 +147,17 @@ impl Store {
         self.dialect
     }
 
-    /// Whether the database answers.
+    /// Whether the database takes a write: one row rewritten, so a server
+    /// that answers reads but cannot write (a standby, a read-only file, a
+    /// full disk) is not taken for ready.
     pub async fn ping(&self) -> Result<(), StoreError> {
-        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        sqlx::query(
+            "INSERT INTO readiness_probe (id, probed_at_ms) VALUES (1, $1)
+             ON CONFLICT (id) DO UPDATE SET probed_at_ms = excluded.probed_at_ms",
+        )
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
         Ok(())
     }
 

@@ -18,6 +18,7 @@ mod deploy;
 mod grpc;
 mod http;
 mod layers;
+mod outage;
 mod postgres;
 mod python_clients;
 mod storage;
