@@ -161,12 +161,26 @@ fn results(c: &mut Criterion) {
         },
         solution,
     };
-    let bytes = codec::encode(&solved);
+    let whole = codec::encode_whole(&solved);
+    let chunked = codec::encode(&solved);
+    let codec::Opened::Chunked { header, .. } =
+        codec::open(codec::FORMAT, &chunked.header).unwrap()
+    else {
+        unreachable!()
+    };
+    let chunks: Vec<Vec<u8>> = chunked.chunks.iter().map(|c| c.2.clone()).collect();
     let mut group = c.benchmark_group("result-9000");
     group.sample_size(20);
     group.bench_function("encode", |b| b.iter(|| codec::encode(black_box(&solved))));
-    group.bench_function("decode+report", |b| {
-        b.iter(|| codec::decode(black_box(&bytes)).unwrap().report())
+    group.bench_function("decode+report (stored whole)", |b| {
+        b.iter(|| codec::decode(black_box(&whole)).unwrap().report())
+    });
+    group.bench_function("decode+report (from chunks)", |b| {
+        b.iter(|| {
+            codec::decode_window(&header, black_box(&chunks))
+                .unwrap()
+                .report()
+        })
     });
     group.finish();
 }

@@ -6,6 +6,8 @@ x-eapshape: &eapshape
   depends_on:
     db:
       condition: service_healthy
+    keys:
+      condition: service_completed_successfully
   environment: &env
     DATABASE_URL: postgres://eapshape:eapshape@db:5432/eapshape
     EAPSHAPE_WORKERS: "2"
@@ -36,6 +38,21 @@ services:
       interval: 5s
       timeout: 3s
       retries: 10
+
+  # The replicas listen beyond loopback, so they need an API key to start:
+  # this makes one for tenant "lab" first. The key is the last line of
+  # `docker compose -f deploy/docker-compose.yml logs keys` (each `up` makes
+  # another; `docker compose run --rm keys keys list`, `... keys revoke ID`).
+  keys:
+    build: ..
+    image: eapshape:latest
+    depends_on:
+      db:
+        condition: service_healthy
+    environment:
+      DATABASE_URL: postgres://eapshape:eapshape@db:5432/eapshape
+    command: ["keys", "create", "--tenant", "lab"]
+    restart: "no"
 
   eapshape-1:
     <<: *eapshape

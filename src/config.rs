@@ -26,6 +26,23 @@ pub struct ServeConfig {
     /// Queued jobs at most; beyond, submissions get 429 / RESOURCE_EXHAUSTED.
     #[arg(long, env = "EAPSHAPE_QUEUE_LIMIT", default_value_t = 10_000)]
     pub queue_limit: u64,
+    /// Queued jobs of one tenant at most (keys and tenants: see the
+    /// README); beyond, that tenant's submissions get 429.
+    #[arg(long, env = "EAPSHAPE_TENANT_QUEUE_LIMIT", default_value_t = 1_000)]
+    pub tenant_queue_limit: u64,
+    /// Requests per second one keyed tenant may send to each replica, with
+    /// bursts of two seconds' worth (0: no limit); beyond, 429 with
+    /// Retry-After. The open tenant of a server without keys is not limited.
+    #[arg(
+        long = "tenant-rate",
+        env = "EAPSHAPE_TENANT_RATE",
+        default_value_t = 50.0
+    )]
+    pub tenant_rate_per_s: f64,
+    /// Start even when listening beyond loopback with no API key created:
+    /// anyone who reaches the ports can then use the service.
+    #[arg(long, env = "EAPSHAPE_ALLOW_UNAUTHENTICATED")]
+    pub allow_unauthenticated: bool,
     /// Largest request body, bytes (beyond: 413).
     #[arg(long, env = "EAPSHAPE_MAX_BODY_BYTES", default_value_t = 64 << 20)]
     pub max_body_bytes: usize,

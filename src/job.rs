@@ -6,15 +6,18 @@
 //! stores them, the pool runs them, the service reports them — so they live
 //! here, below all of those, and know nothing of SQL, threads or protocols.
 
+use std::ops::Range;
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
+use crate::accuracy::TipMetrics;
 use crate::error::InputError;
 use crate::kinematics::{Chain, Point};
 use crate::rates::TipRates;
-use crate::report::ShapeReport;
-use crate::solver::{SolveOptions, TrackSolution};
+use crate::report::{FrameReport, ShapeReport};
+use crate::solver::track::TrackSummary;
+use crate::solver::{Method, SolveOptions, TrackSolution};
 use crate::track::{TipTrack, TipTrackJson};
 
 /// The life of a job.
@@ -208,6 +211,17 @@ pub struct SolvedJob {
 }
 
 impl SolvedJob {
+    /// Reports of frames `keep` (indices into this solve's frames), their
+    /// rates computed over every frame here. A solve that is a window of a
+    /// longer one, holding [`crate::rates::REACH_FRAMES`] frames either side
+    /// of `keep`, gives exactly the frames the whole solve's report has.
+    pub fn frame_reports(&self, keep: Range<usize>) -> Vec<FrameReport> {
+        let mut frames = self.report().frames;
+        frames.truncate(keep.end);
+        frames.drain(..keep.start.min(frames.len()));
+        frames
+    }
+
     /// The shape report of this solve.
     pub fn report(&self) -> ShapeReport {
         let track = &self.input.track;
@@ -219,5 +233,55 @@ impl SolvedJob {
             &self.solution,
             self.input.tip_rates.as_ref(),
         )
+    }
+}
+
+/// What a stored result says of its whole track, without the frames: what
+/// heads the report of any range of them (the tip summary is always the
+/// whole track's).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResultSummary {
+    /// The method that ran.
+    pub method: Method,
+    /// The chain solved.
+    pub chain: Chain,
+    /// (`track`) What the fit found.
+    pub fit: Option<TrackSummary>,
+    /// Tip accuracy over every frame.
+    pub metrics: TipMetrics,
+    /// Frames in all.
+    pub frames: usize,
+}
+
+impl ResultSummary {
+    /// The summary of a solve.
+    pub fn of(solved: &SolvedJob) -> Self {
+        let track = &solved.input.track;
+        let frames = &solved.solution.frames;
+        let targets: Vec<Point> = (0..frames.len()).map(|k| track.point(k)).collect();
+        Self {
+            method: solved.solution.method,
+            chain: solved.input.chain.clone(),
+            fit: solved.solution.fit.clone(),
+            metrics: TipMetrics::measure(&targets, frames),
+            frames: frames.len(),
+        }
+    }
+
+    /// The report of `frames` (some range of this result's) under this
+    /// summary.
+    pub fn report(&self, frames: Vec<FrameReport>) -> ShapeReport {
+        ShapeReport {
+            method: self.method,
+            links: self.chain.links(),
+            length_mm: self.chain.length_mm(),
+            link_lengths_mm: self.chain.lengths_mm().to_vec(),
+            rms: self.metrics.rms,
+            max_residual_mm: self.metrics.max_residual_mm,
+            status_counts: self.metrics.status_counts,
+            noise_mm: self.fit.as_ref().map(|f| f.noise_mm),
+            track_fit: self.fit.clone(),
+            frames,
+        }
     }
 }

@@ -40,6 +40,7 @@ pub mod service;
 pub mod solver;
 pub mod storage;
 pub mod telemetry;
+pub mod tenant;
 pub mod track;
 pub mod workers;
 

@@ -89,6 +89,14 @@ impl Frame {
 
 impl From<&Report> for ShapeReport {
     fn from(r: &Report) -> Self {
+        ShapeReport::of_range(r, 0)
+    }
+}
+
+impl ShapeReport {
+    /// A report whose frames are a range of a track's starting at frame
+    /// `first`: each frame keeps its index in the whole track.
+    pub fn of_range(r: &Report, first: usize) -> Self {
         ShapeReport {
             method: r.method.name().to_string(),
             links: r.links as u32,
@@ -111,7 +119,7 @@ impl From<&Report> for ShapeReport {
                 .frames
                 .iter()
                 .enumerate()
-                .map(|(k, f)| Frame::from_report(k, f))
+                .map(|(k, f)| Frame::from_report(first + k, f))
                 .collect(),
         }
     }

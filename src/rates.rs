@@ -21,6 +21,13 @@ pub struct TipRates {
     pub acceleration: Vec<Point>,
 }
 
+/// How many frames either side a frame's rates reach: velocity is a
+/// three-point derivative and acceleration a three-point derivative of
+/// velocity, so frames `a..b` of a window that holds `a - 2 .. b + 2` (or
+/// the track's own ends) get exactly the rates the whole track gives them.
+/// What lets a long result be read and reported one range at a time.
+pub const REACH_FRAMES: usize = 2;
+
 /// `d f / d t` at every sample of a non-uniform grid.
 ///
 /// Interior points use the three-point formula exact for quadratics:

@@ -48,6 +48,13 @@ pub enum ServerError {
         /// What the OS said.
         source: std::io::Error,
     },
+    /// Listening beyond loopback with no API key, unasked.
+    #[error(
+        "listening on {0} with no API key: anyone who reaches it could use the service. \
+         Create a key first (eapshape keys create --tenant NAME), or pass \
+         --allow-unauthenticated (EAPSHAPE_ALLOW_UNAUTHENTICATED=true) to run open"
+    )]
+    Unprotected(SocketAddr),
     /// A front end failed.
     #[error("{0}")]
     Serve(String),
@@ -70,6 +77,14 @@ impl App {
     /// workers reach the store through its handle.
     pub async fn build(config: ServeConfig) -> Result<Self, ServerError> {
         let store = Store::open(&config.database_url).await?;
+        let exposed = [config.http_addr, config.grpc_addr]
+            .into_iter()
+            .find(|a| !a.ip().is_loopback());
+        if let Some(addr) = exposed {
+            if !config.allow_unauthenticated && !store.has_keys().await? {
+                return Err(ServerError::Unprotected(addr));
+            }
+        }
         let doorbell = Arc::new(Doorbell::default());
         let live = Arc::new(LiveJobs::default());
         let telemetry = Arc::new(Telemetry::default());
@@ -88,6 +103,8 @@ impl App {
         );
         let limits = Limits {
             queue_limit: config.queue_limit,
+            tenant_queue_limit: config.tenant_queue_limit,
+            tenant_rate_per_s: config.tenant_rate_per_s,
             max_frames_per_job: config.max_frames_per_job,
             max_sync_frames: config.max_sync_frames,
             sync_timeout: config.sync_timeout(),

@@ -532,14 +532,19 @@ fn run(shared: &Shared, worker: &str, claimed: ClaimedJob) {
         }
         None => {
             shared.telemetry.job_solve_seconds.observe(elapsed);
-            let bytes = codec::encode(&SolvedJob { input, solution });
+            let encoded = codec::encode(&SolvedJob { input, solution });
             let stored = settle(shared, "storing the result", || {
                 shared
                     .runtime
-                    .block_on(store.complete(id, worker, done as u64, &bytes))
+                    .block_on(store.complete(id, worker, done as u64, &encoded))
             });
             match stored {
-                Some(true) => tracing::info!(seconds = elapsed, bytes = bytes.len(), "job succeeded"),
+                Some(true) => tracing::info!(
+                    seconds = elapsed,
+                    chunks = encoded.chunks.len(),
+                    bytes = encoded.header.len() + encoded.chunks.iter().map(|c| c.2.len()).sum::<usize>(),
+                    "job succeeded"
+                ),
                 Some(false) => tracing::info!(
                     "job no longer held (cancelled, or its lease ran out and another worker took it); result dropped"
                 ),

@@ -1,10 +1,11 @@
 //! The `eapshape` command line: offline solves of tip tracks (`solve`),
-//! the parametric voltage model (`fit`, `predict`), the service (`serve`)
-//! and its health check (`probe`).
+//! the parametric voltage model (`fit`, `predict`), the service (`serve`),
+//! its health check (`probe`) and its API keys (`keys`).
 //!
 //! Exit codes: 0 success, 2 bad input (the message names field, line or
 //! frame), 1 an I/O failure.
 
+mod keys;
 mod model;
 mod probe;
 mod serve;
@@ -41,6 +42,8 @@ enum Command {
     /// Ask a running server's health endpoint (exit 0 on 200): the
     /// container's health check.
     Probe(probe::ProbeArgs),
+    /// Make, list and revoke API keys (tenants) on the servers' database.
+    Keys(keys::KeysArgs),
 }
 
 /// Output format.
@@ -247,6 +250,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Predict(args) => model::predict(args),
         Command::Serve(config) => serve::run(config),
         Command::Probe(args) => probe::run(args),
+        Command::Keys(args) => keys::run(args),
     }
 }
 

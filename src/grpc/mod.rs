@@ -18,8 +18,11 @@ use crate::proto::{self, Frame};
 use crate::service::spec::{
     ActuatorSpec, CalibrationSpec, CalibrationTrack, JobSpec, ScheduleSpec,
 };
-use crate::service::{Actuator, JobInfo, Service, ServiceError, ShapeFrame, StoredModel};
+use crate::service::{
+    Actuator, FrameRange, JobInfo, Service, ServiceError, ShapeFrame, StoredModel,
+};
 use crate::solver::{AngleOptOptions, BaselineOptions, TrackOptions};
+use crate::tenant::Tenant;
 use crate::track::TipTrackJson;
 
 /// The tonic service over the shared service layer.
@@ -32,6 +35,14 @@ impl GrpcApi {
     /// Wraps the service for tonic.
     pub fn server(service: Arc<Service>) -> ShapeServiceServer<GrpcApi> {
         ShapeServiceServer::new(GrpcApi { service }).max_decoding_message_size(256 << 20)
+    }
+
+    /// The tenant a call acts for, from its `authorization: Bearer KEY`
+    /// metadata (see [`Service::authenticate`]); health and reflection,
+    /// separate services, stay open.
+    async fn caller<T>(&self, r: &Request<T>) -> Result<Tenant, Status> {
+        let value = r.metadata().get("authorization").map(|v| v.as_bytes());
+        Ok(self.service.authenticate_bearer(value).await?)
     }
 }
 
@@ -154,6 +165,7 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::CreateActuatorRequest>,
     ) -> Result<Response<proto::Actuator>, Status> {
+        let tenant = self.caller(&r).await?;
         let r = r.into_inner();
         let options = options_json(&r.options_json)?;
         let spec = ActuatorSpec {
@@ -168,7 +180,7 @@ impl ShapeService for GrpcApi {
             track_options: options.track_options,
         };
         Ok(Response::new(actuator(
-            self.service.create_actuator(spec).await?,
+            self.service.create_actuator(&tenant, spec).await?,
         )))
     }
 
@@ -176,8 +188,9 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::GetActuatorRequest>,
     ) -> Result<Response<proto::Actuator>, Status> {
+        let tenant = self.caller(&r).await?;
         Ok(Response::new(actuator(
-            self.service.actuator(&r.into_inner().id).await?,
+            self.service.actuator(&tenant, &r.into_inner().id).await?,
         )))
     }
 
@@ -185,10 +198,12 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::ListActuatorsRequest>,
     ) -> Result<Response<proto::ListActuatorsResponse>, Status> {
+        let tenant = self.caller(&r).await?;
         let r = r.into_inner();
         let page = self
             .service
             .actuators(
+                &tenant,
                 non_empty(r.after).as_deref(),
                 (r.limit > 0).then_some(r.limit),
             )
@@ -203,11 +218,12 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::SubmitJobRequest>,
     ) -> Result<Response<proto::Job>, Status> {
+        let tenant = self.caller(&r).await?;
         let r = r.into_inner();
         let spec = job_spec(r.spec)?;
         Ok(Response::new(job(self
             .service
-            .submit(spec, non_empty(r.idempotency_key))
+            .submit(&tenant, spec, non_empty(r.idempotency_key))
             .await?)))
     }
 
@@ -215,9 +231,10 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::GetJobRequest>,
     ) -> Result<Response<proto::Job>, Status> {
+        let tenant = self.caller(&r).await?;
         Ok(Response::new(job(self
             .service
-            .job(&r.into_inner().id)
+            .job(&tenant, &r.into_inner().id)
             .await?)))
     }
 
@@ -225,9 +242,10 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::CancelJobRequest>,
     ) -> Result<Response<proto::Job>, Status> {
+        let tenant = self.caller(&r).await?;
         Ok(Response::new(job(self
             .service
-            .cancel(&r.into_inner().id)
+            .cancel(&tenant, &r.into_inner().id)
             .await?)))
     }
 
@@ -235,11 +253,13 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::ListJobsRequest>,
     ) -> Result<Response<proto::ListJobsResponse>, Status> {
+        let tenant = self.caller(&r).await?;
         let r = r.into_inner();
         let page = self
             .service
             .jobs(
-                Some(r.status.as_str()),
+                &tenant,
+                non_empty(r.status).as_deref(),
                 non_empty(r.after).as_deref(),
                 (r.limit > 0).then_some(r.limit),
             )
@@ -254,8 +274,16 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::GetResultRequest>,
     ) -> Result<Response<proto::ShapeReport>, Status> {
-        let report = self.service.result(&r.into_inner().id).await?;
-        Ok(Response::new(proto::ShapeReport::from(&report)))
+        let tenant = self.caller(&r).await?;
+        let r = r.into_inner();
+        let range = FrameRange::new(r.from_frame, r.to_frame, ["from_frame", "to_frame"])
+            .map_err(ServiceError::from)?;
+        let open = self.service.open_result(&tenant, &r.id, range).await?;
+        let report = open.report().await?;
+        Ok(Response::new(proto::ShapeReport::of_range(
+            &report,
+            open.range().start,
+        )))
     }
 
     type WatchJobStream = Streamed<proto::Job>;
@@ -264,9 +292,11 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::WatchJobRequest>,
     ) -> Result<Response<Self::WatchJobStream>, Status> {
+        let tenant = self.caller(&r).await?;
         let id = r.into_inner().id;
-        let first = self.service.job(&id).await?;
+        let first = self.service.job(&tenant, &id).await?;
         let service = self.service.clone();
+        let tenant = tenant.clone();
         let (tx, rx) = mpsc::channel(16);
         tokio::spawn(async move {
             let mut last = first;
@@ -274,7 +304,7 @@ impl ShapeService for GrpcApi {
                 return;
             }
             while !last.status.is_final() {
-                match service.next_change(&id, Some(&last)).await {
+                match service.next_change(&tenant, &id, Some(&last)).await {
                     Ok(now) => {
                         last = now;
                         if tx.send(Ok(job(last.clone()))).await.is_err() {
@@ -297,7 +327,8 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::StreamShapesRequest>,
     ) -> Result<Response<Self::StreamShapesStream>, Status> {
-        let frames = self.service.shapes(&r.into_inner().id).await?;
+        let tenant = self.caller(&r).await?;
+        let frames = self.service.shapes(&tenant, &r.into_inner().id).await?;
         Ok(Response::new(Box::pin(frames.map(|item| {
             item.map(|frame| match frame {
                 ShapeFrame::Live { index, shape } => Frame::from_shape(index, &shape),
@@ -311,10 +342,11 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::SolveRequest>,
     ) -> Result<Response<proto::ShapeReport>, Status> {
+        let tenant = self.caller(&r).await?;
         let spec = job_spec(r.into_inner().spec)?;
         let message = self
             .service
-            .solve(spec, |report| proto::ShapeReport::from(&report))
+            .solve(&tenant, spec, |report| proto::ShapeReport::from(&report))
             .await?;
         Ok(Response::new(message))
     }
@@ -323,6 +355,7 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::CalibrateRequest>,
     ) -> Result<Response<proto::VoltageModel>, Status> {
+        let tenant = self.caller(&r).await?;
         let r = r.into_inner();
         let calibrations = r
             .calibrations
@@ -342,7 +375,9 @@ impl ShapeService for GrpcApi {
             start_at_neutral: r.start_at_neutral,
         };
         Ok(Response::new(model(
-            self.service.calibrate(&r.actuator_id, spec).await?,
+            self.service
+                .calibrate(&tenant, &r.actuator_id, spec)
+                .await?,
         )))
     }
 
@@ -350,8 +385,11 @@ impl ShapeService for GrpcApi {
         &self,
         r: Request<proto::GetModelRequest>,
     ) -> Result<Response<proto::VoltageModel>, Status> {
+        let tenant = self.caller(&r).await?;
         Ok(Response::new(model(
-            self.service.model(&r.into_inner().actuator_id).await?,
+            self.service
+                .model(&tenant, &r.into_inner().actuator_id)
+                .await?,
         )))
     }
 }

@@ -10,7 +10,7 @@ use serde::Deserialize;
 
 use super::body;
 use super::error::ApiError;
-use super::AppState;
+use super::{AppState, Caller};
 use crate::service::spec::{ActuatorSpec, CalibrationSpec};
 
 /// Paging of actuator listings.
@@ -32,50 +32,58 @@ fn created(location: String, body: impl serde::Serialize) -> Response {
 /// `POST /v1/actuators` → 201 with the actuator.
 pub async fn create(
     State(state): State<AppState>,
+    Caller(tenant): Caller,
     headers: HeaderMap,
     raw: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ApiError> {
     let spec: ActuatorSpec =
         body::json(&headers, &body::bytes(&headers, raw, state.max_body_bytes)?)?;
-    let actuator = state.service.create_actuator(spec).await?;
+    let actuator = state.service.create_actuator(&tenant, spec).await?;
     Ok(created(format!("/v1/actuators/{}", actuator.id), actuator))
 }
 
 /// `GET /v1/actuators`.
 pub async fn list(
     State(state): State<AppState>,
+    Caller(tenant): Caller,
     RawQuery(query): RawQuery,
 ) -> Result<Response, ApiError> {
     let p: ListParams = body::query(query.as_deref())?;
-    let page = state.service.actuators(p.after.as_deref(), p.limit).await?;
+    let page = state
+        .service
+        .actuators(&tenant, p.after.as_deref(), p.limit)
+        .await?;
     Ok(Json(serde_json::json!({"actuators": page.items, "next": page.next})).into_response())
 }
 
 /// `GET /v1/actuators/{id}`.
 pub async fn get(
     State(state): State<AppState>,
+    Caller(tenant): Caller,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    Ok(Json(state.service.actuator(&id).await?).into_response())
+    Ok(Json(state.service.actuator(&tenant, &id).await?).into_response())
 }
 
 /// `POST /v1/actuators/{id}/calibrations` → 201 with the fitted model.
 pub async fn calibrate(
     State(state): State<AppState>,
+    Caller(tenant): Caller,
     headers: HeaderMap,
     Path(id): Path<String>,
     raw: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ApiError> {
     let spec: CalibrationSpec =
         body::json(&headers, &body::bytes(&headers, raw, state.max_body_bytes)?)?;
-    let model = state.service.calibrate(&id, spec).await?;
+    let model = state.service.calibrate(&tenant, &id, spec).await?;
     Ok(created(format!("/v1/actuators/{id}/model"), model))
 }
 
 /// `GET /v1/actuators/{id}/model`: the current model (404 if none).
 pub async fn model(
     State(state): State<AppState>,
+    Caller(tenant): Caller,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    Ok(Json(state.service.model(&id).await?).into_response())
+    Ok(Json(state.service.model(&tenant, &id).await?).into_response())
 }

@@ -1,21 +1,23 @@
-//! Request bodies and response formats: JSON or CSV in, JSON or protobuf
-//! out, with the body's own errors (too large, not UTF-8, malformed JSON)
-//! turned into the API's error responses.
+//! Request bodies and response formats: JSON or CSV in, JSON, NDJSON or
+//! protobuf out (results streamed), with the body's own errors (too large,
+//! not UTF-8, malformed JSON) turned into the API's error responses.
 
-use axum::body::Bytes;
+use axum::body::{Body, Bytes};
 use axum::extract::rejection::BytesRejection;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use prost::Message;
 use serde::de::DeserializeOwned;
 use serde::Deserialize;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::StreamExt;
 
 use super::error::ApiError;
 use crate::error::InputError;
 use crate::proto;
 use crate::report::ShapeReport;
 use crate::service::spec::JobSpec;
-use crate::service::ServiceError;
+use crate::service::{OpenResult, ServiceError};
 use crate::solver::{AngleOptOptions, TrackOptions};
 use crate::track::{CsvColumns, TipTrack, TipTrackJson};
 
@@ -290,6 +292,132 @@ fn quality(ranges: &[(String, f64)], media: &str) -> f64 {
 pub fn accepts_any(accept: &str, offered: &[&str]) -> bool {
     let ranges = media_ranges(accept);
     ranges.is_empty() || offered.iter().any(|o| quality(&ranges, o) > 0.0)
+}
+
+/// Newline-delimited JSON: a streamed result's summary line, then one line
+/// per frame.
+pub const NDJSON: &str = "application/x-ndjson";
+
+/// What a result is answered in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ResultFormat {
+    /// One JSON document, streamed as it is produced.
+    Json,
+    /// One JSON line per frame after a summary line, streamed.
+    Ndjson,
+    /// One protobuf `ShapeReport`, built whole.
+    Protobuf,
+}
+
+impl ResultFormat {
+    /// The format an `Accept` header asks for: NDJSON or protobuf when it
+    /// names one with a q-value above 0 and at least JSON's (NDJSON first on
+    /// a tie); JSON otherwise.
+    pub fn of(headers: &HeaderMap) -> Self {
+        let Some(accept) = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()) else {
+            return ResultFormat::Json;
+        };
+        let ranges = media_ranges(accept);
+        let named = |media: &str| {
+            ranges
+                .iter()
+                .filter(|(m, _)| m == media)
+                .map(|(_, q)| *q)
+                .fold(0.0, f64::max)
+        };
+        let json = quality(&ranges, "application/json");
+        let (ndjson, protobuf) = (named(NDJSON), named(PROTOBUF));
+        if ndjson > 0.0 && ndjson >= json && ndjson >= protobuf {
+            ResultFormat::Ndjson
+        } else if protobuf > 0.0 && protobuf >= json {
+            ResultFormat::Protobuf
+        } else {
+            ResultFormat::Json
+        }
+    }
+}
+
+/// A result's range as one protobuf `ShapeReport`, built whole (so at most
+/// [`crate::service::MAX_WHOLE_FRAMES`] frames); its frames keep their
+/// indices in the whole track.
+pub async fn protobuf_range(result: OpenResult) -> Result<Response, ApiError> {
+    let first = result.range().start;
+    let report = result.report().await?;
+    let bytes = tokio::task::spawn_blocking(move || {
+        proto::ShapeReport::of_range(&report, first).encode_to_vec()
+    })
+    .await
+    .map_err(|e| ServiceError::Internal(e.to_string()))?;
+    Ok(([(header::CONTENT_TYPE, PROTOBUF)], bytes).into_response())
+}
+
+/// A result as one JSON document — the same bytes as the whole report
+/// serialised — written piece by piece as the pieces are reported.
+pub fn streamed_json(result: OpenResult) -> Response {
+    let mut head =
+        serde_json::to_vec(&result.summary().report(Vec::new())).expect("reports serialise");
+    // `frames` is the report's last field: `…,"frames":[]}` loses its `]}`
+    // to open the array the pieces fill.
+    debug_assert!(head.ends_with(br#""frames":[]}"#));
+    head.truncate(head.len() - 2);
+    let first = result.range().start;
+    let pieces = result.pieces(move |start, frames| {
+        let mut out = Vec::with_capacity(frames.len() * 4096);
+        for (k, frame) in frames.iter().enumerate() {
+            if start + k > first {
+                out.push(b',');
+            }
+            serde_json::to_writer(&mut out, frame).expect("frames serialise");
+        }
+        Bytes::from(out)
+    });
+    streamed("application/json", head, pieces, b"]}")
+}
+
+/// A result as NDJSON: a first line with the summary (the report's fields
+/// but `frames`, and `frames_total`, `from`, `to`), then one line per frame
+/// with its `index` in the whole track.
+pub fn streamed_ndjson(result: OpenResult) -> Response {
+    let range = result.range();
+    let mut head =
+        serde_json::to_value(result.summary().report(Vec::new())).expect("reports serialise");
+    if let Some(fields) = head.as_object_mut() {
+        fields.remove("frames");
+        fields.insert("frames_total".into(), result.summary().frames.into());
+        fields.insert("from".into(), range.start.into());
+        fields.insert("to".into(), range.end.into());
+    }
+    let mut head = serde_json::to_vec(&head).expect("values serialise");
+    head.push(b'\n');
+    let pieces = result.pieces(|start, frames| {
+        let mut out = Vec::with_capacity(frames.len() * 4096);
+        for (k, frame) in frames.iter().enumerate() {
+            let json = serde_json::to_vec(frame).expect("frames serialise");
+            // `{"index":k,` and the frame's own fields after its `{`.
+            out.extend_from_slice(format!("{{\"index\":{},", start + k).as_bytes());
+            out.extend_from_slice(&json[1..]);
+            out.push(b'\n');
+        }
+        Bytes::from(out)
+    });
+    streamed(NDJSON, head, pieces, b"")
+}
+
+/// A streamed body: `head`, the pieces, `tail`. A piece that fails (the
+/// database went away mid-answer) ends the body early, so the client sees
+/// a truncated answer rather than a complete-looking wrong one.
+fn streamed(
+    media: &'static str,
+    head: Vec<u8>,
+    pieces: ReceiverStream<Result<Bytes, ServiceError>>,
+    tail: &'static [u8],
+) -> Response {
+    let body = tokio_stream::once(Ok(Bytes::from(head)))
+        .chain(pieces.map(|piece| {
+            piece.inspect_err(|e| tracing::warn!(error = %e, "result stream ended early"))
+        }))
+        .chain(tokio_stream::once(Ok(Bytes::from_static(tail))));
+    ([(header::CONTENT_TYPE, media)], Body::from_stream(body)).into_response()
 }
 
 /// True when the client asks for protobuf: it names it with a q-value

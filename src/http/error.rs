@@ -43,6 +43,12 @@ impl IntoResponse for ApiError {
             _ => {}
         }
         let mut response = (status, Json(json!({ "error": body }))).into_response();
+        if matches!(e, ServiceError::Unauthenticated(_)) {
+            response.headers_mut().insert(
+                header::WWW_AUTHENTICATE,
+                HeaderValue::from_static("Bearer realm=\"eapshape\""),
+            );
+        }
         if let Some(s) = e.retry_after_s() {
             response
                 .headers_mut()

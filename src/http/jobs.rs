@@ -10,8 +10,9 @@ use serde::Deserialize;
 
 use super::body;
 use super::error::ApiError;
-use super::AppState;
+use super::{AppState, Caller};
 use crate::error::InputError;
+use crate::service::{FrameRange, ServiceError};
 
 /// Paging and filtering of job listings.
 #[derive(Debug, Deserialize)]
@@ -25,6 +26,7 @@ pub struct ListParams {
 /// `POST /v1/jobs`: stores the job, then answers 202 with its id.
 pub async fn submit(
     State(state): State<AppState>,
+    Caller(tenant): Caller,
     headers: HeaderMap,
     RawQuery(query): RawQuery,
     raw: Result<Bytes, BytesRejection>,
@@ -35,7 +37,7 @@ pub async fn submit(
         .get("idempotency-key")
         .map(|v| idempotency_key(v.as_bytes()))
         .transpose()?;
-    let job = state.service.submit(spec, key).await?;
+    let job = state.service.submit(&tenant, spec, key).await?;
     let location = format!("/v1/jobs/{}", job.id);
     let mut answer = serde_json::json!({"id": job.id, "status": job.status});
     if let Some(columns) = &columns {
@@ -70,12 +72,13 @@ fn idempotency_key(bytes: &[u8]) -> Result<String, ApiError> {
 /// `GET /v1/jobs`.
 pub async fn list(
     State(state): State<AppState>,
+    Caller(tenant): Caller,
     RawQuery(query): RawQuery,
 ) -> Result<Response, ApiError> {
     let p: ListParams = body::query(query.as_deref())?;
     let page = state
         .service
-        .jobs(p.status.as_deref(), p.after.as_deref(), p.limit)
+        .jobs(&tenant, p.status.as_deref(), p.after.as_deref(), p.limit)
         .await?;
     Ok(Json(serde_json::json!({"jobs": page.items, "next": page.next})).into_response())
 }
@@ -83,32 +86,58 @@ pub async fn list(
 /// `GET /v1/jobs/{id}`.
 pub async fn get(
     State(state): State<AppState>,
+    Caller(tenant): Caller,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    Ok(Json(state.service.job(&id).await?).into_response())
+    Ok(Json(state.service.job(&tenant, &id).await?).into_response())
 }
 
 /// `DELETE /v1/jobs/{id}`: cancels; a running solve stops between frames.
 pub async fn cancel(
     State(state): State<AppState>,
+    Caller(tenant): Caller,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    Ok(Json(state.service.cancel(&id).await?).into_response())
+    Ok(Json(state.service.cancel(&tenant, &id).await?).into_response())
 }
 
-/// `GET /v1/jobs/{id}/result`: the report, JSON or protobuf by `Accept`.
+/// `?from=&to=` of a result: frames `from` up to but not including `to`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RangeParams {
+    from: Option<u64>,
+    to: Option<u64>,
+}
+
+/// `GET /v1/jobs/{id}/result[?from=&to=]`: the report, or a range of its
+/// frames; JSON (streamed), NDJSON (streamed) or protobuf (built whole, so
+/// at most [`crate::service::MAX_WHOLE_FRAMES`] frames) by `Accept`.
 pub async fn result(
     State(state): State<AppState>,
+    Caller(tenant): Caller,
     headers: HeaderMap,
     Path(id): Path<String>,
+    RawQuery(query): RawQuery,
 ) -> Result<Response, ApiError> {
-    let report = state.service.result(&id).await?;
-    body::report(&headers, report).await
+    let p: RangeParams = body::query(query.as_deref())?;
+    let range = FrameRange::new(p.from, p.to, ["from", "to"]).map_err(ServiceError::from)?;
+    Ok(match body::ResultFormat::of(&headers) {
+        body::ResultFormat::Protobuf => {
+            body::protobuf_range(state.service.open_result(&tenant, &id, range).await?).await?
+        }
+        body::ResultFormat::Json => {
+            body::streamed_json(state.service.open_result(&tenant, &id, range).await?)
+        }
+        body::ResultFormat::Ndjson => {
+            body::streamed_ndjson(state.service.open_result(&tenant, &id, range).await?)
+        }
+    })
 }
 
 /// `POST /v1/solve`: solves a short track and answers with the report.
 pub async fn solve(
     State(state): State<AppState>,
+    Caller(tenant): Caller,
     headers: HeaderMap,
     RawQuery(query): RawQuery,
     raw: Result<Bytes, BytesRejection>,
@@ -118,7 +147,7 @@ pub async fn solve(
     let format = body::ReportFormat::of(&headers);
     let encoded = state
         .service
-        .solve(spec, move |report| format.encode(&report))
+        .solve(&tenant, spec, move |report| format.encode(&report))
         .await?;
     let mut response = encoded.into_response();
     body::tell_columns(&mut response, columns.as_ref());

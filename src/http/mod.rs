@@ -14,7 +14,8 @@ pub mod serve;
 use std::sync::Arc;
 use std::time::Instant;
 
-use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::extract::{DefaultBodyLimit, FromRequestParts, MatchedPath, Request, State};
+use axum::http::request::Parts;
 use axum::http::{header, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -23,6 +24,7 @@ use axum::{Json, Router};
 use tracing::Instrument;
 
 use crate::service::{Service, ServiceError};
+use crate::tenant::Tenant;
 use error::ApiError;
 
 /// What every handler gets.
@@ -83,6 +85,23 @@ pub fn router(service: Arc<Service>, max_body_bytes: usize) -> Router {
         .with_state(state)
 }
 
+/// The tenant a request acts for, from its `Authorization: Bearer KEY`
+/// header (see [`Service::authenticate`]): taken by every `/v1` handler,
+/// and by none of the operational routes, which stay open.
+pub struct Caller(pub Tenant);
+
+impl FromRequestParts<AppState> for Caller {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        let value = parts
+            .headers
+            .get(header::AUTHORIZATION)
+            .map(|v| v.as_bytes());
+        Ok(Caller(state.service.authenticate_bearer(value).await?))
+    }
+}
+
 async fn no_route(request: Request) -> Response {
     let message = format!(
         "no route {} {}; see /openapi.json",
@@ -99,7 +118,8 @@ async fn no_route(request: Request) -> Response {
 /// What a route answers in, best first.
 fn produces(route: &str) -> &'static [&'static str] {
     match route {
-        "/v1/jobs/{id}/result" | "/v1/solve" => &["application/json", body::PROTOBUF],
+        "/v1/jobs/{id}/result" => &["application/json", body::NDJSON, body::PROTOBUF],
+        "/v1/solve" => &["application/json", body::PROTOBUF],
         "/metrics" => &["text/plain"],
         _ => &["application/json"],
     }

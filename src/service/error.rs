@@ -23,12 +23,29 @@ pub enum ServiceError {
     /// not ready yet, a schedule for an actuator with no model, ...).
     #[error("{0}")]
     Conflict(String),
-    /// The queue holds its limit of waiting jobs.
-    #[error("the job queue is full ({limit} jobs waiting); retry in {retry_after_s} s")]
+    /// The request names no tenant the server knows (no API key where
+    /// one is needed, or an unknown or revoked one).
+    #[error("{0}")]
+    Unauthenticated(String),
+    /// The queue, or the caller's share of it, holds its limit of waiting
+    /// jobs.
+    #[error("the job queue is full ({limit} jobs waiting{whose}); retry in {retry_after_s} s")]
     QueueFull {
         /// The configured limit.
         limit: u64,
+        /// `""`, or whose share is full (" of this tenant").
+        whose: &'static str,
         /// A suggested wait.
+        retry_after_s: u64,
+    },
+    /// The caller's tenant sends requests faster than it may.
+    #[error(
+        "too many requests: this tenant may send {per_s} a second; retry in {retry_after_s} s"
+    )]
+    RateLimited {
+        /// The tenant's rate.
+        per_s: f64,
+        /// When the next request will pass.
         retry_after_s: u64,
     },
     /// The request is larger than this server takes.
@@ -86,7 +103,8 @@ impl ServiceError {
             ServiceError::UnsupportedMediaType(_) => 415,
             ServiceError::NotAcceptable(_) => 406,
             ServiceError::MethodNotAllowed(_) => 405,
-            ServiceError::QueueFull { .. } => 429,
+            ServiceError::QueueFull { .. } | ServiceError::RateLimited { .. } => 429,
+            ServiceError::Unauthenticated(_) => 401,
             ServiceError::Internal(_) => 500,
             ServiceError::ShuttingDown | ServiceError::DatabaseUnavailable(_) => 503,
         }
@@ -101,9 +119,10 @@ impl ServiceError {
             ServiceError::MethodNotAllowed(_) => tonic::Code::Unimplemented,
             ServiceError::NotFound { .. } => tonic::Code::NotFound,
             ServiceError::Conflict(_) => tonic::Code::FailedPrecondition,
-            ServiceError::TooLarge(_) | ServiceError::QueueFull { .. } => {
-                tonic::Code::ResourceExhausted
-            }
+            ServiceError::TooLarge(_)
+            | ServiceError::QueueFull { .. }
+            | ServiceError::RateLimited { .. } => tonic::Code::ResourceExhausted,
+            ServiceError::Unauthenticated(_) => tonic::Code::Unauthenticated,
             ServiceError::Internal(_) => tonic::Code::Internal,
             ServiceError::ShuttingDown | ServiceError::DatabaseUnavailable(_) => {
                 tonic::Code::Unavailable
@@ -121,7 +140,10 @@ impl ServiceError {
             ServiceError::UnsupportedMediaType(_) => "unsupported_media_type",
             ServiceError::NotAcceptable(_) => "not_acceptable",
             ServiceError::MethodNotAllowed(_) => "method_not_allowed",
-            ServiceError::QueueFull { .. } => "resource_exhausted",
+            ServiceError::QueueFull { .. } | ServiceError::RateLimited { .. } => {
+                "resource_exhausted"
+            }
+            ServiceError::Unauthenticated(_) => "unauthenticated",
             ServiceError::Internal(_) => "internal",
             ServiceError::ShuttingDown | ServiceError::DatabaseUnavailable(_) => "unavailable",
         }
@@ -155,7 +177,8 @@ impl ServiceError {
     /// Seconds a client should wait before retrying, when that is known.
     pub fn retry_after_s(&self) -> Option<u64> {
         match self {
-            ServiceError::QueueFull { retry_after_s, .. } => Some(*retry_after_s),
+            ServiceError::QueueFull { retry_after_s, .. }
+            | ServiceError::RateLimited { retry_after_s, .. } => Some(*retry_after_s),
             ServiceError::ShuttingDown => Some(1),
             ServiceError::DatabaseUnavailable(_) => Some(DATABASE_RETRY_AFTER_S),
             _ => None,

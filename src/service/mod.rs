@@ -6,6 +6,8 @@
 //! cannot drift apart.
 
 pub mod error;
+mod rate;
+mod results;
 pub mod spec;
 mod stream;
 
@@ -17,6 +19,7 @@ use serde::Serialize;
 use tokio::sync::{watch, Semaphore};
 
 pub use error::ServiceError;
+pub use results::{FrameRange, OpenResult, MAX_WHOLE_FRAMES, PIECE_FRAMES};
 use spec::{ActuatorDefaults, ActuatorSpec, CalibrationSpec, JobSpec};
 pub use stream::{ShapeFrame, CROSS_REPLICA_POLL};
 
@@ -27,8 +30,9 @@ use crate::job::{JobStatus, ResolvedJob, SolvedJob};
 use crate::model::{Calibration, FitOptions, VoltageModel};
 use crate::report::ShapeReport;
 use crate::solver;
-use crate::storage::{self, codec, Inserted, NewJob, Store};
+use crate::storage::{self, Inserted, NewJob, QueueLimits, Store};
 use crate::telemetry::Telemetry;
+use crate::tenant::{key_hash, Tenant};
 use crate::track::TipTrack;
 use crate::workers::{Doorbell, LiveJobs, Liveness};
 
@@ -37,6 +41,12 @@ use crate::workers::{Doorbell, LiveJobs, Liveness};
 pub struct Limits {
     /// Queued jobs at most; beyond, submissions get "queue full".
     pub queue_limit: u64,
+    /// Queued jobs of one tenant at most, so one lab cannot fill the queue
+    /// for all.
+    pub tenant_queue_limit: u64,
+    /// Requests per second one keyed tenant may make (a burst of two
+    /// seconds' worth allowed); 0: no limit.
+    pub tenant_rate_per_s: f64,
     /// Frames a job may have.
     pub max_frames_per_job: usize,
     /// Frames a synchronous solve may have.
@@ -109,6 +119,8 @@ pub struct Service {
     stopping: watch::Sender<bool>,
     /// How often a watch looks for changes no one announced here.
     change_poll: Duration,
+    /// Each keyed tenant's request budget.
+    rates: rate::TenantRates,
 }
 
 impl Service {
@@ -130,6 +142,7 @@ impl Service {
             telemetry,
             liveness: None,
             stopping: watch::Sender::default(),
+            rates: rate::TenantRates::default(),
         }
     }
 
@@ -175,8 +188,60 @@ impl Service {
         }
     }
 
+    /// Who a request is, from the API key it sent (`None`: none). A valid
+    /// key names its tenant (and counts against the tenant's request rate);
+    /// no key is the open tenant, as long as the server has no keys at
+    /// all. Everything else is refused.
+    pub async fn authenticate(&self, key: Option<&str>) -> Result<Tenant, ServiceError> {
+        match key {
+            Some(key) => {
+                let tenant = self
+                    .store
+                    .key_tenant(&key_hash(key))
+                    .await?
+                    .ok_or_else(|| {
+                        ServiceError::Unauthenticated("the API key is not valid (unknown or revoked)".into())
+                    })?;
+                self.rates.take(&tenant, self.limits.tenant_rate_per_s)?;
+                Ok(tenant)
+            }
+            None if self.store.has_keys().await? => Err(ServiceError::Unauthenticated(
+                "this server needs an API key: send it as `Authorization: Bearer KEY` (gRPC: `authorization` metadata)".into(),
+            )),
+            None => Ok(Tenant::open()),
+        }
+    }
+
+    /// [`Self::authenticate`] from the raw value of an `Authorization`
+    /// header (HTTP) or `authorization` metadata (gRPC): `Bearer KEY`, the
+    /// scheme in any case.
+    pub async fn authenticate_bearer(
+        &self,
+        authorization: Option<&[u8]>,
+    ) -> Result<Tenant, ServiceError> {
+        let key = match authorization {
+            None => None,
+            Some(value) => Some(
+                std::str::from_utf8(value)
+                    .ok()
+                    .and_then(|v| {
+                        let (scheme, key) = v.trim().split_once(' ')?;
+                        scheme.eq_ignore_ascii_case("bearer").then(|| key.trim())
+                    })
+                    .ok_or_else(|| {
+                        ServiceError::Unauthenticated("authorization must be `Bearer KEY`".into())
+                    })?,
+            ),
+        };
+        self.authenticate(key).await
+    }
+
     /// Registers an actuator.
-    pub async fn create_actuator(&self, spec: ActuatorSpec) -> Result<Actuator, ServiceError> {
+    pub async fn create_actuator(
+        &self,
+        tenant: &Tenant,
+        spec: ActuatorSpec,
+    ) -> Result<Actuator, ServiceError> {
         let options = spec.validate()?;
         let record = Actuator {
             id: uuid::Uuid::now_v7().to_string(),
@@ -188,40 +253,41 @@ impl Service {
             options,
             created_at_ms: storage::now_ms(),
         };
-        self.store.insert_actuator(&record).await?;
+        self.store.insert_actuator(tenant, &record).await?;
         tracing::info!(id = %record.id, name = %record.name, "actuator registered");
         Ok(record)
     }
 
     /// One actuator.
-    pub async fn actuator(&self, id: &str) -> Result<Actuator, ServiceError> {
+    pub async fn actuator(&self, tenant: &Tenant, id: &str) -> Result<Actuator, ServiceError> {
         check_id("actuator", id)?;
-        let record = self
-            .store
-            .actuator(id)
-            .await?
-            .ok_or_else(|| ServiceError::NotFound {
-                what: "actuator",
-                id: id.to_string(),
-            })?;
+        let record =
+            self.store
+                .actuator(tenant, id)
+                .await?
+                .ok_or_else(|| ServiceError::NotFound {
+                    what: "actuator",
+                    id: id.to_string(),
+                })?;
         Ok(record)
     }
 
     /// A page of actuators.
     pub async fn actuators(
         &self,
+        tenant: &Tenant,
         after: Option<&str>,
         limit: Option<u32>,
     ) -> Result<Page<Actuator>, ServiceError> {
         let limit = page_limit(limit)?;
-        let items = self.store.actuators(after, limit).await?;
+        let items = self.store.actuators(tenant, after, limit).await?;
         let full = items.len() == limit as usize;
         Ok(Page::within_budget(items, full, |a| &a.id))
     }
 
-    async fn resolve(&self, spec: &JobSpec) -> Result<ResolvedJob, ServiceError> {
+    async fn resolve(&self, tenant: &Tenant, spec: &JobSpec) -> Result<ResolvedJob, ServiceError> {
         let actuator = match &spec.actuator_id {
-            Some(id) => Some(self.actuator(id).await?),
+            Some(id) => Some(self.actuator(tenant, id).await?),
             None => None,
         };
         let defaults = actuator.as_ref().map(|a| ActuatorDefaults {
@@ -250,11 +316,12 @@ impl Service {
     /// it created (or a conflict, if the request differs).
     pub async fn submit(
         &self,
+        tenant: &Tenant,
         spec: JobSpec,
         idempotency_key: Option<String>,
     ) -> Result<JobInfo, ServiceError> {
         self.check_accepting()?;
-        let resolved = self.resolve(&spec).await?;
+        let resolved = self.resolve(tenant, &spec).await?;
         if resolved.frames() > self.limits.max_frames_per_job {
             return Err(ServiceError::TooLarge(format!(
                 "{} frames exceed this server's limit of {} frames per job",
@@ -265,11 +332,16 @@ impl Service {
         let request_hash = fingerprint(&serde_json::to_string(&spec).expect("specs serialise"));
         let job = NewJob {
             id: uuid::Uuid::now_v7().to_string(),
+            tenant: tenant.clone(),
             job: resolved,
-            idempotency_key: idempotency_key.clone(),
+            idempotency_key: idempotency_key.as_deref().map(|k| tenant.scoped_key(k)),
             request_hash: request_hash.clone(),
         };
-        match self.store.insert_job(&job, self.limits.queue_limit).await? {
+        let limits = QueueLimits {
+            total: self.limits.queue_limit,
+            per_tenant: self.limits.tenant_queue_limit,
+        };
+        match self.store.insert_job(&job, limits).await? {
             Inserted::New(record) => {
                 tracing::info!(id = %record.id, frames = record.progress.total, "job queued");
                 self.doorbell.ring();
@@ -283,16 +355,22 @@ impl Service {
             ))),
             Inserted::QueueFull => Err(ServiceError::QueueFull {
                 limit: self.limits.queue_limit,
+                whose: "",
+                retry_after_s: 5,
+            }),
+            Inserted::TenantQueueFull => Err(ServiceError::QueueFull {
+                limit: self.limits.tenant_queue_limit,
+                whose: " of this tenant",
                 retry_after_s: 5,
             }),
         }
     }
 
     /// One job.
-    pub async fn job(&self, id: &str) -> Result<JobInfo, ServiceError> {
+    pub async fn job(&self, tenant: &Tenant, id: &str) -> Result<JobInfo, ServiceError> {
         check_id("job", id)?;
         self.store
-            .job(id)
+            .job(tenant, id)
             .await?
             .ok_or_else(|| ServiceError::NotFound {
                 what: "job",
@@ -301,8 +379,8 @@ impl Service {
     }
 
     /// Cancels a queued or running job.
-    pub async fn cancel(&self, id: &str) -> Result<JobInfo, ServiceError> {
-        let before = self.job(id).await?;
+    pub async fn cancel(&self, tenant: &Tenant, id: &str) -> Result<JobInfo, ServiceError> {
+        let before = self.job(tenant, id).await?;
         if before.status.is_final() {
             return Err(ServiceError::Conflict(format!(
                 "job {id} already {}; only queued or running jobs can be cancelled",
@@ -311,7 +389,7 @@ impl Service {
         }
         let after = self
             .store
-            .cancel(id)
+            .cancel(tenant, id)
             .await?
             .ok_or_else(|| ServiceError::NotFound {
                 what: "job",
@@ -330,6 +408,7 @@ impl Service {
     /// A page of jobs, optionally of one status.
     pub async fn jobs(
         &self,
+        tenant: &Tenant,
         status: Option<&str>,
         after: Option<&str>,
         limit: Option<u32>,
@@ -341,35 +420,9 @@ impl Service {
             })
             .transpose()?;
         let limit = page_limit(limit)?;
-        let items = self.store.jobs(status, after, limit).await?;
+        let items = self.store.jobs(tenant, status, after, limit).await?;
         let full = items.len() == limit as usize;
         Ok(Page::within_budget(items, full, |j: &JobInfo| &j.id))
-    }
-
-    /// The shapes of a succeeded job.
-    pub async fn result(&self, id: &str) -> Result<ShapeReport, ServiceError> {
-        let job = self.job(id).await?;
-        if job.status != JobStatus::Succeeded {
-            let detail = match (&job.status, &job.error) {
-                (JobStatus::Failed, Some(e)) => format!(": {e}"),
-                (JobStatus::Running | JobStatus::Queued, _) => {
-                    format!(" ({}/{} frames)", job.progress.done, job.progress.total)
-                }
-                _ => String::new(),
-            };
-            return Err(ServiceError::Conflict(format!(
-                "job {id} is {}{detail}; its result is not available",
-                job.status.name()
-            )));
-        }
-        let bytes = self.store.result(id).await?.ok_or_else(|| {
-            ServiceError::Internal(format!("job {id} succeeded but has no stored result"))
-        })?;
-        Ok(
-            tokio::task::spawn_blocking(move || codec::decode(&bytes).map(|s| s.report()))
-                .await
-                .map_err(|e| ServiceError::Internal(e.to_string()))??,
-        )
     }
 
     /// Solves a short track directly, on a blocking thread, and hands the
@@ -377,13 +430,18 @@ impl Service {
     /// (JSON, protobuf) of a long report is work for a blocking thread too,
     /// and doing both in one task saves a hop and bounds the encoders by
     /// the same limit as the solvers.
-    pub async fn solve<T, F>(&self, spec: JobSpec, encode: F) -> Result<T, ServiceError>
+    pub async fn solve<T, F>(
+        &self,
+        tenant: &Tenant,
+        spec: JobSpec,
+        encode: F,
+    ) -> Result<T, ServiceError>
     where
         T: Send + 'static,
         F: FnOnce(ShapeReport) -> T + Send + 'static,
     {
         self.check_accepting()?;
-        let resolved = self.resolve(&spec).await?;
+        let resolved = self.resolve(tenant, &spec).await?;
         if resolved.frames() > self.limits.max_sync_frames {
             return Err(ServiceError::TooLarge(format!(
                 "{} frames exceed the synchronous limit of {} frames; submit it as a job instead (HTTP POST /v1/jobs, or gRPC SubmitJob)",
@@ -431,10 +489,11 @@ impl Service {
     /// Fits and stores a voltage model for an actuator.
     pub async fn calibrate(
         &self,
+        tenant: &Tenant,
         actuator_id: &str,
         spec: CalibrationSpec,
     ) -> Result<StoredModel, ServiceError> {
-        let actuator = self.actuator(actuator_id).await?;
+        let actuator = self.actuator(tenant, actuator_id).await?;
         let mut calibrations = Vec::with_capacity(spec.calibrations.len());
         for (i, c) in spec.calibrations.into_iter().enumerate() {
             let track = TipTrack::try_from(c.track).map_err(|e| {
@@ -466,8 +525,12 @@ impl Service {
     }
 
     /// The current voltage model of an actuator.
-    pub async fn model(&self, actuator_id: &str) -> Result<StoredModel, ServiceError> {
-        self.actuator(actuator_id).await?;
+    pub async fn model(
+        &self,
+        tenant: &Tenant,
+        actuator_id: &str,
+    ) -> Result<StoredModel, ServiceError> {
+        self.actuator(tenant, actuator_id).await?;
         self.current_model(actuator_id)
             .await?
             .ok_or_else(|| ServiceError::NotFound {
@@ -481,7 +544,12 @@ impl Service {
     }
 
     /// Every stored model version of an actuator.
-    pub async fn model_versions(&self, actuator_id: &str) -> Result<Vec<u32>, ServiceError> {
+    pub async fn model_versions(
+        &self,
+        tenant: &Tenant,
+        actuator_id: &str,
+    ) -> Result<Vec<u32>, ServiceError> {
+        self.actuator(tenant, actuator_id).await?;
         Ok(self.store.model_versions(actuator_id).await?)
     }
 

@@ -12,10 +12,11 @@ use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
-use super::{JobInfo, Service, ServiceError};
+use super::{FrameRange, JobInfo, Service, ServiceError, PIECE_FRAMES};
 use crate::job::JobStatus;
 use crate::report::{FrameReport, FrameShape};
 use crate::storage::Dialect;
+use crate::tenant::Tenant;
 
 /// One frame of [`Service::shapes`].
 #[derive(Debug, Clone, PartialEq)]
@@ -59,6 +60,7 @@ impl Service {
     /// replicas (PostgreSQL) are seen within [`CROSS_REPLICA_POLL`].
     pub async fn next_change(
         &self,
+        tenant: &Tenant,
         id: &str,
         last: Option<&JobInfo>,
     ) -> Result<JobInfo, ServiceError> {
@@ -66,7 +68,7 @@ impl Service {
         loop {
             self.check_accepting()?;
             changes.borrow_and_update();
-            let now: JobInfo = self.job(id).await?;
+            let now: JobInfo = self.job(tenant, id).await?;
             let changed = match last {
                 None => true,
                 Some(l) => l.status != now.status || l.progress != now.progress,
@@ -89,15 +91,16 @@ impl Service {
     /// failed or was cancelled.
     pub async fn shapes(
         self: &Arc<Self>,
+        tenant: &Tenant,
         id: &str,
     ) -> Result<ReceiverStream<Result<ShapeFrame, ServiceError>>, ServiceError> {
-        self.job(id).await?;
+        self.job(tenant, id).await?;
         let (tx, rx) = mpsc::channel(64);
         let service = self.clone();
-        let id = id.to_string();
+        let (tenant, id) = (tenant.clone(), id.to_string());
         tokio::spawn(async move {
             tokio::select! {
-                () = service.stream_shapes(&id, &tx) => {}
+                () = service.stream_shapes(&tenant, &id, &tx) => {}
                 () = service.stopped() => {
                     let _ = tx.send(Err(ServiceError::ShuttingDown)).await;
                 }
@@ -107,7 +110,12 @@ impl Service {
         Ok(ReceiverStream::new(rx))
     }
 
-    async fn stream_shapes(&self, id: &str, tx: &mpsc::Sender<Result<ShapeFrame, ServiceError>>) {
+    async fn stream_shapes(
+        &self,
+        tenant: &Tenant,
+        id: &str,
+        tx: &mpsc::Sender<Result<ShapeFrame, ServiceError>>,
+    ) {
         let mut sent = 0usize;
         let mut changes = self.live.changes();
         loop {
@@ -137,7 +145,7 @@ impl Service {
                     }
                 }
             }
-            let status = match self.job(id).await {
+            let status = match self.job(tenant, id).await {
                 Ok(j) => j.status,
                 Err(e) => {
                     let _ = tx.send(Err(e)).await;
@@ -146,21 +154,34 @@ impl Service {
             };
             match status {
                 JobStatus::Succeeded => {
-                    // The rest (or all) of the frames, with their rates.
-                    match self.result(id).await {
-                        Ok(report) => {
-                            for (index, frame) in report.frames.into_iter().enumerate().skip(sent) {
-                                if tx
-                                    .send(Ok(ShapeFrame::Stored { index, frame }))
-                                    .await
-                                    .is_err()
-                                {
-                                    return;
-                                }
-                            }
-                        }
+                    // The rest (or all) of the frames, with their rates,
+                    // one stored piece at a time.
+                    let result = match self.open_result(tenant, id, FrameRange::ALL).await {
+                        Ok(r) => r,
                         Err(e) => {
                             let _ = tx.send(Err(e)).await;
+                            return;
+                        }
+                    };
+                    let total = result.summary().frames;
+                    for start in (sent..total).step_by(PIECE_FRAMES) {
+                        let piece = start..(start + PIECE_FRAMES).min(total);
+                        let frames = match result.frames(piece, |f| f).await {
+                            Ok(f) => f,
+                            Err(e) => {
+                                let _ = tx.send(Err(e)).await;
+                                return;
+                            }
+                        };
+                        for (k, frame) in frames.into_iter().enumerate() {
+                            let index = start + k;
+                            if tx
+                                .send(Ok(ShapeFrame::Stored { index, frame }))
+                                .await
+                                .is_err()
+                            {
+                                return;
+                            }
                         }
                     }
                     return;

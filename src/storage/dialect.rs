@@ -84,11 +84,15 @@ const SQLITE_MIGRATIONS: Embedded = migrations!("sqlite":
     1 "0001_init",
     2 "0002_model_coefficients",
     3 "0003_readiness_probe",
+    4 "0004_result_chunks",
+    5 "0005_tenants",
 );
 const POSTGRES_MIGRATIONS: Embedded = migrations!("postgres":
     1 "0001_init",
     2 "0002_model_coefficients",
     3 "0003_readiness_probe",
+    4 "0004_result_chunks",
+    5 "0005_tenants",
 );
 
 impl Dialect {

@@ -31,12 +31,14 @@ use std::str::FromStr;
 use sqlx::any::AnyRow;
 use sqlx::{AnyPool, AssertSqlSafe, Row};
 
+pub use codec::EncodedResult;
 pub use dialect::Dialect;
 
 use crate::actuator::{Actuator, StoredModel};
 use crate::job::{JobInfo, JobStatus, Progress, ResolvedJob};
 use crate::model::quintic::Quintic;
 use crate::model::{StepFit, VoltageModel};
+use crate::tenant::{KeyInfo, Tenant};
 
 /// A failure of the database itself (not of the caller's input).
 #[derive(Debug, thiserror::Error)]
@@ -73,12 +75,23 @@ impl StoreError {
 pub struct NewJob {
     /// UUID v7.
     pub id: String,
+    /// Whose job it is.
+    pub tenant: Tenant,
     /// What to solve.
     pub job: ResolvedJob,
     /// The client's idempotency key, if any.
     pub idempotency_key: Option<String>,
     /// A hash of the request body, to tell a retry from a reuse of a key.
     pub request_hash: String,
+}
+
+/// How many queued jobs a server takes: in all, and of one tenant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct QueueLimits {
+    /// Queued jobs of every tenant at most.
+    pub total: u64,
+    /// Queued jobs of one tenant at most.
+    pub per_tenant: u64,
 }
 
 /// What inserting a job did.
@@ -91,6 +104,8 @@ pub enum Inserted {
     Existing(JobInfo, String),
     /// The queue holds its limit of queued jobs.
     QueueFull,
+    /// The job's tenant holds its limit of queued jobs.
+    TenantQueueFull,
 }
 
 /// A job a worker now holds the lease of.
@@ -161,17 +176,93 @@ impl Store {
         Ok(())
     }
 
+    /// Stores an API key of `tenant` (its hash only).
+    pub async fn insert_key(
+        &self,
+        id: &str,
+        tenant: &Tenant,
+        key_hash: &str,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "INSERT INTO api_keys (id, tenant, key_hash, created_at_ms) VALUES ($1, $2, $3, $4)",
+        )
+        .bind(id)
+        .bind(tenant.name())
+        .bind(key_hash)
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// The tenant of the unrevoked key with this hash.
+    pub async fn key_tenant(&self, key_hash: &str) -> Result<Option<Tenant>, StoreError> {
+        Ok(
+            sqlx::query(
+                "SELECT tenant FROM api_keys WHERE key_hash = $1 AND revoked_at_ms IS NULL",
+            )
+            .bind(key_hash)
+            .fetch_optional(&self.pool)
+            .await?
+            .map(|r| r.try_get::<String, _>("tenant"))
+            .transpose()?
+            .map(|t| Tenant::named(&t)),
+        )
+    }
+
+    /// Whether any key is in force (then every request needs one).
+    pub async fn has_keys(&self) -> Result<bool, StoreError> {
+        Ok(
+            sqlx::query("SELECT id FROM api_keys WHERE revoked_at_ms IS NULL LIMIT 1")
+                .fetch_optional(&self.pool)
+                .await?
+                .is_some(),
+        )
+    }
+
+    /// Every key, revoked ones too, oldest first (never a secret).
+    pub async fn keys(&self) -> Result<Vec<KeyInfo>, StoreError> {
+        sqlx::query(
+            "SELECT id, tenant, created_at_ms, revoked_at_ms FROM api_keys ORDER BY created_at_ms, id",
+        )
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(|r| {
+            Ok(KeyInfo {
+                id: r.try_get("id")?,
+                tenant: r.try_get("tenant")?,
+                created_at_ms: r.try_get("created_at_ms")?,
+                revoked_at_ms: r.try_get("revoked_at_ms")?,
+            })
+        })
+        .collect()
+    }
+
+    /// Revokes a key; false if there is no such key in force.
+    pub async fn revoke_key(&self, id: &str) -> Result<bool, StoreError> {
+        let n = sqlx::query(
+            "UPDATE api_keys SET revoked_at_ms = $1 WHERE id = $2 AND revoked_at_ms IS NULL",
+        )
+        .bind(now_ms())
+        .bind(id)
+        .execute(&self.pool)
+        .await?
+        .rows_affected();
+        Ok(n == 1)
+    }
+
     /// Closes every connection (the pool waits for those in use).
     pub async fn close(&self) {
         self.pool.close().await;
     }
 
-    /// Stores a new actuator.
-    pub async fn insert_actuator(&self, a: &Actuator) -> Result<(), StoreError> {
+    /// Stores a new actuator of `tenant`.
+    pub async fn insert_actuator(&self, tenant: &Tenant, a: &Actuator) -> Result<(), StoreError> {
         let options = serde_json::to_string(&a.options).expect("options serialise");
         sqlx::query(AssertSqlSafe(format!(
-            "INSERT INTO actuators (id, name, length_mm, width_mm, thickness_mm, links, options, created_at_ms)
-             VALUES ($1, $2, $3, $4, $5, $6, {}, $8)",
+            "INSERT INTO actuators (id, name, length_mm, width_mm, thickness_mm, links, options, created_at_ms, tenant)
+             VALUES ($1, $2, $3, $4, $5, $6, {}, $8, $9)",
             self.dialect.json_in(7)
         )))
         .bind(&a.id)
@@ -182,6 +273,7 @@ impl Store {
         .bind(a.links as i64)
         .bind(options)
         .bind(a.created_at_ms)
+        .bind(tenant.name())
         .execute(&self.pool)
         .await?;
         Ok(())
@@ -194,13 +286,18 @@ impl Store {
         )
     }
 
-    /// One actuator.
-    pub async fn actuator(&self, id: &str) -> Result<Option<Actuator>, StoreError> {
+    /// One actuator of `tenant` (another tenant's is not there).
+    pub async fn actuator(
+        &self,
+        tenant: &Tenant,
+        id: &str,
+    ) -> Result<Option<Actuator>, StoreError> {
         sqlx::query(AssertSqlSafe(format!(
-            "{} WHERE id = $1",
+            "{} WHERE id = $1 AND tenant = $2",
             self.actuator_select()
         )))
         .bind(id)
+        .bind(tenant.name())
         .fetch_optional(&self.pool)
         .await?
         .as_ref()
@@ -208,18 +305,20 @@ impl Store {
         .transpose()
     }
 
-    /// Actuators by id (creation order), after a cursor.
+    /// Actuators of `tenant` by id (creation order), after a cursor.
     pub async fn actuators(
         &self,
+        tenant: &Tenant,
         after: Option<&str>,
         limit: u32,
     ) -> Result<Vec<Actuator>, StoreError> {
         sqlx::query(AssertSqlSafe(format!(
-            "{} WHERE id > $1 ORDER BY id LIMIT $2",
+            "{} WHERE id > $1 AND tenant = $3 ORDER BY id LIMIT $2",
             self.actuator_select()
         )))
         .bind(after.unwrap_or(""))
         .bind(limit as i64)
+        .bind(tenant.name())
         .fetch_all(&self.pool)
         .await?
         .iter()
@@ -227,8 +326,13 @@ impl Store {
         .collect()
     }
 
-    /// Stores a job unless its idempotency key is known or the queue is full.
-    pub async fn insert_job(&self, new: &NewJob, queue_limit: u64) -> Result<Inserted, StoreError> {
+    /// Stores a job unless its idempotency key is known or a queue limit
+    /// (of all jobs, or of the job's tenant) is reached.
+    pub async fn insert_job(
+        &self,
+        new: &NewJob,
+        limits: QueueLimits,
+    ) -> Result<Inserted, StoreError> {
         if let Some(key) = &new.idempotency_key {
             if let Some(found) = self.job_by_key(key).await? {
                 return Ok(found);
@@ -243,9 +347,10 @@ impl Store {
         // One statement: the queue check and the insert are atomic.
         let inserted = sqlx::query(AssertSqlSafe(format!(
             "INSERT INTO jobs (id, status, kind, actuator_id, spec, idempotency_key, request_hash,
-                               frames_total, created_at_ms, updated_at_ms)
-             SELECT $1, 'queued', $2, $3, {}, $5, $6, $7, $8, $8
+                               frames_total, created_at_ms, updated_at_ms, tenant)
+             SELECT $1, 'queued', $2, $3, {}, $5, $6, $7, $8, $8, $10
              WHERE (SELECT COUNT(*) FROM jobs WHERE status = 'queued') < $9
+               AND (SELECT COUNT(*) FROM jobs WHERE status = 'queued' AND tenant = $10) < $11
              ON CONFLICT (idempotency_key) DO NOTHING",
             self.dialect.json_in(4)
         )))
@@ -257,7 +362,9 @@ impl Store {
         .bind(&new.request_hash)
         .bind(new.job.frames() as i64)
         .bind(now)
-        .bind(queue_limit as i64)
+        .bind(limits.total as i64)
+        .bind(new.tenant.name())
+        .bind(limits.per_tenant as i64)
         .execute(&mut *tx)
         .await?
         .rows_affected();
@@ -267,18 +374,28 @@ impl Store {
         tx.commit().await?;
         if inserted == 1 {
             let record = self
-                .job(&new.id)
+                .job(&new.tenant, &new.id)
                 .await?
                 .ok_or_else(|| StoreError::Corrupt("inserted job vanished".into()))?;
             return Ok(Inserted::New(record));
         }
-        // Either a concurrent retry took the key, or the queue is full.
+        // Either a concurrent retry took the key, or a queue is full.
         if let Some(key) = &new.idempotency_key {
             if let Some(found) = self.job_by_key(key).await? {
                 return Ok(found);
             }
         }
-        Ok(Inserted::QueueFull)
+        let queued: i64 =
+            sqlx::query("SELECT COUNT(*) AS n FROM jobs WHERE status = 'queued' AND tenant = $1")
+                .bind(new.tenant.name())
+                .fetch_one(&self.pool)
+                .await?
+                .try_get("n")?;
+        Ok(if queued as u64 >= limits.per_tenant {
+            Inserted::TenantQueueFull
+        } else {
+            Inserted::QueueFull
+        })
     }
 
     async fn job_by_key(&self, key: &str) -> Result<Option<Inserted>, StoreError> {
@@ -298,12 +415,13 @@ impl Store {
         .transpose()
     }
 
-    /// One job.
-    pub async fn job(&self, id: &str) -> Result<Option<JobInfo>, StoreError> {
+    /// One job of `tenant` (another tenant's is not there).
+    pub async fn job(&self, tenant: &Tenant, id: &str) -> Result<Option<JobInfo>, StoreError> {
         sqlx::query(AssertSqlSafe(format!(
-            "SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1"
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1 AND tenant = $2"
         )))
         .bind(id)
+        .bind(tenant.name())
         .fetch_optional(&self.pool)
         .await?
         .as_ref()
@@ -311,21 +429,24 @@ impl Store {
         .transpose()
     }
 
-    /// Jobs by id (creation order), optionally of one status, after a cursor.
+    /// Jobs of `tenant` by id (creation order), optionally of one status,
+    /// after a cursor.
     pub async fn jobs(
         &self,
+        tenant: &Tenant,
         status: Option<JobStatus>,
         after: Option<&str>,
         limit: u32,
     ) -> Result<Vec<JobInfo>, StoreError> {
         sqlx::query(AssertSqlSafe(format!(
             "SELECT {JOB_COLUMNS} FROM jobs
-             WHERE id > $1 AND (CAST($2 AS TEXT) IS NULL OR status = $2)
+             WHERE id > $1 AND (CAST($2 AS TEXT) IS NULL OR status = $2) AND tenant = $4
              ORDER BY id LIMIT $3"
         )))
         .bind(after.unwrap_or(""))
         .bind(status.map(JobStatus::name))
         .bind(limit as i64)
+        .bind(tenant.name())
         .fetch_all(&self.pool)
         .await?
         .iter()
@@ -389,7 +510,7 @@ impl Store {
         id: &str,
         worker: &str,
         done: u64,
-        result: &[u8],
+        result: &EncodedResult,
     ) -> Result<bool, StoreError> {
         let mut tx = self.pool.begin().await?;
         let n = sqlx::query(
@@ -411,9 +532,20 @@ impl Store {
         sqlx::query("INSERT INTO results (job_id, format, body) VALUES ($1, $2, $3)")
             .bind(id)
             .bind(codec::FORMAT)
-            .bind(result.to_vec())
+            .bind(result.header.clone())
             .execute(&mut *tx)
             .await?;
+        for (first, frames, body) in &result.chunks {
+            sqlx::query(
+                "INSERT INTO result_chunks (job_id, first_frame, frames, body) VALUES ($1, $2, $3, $4)",
+            )
+            .bind(id)
+            .bind(*first as i64)
+            .bind(*frames as i64)
+            .bind(body.clone())
+            .execute(&mut *tx)
+            .await?;
+        }
         tx.commit().await?;
         Ok(true)
     }
@@ -456,29 +588,60 @@ impl Store {
         Ok(())
     }
 
-    /// Cancels a queued or running job; the job after it, or `None` if
-    /// there is no such job.
-    pub async fn cancel(&self, id: &str) -> Result<Option<JobInfo>, StoreError> {
+    /// Cancels a queued or running job of `tenant`; the job after it, or
+    /// `None` if `tenant` has no such job.
+    pub async fn cancel(&self, tenant: &Tenant, id: &str) -> Result<Option<JobInfo>, StoreError> {
         sqlx::query(
             "UPDATE jobs SET status = 'cancelled', worker = NULL, lease_until_ms = NULL,
                              updated_at_ms = $1
-             WHERE id = $2 AND status IN ('queued', 'running')",
+             WHERE id = $2 AND tenant = $3 AND status IN ('queued', 'running')",
         )
         .bind(now_ms())
         .bind(id)
+        .bind(tenant.name())
         .execute(&self.pool)
         .await?;
-        self.job(id).await
+        self.job(tenant, id).await
     }
 
-    /// The stored result of a succeeded job.
-    pub async fn result(&self, id: &str) -> Result<Option<Vec<u8>>, StoreError> {
-        Ok(sqlx::query("SELECT body FROM results WHERE job_id = $1")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .map(|r| r.try_get("body"))
-            .transpose()?)
+    /// The stored result of a succeeded job: its format and body (the
+    /// header, or the whole result if stored before chunks; see [`codec`]).
+    pub async fn result(&self, id: &str) -> Result<Option<(String, Vec<u8>)>, StoreError> {
+        Ok(
+            sqlx::query("SELECT format, body FROM results WHERE job_id = $1")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?
+                .map(|r| Ok::<_, sqlx::Error>((r.try_get("format")?, r.try_get("body")?)))
+                .transpose()?,
+        )
+    }
+
+    /// The chunks of a result that hold any of `frames`, in frame order:
+    /// (first frame, body).
+    pub async fn result_chunks(
+        &self,
+        id: &str,
+        frames: std::ops::Range<u64>,
+    ) -> Result<Vec<(u64, Vec<u8>)>, StoreError> {
+        sqlx::query(
+            "SELECT first_frame, body FROM result_chunks
+             WHERE job_id = $1 AND first_frame < $2 AND first_frame + frames > $3
+             ORDER BY first_frame",
+        )
+        .bind(id)
+        .bind(frames.end as i64)
+        .bind(frames.start as i64)
+        .fetch_all(&self.pool)
+        .await?
+        .into_iter()
+        .map(|r| {
+            Ok((
+                r.try_get::<i64, _>("first_frame")? as u64,
+                r.try_get("body")?,
+            ))
+        })
+        .collect()
     }
 
     /// How many jobs are in each status (every status present).

@@ -194,6 +194,38 @@ fn the_kubernetes_manifests_match_the_binary() {
     assert_eq!(&pdb["spec"]["selector"]["matchLabels"], labels);
     let min = pdb["spec"]["minAvailable"].as_u64().unwrap();
     assert!(min >= 1 && min < spec["replicas"].as_u64().unwrap());
+
+    // Keys: the server is not told to run open, so the first key comes
+    // from the one Job, which runs the CLI on the same database Secret.
+    assert!(
+        env.iter()
+            .all(|e| e["name"] != "EAPSHAPE_ALLOW_UNAUTHENTICATED"),
+        "the pods must not run open"
+    );
+    let [job] = of_kind(&docs, "Job")[..] else {
+        panic!("one Job (the first API key) expected")
+    };
+    let keys_container = &job["spec"]["template"]["spec"]["containers"][0];
+    assert_eq!(keys_container["image"], container["image"]);
+    let args: Vec<&str> = keys_container["args"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a.as_str().unwrap())
+        .collect();
+    assert_eq!(args[..2], ["keys", "create"]);
+    <eapshape::cli::Cli as clap::Parser>::try_parse_from(
+        std::iter::once("eapshape").chain(args.iter().copied()),
+    )
+    .expect("the Job's arguments parse as the CLI's");
+    assert_eq!(
+        keys_container["env"][0]["valueFrom"]["secretKeyRef"],
+        *reference
+    );
+    assert_eq!(
+        job["spec"]["template"]["spec"]["securityContext"]["runAsNonRoot"],
+        true
+    );
 }
 
 #[test]

@@ -142,7 +142,10 @@ async fn jobs_can_be_submitted_watched_streamed_and_fetched() {
         .collect()
         .await;
     let result = grpc
-        .get_result(proto::GetResultRequest { id: job.id.clone() })
+        .get_result(proto::GetResultRequest {
+            id: job.id.clone(),
+            ..Default::default()
+        })
         .await
         .unwrap()
         .into_inner();
@@ -189,7 +192,10 @@ async fn a_running_job_streams_its_frames_as_they_are_solved() {
     assert!(live_frames > 0, "no frame was streamed while the job ran");
     // Live frames carry the same shapes as the final result.
     let result = grpc
-        .get_result(proto::GetResultRequest { id: job.id })
+        .get_result(proto::GetResultRequest {
+            id: job.id,
+            ..Default::default()
+        })
         .await
         .unwrap()
         .into_inner();
@@ -386,7 +392,10 @@ async fn a_result_not_ready_is_a_failed_precondition() {
     let mut grpc = connect(&server).await;
     let job = submit_slow(&mut grpc, 3000).await;
     let e = grpc
-        .get_result(proto::GetResultRequest { id: job.id.clone() })
+        .get_result(proto::GetResultRequest {
+            id: job.id.clone(),
+            ..Default::default()
+        })
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::FailedPrecondition, "{e}");

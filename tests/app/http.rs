@@ -1087,7 +1087,10 @@ async fn internal_errors_answer_an_id_and_keep_their_detail_in_the_log() {
             .await
             .unwrap();
     let status = grpc
-        .get_result(proto::GetResultRequest { id: id.clone() })
+        .get_result(proto::GetResultRequest {
+            id: id.clone(),
+            ..Default::default()
+        })
         .await
         .unwrap_err();
     assert_eq!(status.code(), tonic::Code::Internal);

@@ -19,7 +19,11 @@ const LAYERS: &[(&str, Peers, &[&str])] = &[
         Peers::Ordered,
         &["solver", "rates", "accuracy", "model"],
     ),
-    ("documents", Peers::Ordered, &["report", "job", "actuator"]),
+    (
+        "documents",
+        Peers::Ordered,
+        &["report", "job", "actuator", "tenant"],
+    ),
     ("wire", Peers::Ordered, &["proto", "telemetry"]),
     ("storage", Peers::Ordered, &["storage"]),
     ("pool", Peers::Ordered, &["workers"]),

@@ -21,4 +21,6 @@ mod layers;
 mod outage;
 mod postgres;
 mod python_clients;
+mod results;
 mod storage;
+mod tenants;

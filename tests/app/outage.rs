@@ -245,13 +245,22 @@ async fn assert_unavailable(http: &reqwest::Client, server: &Server, job: &str, 
     );
 }
 
-/// How many times the server's log says job `id` succeeded.
-fn successes(server: &Server, id: &str) -> usize {
-    server
-        .log()
-        .lines()
-        .filter(|l| l.contains("job succeeded") && l.contains(id))
-        .count()
+/// How many times the server's log says job `id` succeeded: waits for the
+/// first such line (the worker logs it just after the job's status
+/// changed, which is what the test saw), then counts.
+async fn successes(server: &Server, id: &str) -> usize {
+    let count = || {
+        server
+            .log()
+            .lines()
+            .filter(|l| l.contains("job succeeded") && l.contains(id))
+            .count()
+    };
+    let started = Instant::now();
+    while count() == 0 && started.elapsed() < Duration::from_secs(10) {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    count()
 }
 
 /// Polls `/readyz` until it says ready.
@@ -333,7 +342,7 @@ async fn postgres_outage_fails_fast_and_every_job_ends_once() {
         let frames = job["progress"]["total"].as_u64().unwrap() as usize;
         assert_eq!(result["frames"].as_array().unwrap().len(), frames, "{id}");
         assert_eq!(
-            successes(&server, id),
+            successes(&server, id).await,
             1,
             "{id} succeeded once:\n{}",
             server.log()
@@ -469,7 +478,7 @@ async fn sqlite_on_a_full_disk_answers_503_and_recovers() {
     std::fs::remove_file(filler).unwrap();
     let job = wait_final(&http, &server, &running).await;
     assert_eq!(job["status"], "succeeded", "{job}");
-    assert_eq!(successes(&server, &running), 1, "{}", server.log());
+    assert_eq!(successes(&server, &running).await, 1, "{}", server.log());
     let result = get_json(&http, &server, &format!("/v1/jobs/{running}/result")).await;
     assert_eq!(result["frames"].as_array().unwrap().len(), 300);
     wait_ready(&http, &server, Duration::from_secs(10)).await;

@@ -11,7 +11,8 @@ use eapshape::job::{JobKind, JobStatus, ResolvedJob};
 use eapshape::model::{Calibration, FitOptions, VoltageModel};
 use eapshape::solver::SolveOptions;
 use eapshape::storage::dialect::QueueEvents;
-use eapshape::storage::{Dialect, Inserted, NewJob, Store};
+use eapshape::storage::{codec, Dialect, EncodedResult, Inserted, NewJob, QueueLimits, Store};
+use eapshape::tenant::{key_hash, Tenant};
 use eapshape::track::TipTrackJson;
 use sqlx::Row;
 use support::{PostgresDatabase, Scratch};
@@ -35,12 +36,33 @@ fn resolved(tag: f64) -> ResolvedJob {
     }
 }
 
+/// A queue limit of `total` jobs (a tenant's share is tested apart).
+fn limits(total: u64) -> QueueLimits {
+    QueueLimits {
+        total,
+        per_tenant: u64::MAX >> 1,
+    }
+}
+
 fn job(id: &str, key: Option<&str>, hash: &str) -> NewJob {
     NewJob {
         id: id.to_string(),
+        tenant: Tenant::open(),
         job: resolved(id.len() as f64 + id.bytes().map(f64::from).sum::<f64>()),
         idempotency_key: key.map(str::to_string),
         request_hash: hash.to_string(),
+    }
+}
+
+/// A stand-in result of 81 frames in chunks of 40: header `tag`, chunks
+/// `"tag 0"`, `"tag 40"`, `"tag 80"` (storage keeps bytes; it does not read
+/// them).
+fn encoded(tag: &str) -> EncodedResult {
+    EncodedResult {
+        header: tag.as_bytes().to_vec(),
+        chunks: [(0, 40), (40, 40), (80, 1)]
+            .map(|(first, frames)| (first, frames, format!("{tag} {first}").into_bytes()))
+            .to_vec(),
     }
 }
 
@@ -79,20 +101,24 @@ fn model(volts: &[f64]) -> VoltageModel {
 }
 
 async fn contract(store: Store) {
+    let open = Tenant::open();
     store.ping().await.unwrap();
 
     // Actuators, paged by id.
     for id in ["a1", "a2", "a3"] {
-        store.insert_actuator(&actuator(id)).await.unwrap();
+        store.insert_actuator(&open, &actuator(id)).await.unwrap();
     }
-    assert_eq!(store.actuator("a2").await.unwrap().unwrap(), actuator("a2"));
-    assert!(store.actuator("nope").await.unwrap().is_none());
-    let page = store.actuators(None, 2).await.unwrap();
+    assert_eq!(
+        store.actuator(&open, "a2").await.unwrap().unwrap(),
+        actuator("a2")
+    );
+    assert!(store.actuator(&open, "nope").await.unwrap().is_none());
+    let page = store.actuators(&open, None, 2).await.unwrap();
     assert_eq!(
         page.iter().map(|a| a.id.as_str()).collect::<Vec<_>>(),
         ["a1", "a2"]
     );
-    let rest = store.actuators(Some("a2"), 2).await.unwrap();
+    let rest = store.actuators(&open, Some("a2"), 2).await.unwrap();
     assert_eq!(
         rest.iter().map(|a| a.id.as_str()).collect::<Vec<_>>(),
         ["a3"]
@@ -100,7 +126,7 @@ async fn contract(store: Store) {
 
     // Jobs: idempotency and the queue limit.
     let Inserted::New(j1) = store
-        .insert_job(&job("j1", Some("key"), "h1"), 3)
+        .insert_job(&job("j1", Some("key"), "h1"), limits(3))
         .await
         .unwrap()
     else {
@@ -111,7 +137,7 @@ async fn contract(store: Store) {
         (JobStatus::Queued, 81, 0)
     );
     match store
-        .insert_job(&job("j1-retry", Some("key"), "h1"), 3)
+        .insert_job(&job("j1-retry", Some("key"), "h1"), limits(3))
         .await
         .unwrap()
     {
@@ -119,18 +145,30 @@ async fn contract(store: Store) {
         other => panic!("retry inserted again: {other:?}"),
     }
     assert!(matches!(
-        store.insert_job(&job("j2", None, "h2"), 3).await.unwrap(),
+        store
+            .insert_job(&job("j2", None, "h2"), limits(3))
+            .await
+            .unwrap(),
         Inserted::New(_)
     ));
     assert!(matches!(
-        store.insert_job(&job("j3", None, "h3"), 3).await.unwrap(),
+        store
+            .insert_job(&job("j3", None, "h3"), limits(3))
+            .await
+            .unwrap(),
         Inserted::New(_)
     ));
     assert_eq!(
-        store.insert_job(&job("j4", None, "h4"), 3).await.unwrap(),
+        store
+            .insert_job(&job("j4", None, "h4"), limits(3))
+            .await
+            .unwrap(),
         Inserted::QueueFull
     );
-    let queued = store.jobs(Some(JobStatus::Queued), None, 10).await.unwrap();
+    let queued = store
+        .jobs(&open, Some(JobStatus::Queued), None, 10)
+        .await
+        .unwrap();
     assert_eq!(
         queued.iter().map(|j| j.id.as_str()).collect::<Vec<_>>(),
         ["j1", "j2", "j3"]
@@ -143,32 +181,64 @@ async fn contract(store: Store) {
     assert_eq!(c1.job.as_ref().unwrap(), &job("j1", None, "").job);
     assert_eq!(c1.attempts, 1);
     assert!(store.heartbeat("j1", "w1", 40, 60_000).await.unwrap());
-    assert_eq!(store.job("j1").await.unwrap().unwrap().progress.done, 40);
+    assert_eq!(
+        store.job(&open, "j1").await.unwrap().unwrap().progress.done,
+        40
+    );
     // Only the holder renews or completes.
     assert!(!store.heartbeat("j1", "w2", 41, 60_000).await.unwrap());
-    assert!(!store.complete("j1", "w2", 81, b"x").await.unwrap());
+    assert!(!store.complete("j1", "w2", 81, &encoded("x")).await.unwrap());
     assert!(store
-        .complete("j1", "w1", 81, b"result bytes")
+        .complete("j1", "w1", 81, &encoded("result"))
         .await
         .unwrap());
-    assert_eq!(store.result("j1").await.unwrap().unwrap(), b"result bytes");
+    assert_eq!(
+        store.result("j1").await.unwrap().unwrap(),
+        (codec::FORMAT.to_string(), b"result".to_vec())
+    );
+    // A range reads the chunks that hold any of its frames, in order.
+    let chunks = |frames| {
+        let store = store.clone();
+        async move {
+            let found = store.result_chunks("j1", frames).await.unwrap();
+            found
+                .into_iter()
+                .map(|(first, body)| (first, String::from_utf8(body).unwrap()))
+                .collect::<Vec<_>>()
+        }
+    };
+    let c = |first: u64, body: &str| (first, body.to_string());
+    assert_eq!(chunks(0..10).await, [c(0, "result 0")]);
+    assert_eq!(chunks(39..41).await, [c(0, "result 0"), c(40, "result 40")]);
+    assert_eq!(
+        chunks(40..81).await,
+        [c(40, "result 40"), c(80, "result 80")]
+    );
+    assert_eq!(chunks(0..81).await.len(), 3);
+    assert!(chunks(81..100).await.is_empty());
     assert!(
-        !store.complete("j1", "w1", 81, b"again").await.unwrap(),
+        !store
+            .complete("j1", "w1", 81, &encoded("again"))
+            .await
+            .unwrap(),
         "completed twice"
     );
-    let done = store.job("j1").await.unwrap().unwrap();
+    let done = store.job(&open, "j1").await.unwrap().unwrap();
     assert_eq!(
         (done.status, done.progress.done),
         (JobStatus::Succeeded, 81)
     );
 
     // Cancelling a running job makes its worker's next renewal fail.
-    let cancelled = store.cancel("j2").await.unwrap().unwrap();
+    let cancelled = store.cancel(&open, "j2").await.unwrap().unwrap();
     assert_eq!(cancelled.status, JobStatus::Cancelled);
     assert!(!store.heartbeat("j2", "w2", 10, 60_000).await.unwrap());
-    assert!(!store.complete("j2", "w2", 81, b"late").await.unwrap());
+    assert!(!store
+        .complete("j2", "w2", 81, &encoded("late"))
+        .await
+        .unwrap());
     assert!(store.result("j2").await.unwrap().is_none());
-    assert!(store.cancel("nope").await.unwrap().is_none());
+    assert!(store.cancel(&open, "nope").await.unwrap().is_none());
 
     // A lease that runs out lets another worker take the job over.
     // (A 500 ms lease: long enough that a loaded machine cannot let it
@@ -189,7 +259,7 @@ async fn contract(store: Store) {
     // Handing a job back queues it again; failing records why.
     store.release("j3", "w4").await.unwrap();
     assert_eq!(
-        store.job("j3").await.unwrap().unwrap().status,
+        store.job(&open, "j3").await.unwrap().unwrap().status,
         JobStatus::Queued
     );
     let c5 = store.claim("w5", 60_000).await.unwrap().unwrap();
@@ -197,7 +267,7 @@ async fn contract(store: Store) {
         .fail(&c5.id, "w5", "stored job is unreadable")
         .await
         .unwrap());
-    let failed = store.job("j3").await.unwrap().unwrap();
+    let failed = store.job(&open, "j3").await.unwrap().unwrap();
     assert_eq!(
         (failed.status, failed.error.as_deref()),
         (JobStatus::Failed, Some("stored job is unreadable"))
@@ -267,11 +337,95 @@ async fn coefficients_answer_sql(url: &str) {
     pool.close().await;
 }
 
+/// Tenants: another tenant's actuators and jobs are not there for reading,
+/// listing or cancelling; a tenant's share of the queue is limited; keys
+/// are found by hash until revoked.
+async fn tenants(store: &Store) {
+    let (open, lab) = (Tenant::open(), Tenant::named("lab"));
+    store.insert_actuator(&lab, &actuator("t1")).await.unwrap();
+    assert!(store.actuator(&open, "t1").await.unwrap().is_none());
+    assert_eq!(
+        store.actuator(&lab, "t1").await.unwrap().unwrap(),
+        actuator("t1")
+    );
+    let listed = |items: Vec<eapshape::actuator::Actuator>| {
+        items.into_iter().map(|a| a.id).collect::<Vec<_>>()
+    };
+    assert_eq!(
+        listed(store.actuators(&lab, None, 100).await.unwrap()),
+        ["t1"]
+    );
+    assert!(!listed(store.actuators(&open, None, 100).await.unwrap()).contains(&"t1".to_string()));
+
+    // The open tenant's j1 holds idempotency key "key"; the service stores
+    // another tenant's keys scoped, so the same key is a new job for it.
+    let lab_job = |id: &str, key: Option<&str>| NewJob {
+        tenant: lab.clone(),
+        ..job(id, key, "h")
+    };
+    let share = QueueLimits {
+        total: 1000,
+        per_tenant: 1,
+    };
+    assert!(matches!(
+        store
+            .insert_job(&lab_job("t-j1", Some(&lab.scoped_key("key"))), share)
+            .await
+            .unwrap(),
+        Inserted::New(_)
+    ));
+    assert_eq!(
+        store
+            .insert_job(&lab_job("t-j2", None), share)
+            .await
+            .unwrap(),
+        Inserted::TenantQueueFull
+    );
+    assert!(store.job(&open, "t-j1").await.unwrap().is_none());
+    assert!(store.cancel(&open, "t-j1").await.unwrap().is_none());
+    let held = store.job(&lab, "t-j1").await.unwrap().unwrap();
+    assert_eq!(
+        held.status,
+        JobStatus::Queued,
+        "not cancelled by another tenant"
+    );
+    let jobs = store.jobs(&lab, None, None, 100).await.unwrap();
+    assert_eq!(
+        jobs.iter().map(|j| j.id.as_str()).collect::<Vec<_>>(),
+        ["t-j1"]
+    );
+    assert!(store
+        .jobs(&open, None, None, 1000)
+        .await
+        .unwrap()
+        .iter()
+        .all(|j| j.id != "t-j1"));
+
+    assert!(!store.has_keys().await.unwrap());
+    store
+        .insert_key("k1", &lab, &key_hash("secret"))
+        .await
+        .unwrap();
+    assert!(store.has_keys().await.unwrap());
+    assert_eq!(
+        store.key_tenant(&key_hash("secret")).await.unwrap(),
+        Some(lab.clone())
+    );
+    assert_eq!(store.key_tenant(&key_hash("other")).await.unwrap(), None);
+    assert!(store.revoke_key("k1").await.unwrap());
+    assert!(!store.revoke_key("k1").await.unwrap(), "revoked once");
+    assert_eq!(store.key_tenant(&key_hash("secret")).await.unwrap(), None);
+    assert!(!store.has_keys().await.unwrap());
+    let keys = store.keys().await.unwrap();
+    assert_eq!((keys.len(), keys[0].tenant.as_str()), (1, "lab"));
+    assert!(keys[0].revoked_at_ms.is_some());
+}
+
 /// Many workers claiming at once take every job exactly once.
 async fn concurrent_claims(store: Store) {
     for k in 0..40 {
         store
-            .insert_job(&job(&format!("c{k:02}"), None, "h"), 1000)
+            .insert_job(&job(&format!("c{k:02}"), None, "h"), limits(1000))
             .await
             .unwrap();
     }
@@ -302,6 +456,7 @@ async fn sqlite_keeps_the_store_contract() {
     let store = Store::open(&scratch.database_url()).await.unwrap();
     assert_eq!(store.dialect(), Dialect::Sqlite);
     contract(store.clone()).await;
+    tenants(&store).await;
     coefficients_answer_sql(&scratch.database_url()).await;
     let scratch = Scratch::new("store-sqlite-claims");
     concurrent_claims(Store::open(&scratch.database_url()).await.unwrap()).await;
@@ -313,6 +468,7 @@ async fn postgres_keeps_the_store_contract() {
     let store = Store::open(&db.url).await.unwrap();
     assert_eq!(store.dialect(), Dialect::Postgres);
     contract(store.clone()).await;
+    tenants(&store).await;
     coefficients_answer_sql(&db.url).await;
     store.close().await;
     let claims = PostgresDatabase::create("claims").await;
@@ -326,12 +482,16 @@ async fn migrations_are_applied_once() {
     let scratch = Scratch::new("store-migrate");
     Store::open(&scratch.database_url()).await.unwrap();
     let store = Store::open(&scratch.database_url()).await.unwrap();
-    store.insert_actuator(&actuator("x")).await.unwrap();
+    let open = Tenant::open();
+    store.insert_actuator(&open, &actuator("x")).await.unwrap();
     let db = PostgresDatabase::create("migrate").await;
     // Replicas starting together: sqlx's advisory lock lets one migrate.
     let (a, b) = tokio::join!(Store::open(&db.url), Store::open(&db.url));
-    a.unwrap().insert_actuator(&actuator("x")).await.unwrap();
-    assert!(b.unwrap().actuator("x").await.unwrap().is_some());
+    a.unwrap()
+        .insert_actuator(&open, &actuator("x"))
+        .await
+        .unwrap();
+    assert!(b.unwrap().actuator(&open, "x").await.unwrap().is_some());
     db.drop().await;
 }
 
@@ -377,10 +537,11 @@ async fn an_old_database_is_migrated(url: &str, old_schema: &str) {
         .unwrap();
     pool.close().await;
     let store = Store::open(url).await.unwrap();
+    let open = Tenant::open();
     let moved = store.model("old").await.unwrap().unwrap();
     assert_eq!((moved.version, moved.created_at_ms), (1, 7));
     assert_eq!(moved.model, original);
-    let a = store.actuator("old").await.unwrap().unwrap();
+    let a = store.actuator(&open, "old").await.unwrap().unwrap();
     assert_eq!(a.options, SolveOptions::default());
     assert_eq!(
         store.insert_model("old", original).await.unwrap().version,
@@ -431,7 +592,10 @@ async fn queued_jobs_are_announced_to_other_replicas_on_postgres() {
         Store::open(&db.url).await.unwrap(),
     );
     let mut events = here.queue_events().await.expect("LISTEN on PostgreSQL");
-    there.insert_job(&job("n1", None, "h"), 10).await.unwrap();
+    there
+        .insert_job(&job("n1", None, "h"), limits(10))
+        .await
+        .unwrap();
     assert!(announced(&mut events).await, "the insert was not announced");
     let claimed = there.claim("w", 60_000).await.unwrap().unwrap();
     there.release(&claimed.id, "w").await.unwrap();

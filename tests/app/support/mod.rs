@@ -198,7 +198,15 @@ impl Server {
             .unwrap();
         let mut child = Command::new(env!("CARGO_BIN_EXE_eapshape"))
             .args(["serve", "--database-url", database_url])
-            .args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"])
+            .args(
+                [
+                    ["--http-addr", "127.0.0.1:0"],
+                    ["--grpc-addr", "127.0.0.1:0"],
+                ]
+                .into_iter()
+                .filter(|[flag, _]| !extra.contains(flag))
+                .flatten(),
+            )
             .args(extra)
             .env("RUST_LOG", "info")
             .stdout(Stdio::piped())
@@ -233,6 +241,14 @@ impl Server {
             grpc: format!("http://{}", field("grpc=")),
             log,
             running: Running::Process(Some(child)),
+        }
+    }
+
+    /// The process id of a server process.
+    pub fn pid(&self) -> u32 {
+        match &self.running {
+            Running::Process(Some(child)) => child.id(),
+            _ => panic!("only a server process has a pid"),
         }
     }
 
