@@ -177,7 +177,7 @@ fn results(c: &mut Criterion) {
     });
     group.bench_function("decode+report (from chunks)", |b| {
         b.iter(|| {
-            codec::decode_window(&header, black_box(&chunks))
+            codec::decode_window(&header, black_box(&chunks), 0..9_000)
                 .unwrap()
                 .report()
         })

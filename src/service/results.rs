@@ -168,15 +168,12 @@ impl OpenResult {
         let header = header.clone();
         tokio::task::spawn_blocking(move || {
             let bodies: Vec<Vec<u8>> = chunks.into_iter().map(|c| c.1).collect();
-            let window = codec::decode_window(&header, &bodies)?;
-            let keep = range.start - first..range.end - first;
-            if window.solution.frames.len() < keep.end {
-                return Err(ServiceError::Internal(format!(
-                    "stored result chunks end before frame {}",
-                    range.end
-                )));
-            }
-            Ok(then(window.frame_reports(keep)))
+            // Only the frames the rates reach are decoded and reported.
+            let window =
+                codec::decode_window(&header, &bodies, reach.start - first..reach.end - first)?;
+            Ok(then(window.frame_reports(
+                range.start - reach.start..range.end - reach.start,
+            )))
         })
         .await
         .map_err(|e| ServiceError::Internal(e.to_string()))?

@@ -193,13 +193,16 @@ pub fn open(format: &str, bytes: &[u8]) -> Result<Opened, StoreError> {
     }
 }
 
-/// The frames of consecutive chunks (as read from `result_chunks`, in
-/// order) under their header, decoded as one solve of those frames.
+/// Frames `keep` (counted from the first chunk's first frame) of
+/// consecutive chunks (as read from `result_chunks`, in order) under their
+/// header, decoded as one solve of those frames: a range is decoded, and
+/// later reported, without the rest of its chunks.
 pub fn decode_window(
     header: &proto::StoredSolution,
     chunks: &[Vec<u8>],
+    keep: Range<usize>,
 ) -> Result<SolvedJob, StoreError> {
-    let mut whole = header.clone();
+    let mut whole = proto::StoredSolution::default();
     for bytes in chunks {
         let c = proto::StoredSolution::decode(bytes.as_slice())
             .map_err(|e| StoreError::Corrupt(format!("stored result chunk: {e}")))?;
@@ -214,7 +217,17 @@ pub fn decode_window(
         whole.fit_parameters.extend(c.fit_parameters);
         whole.joints_sd_mm.extend(c.joints_sd_mm);
     }
-    from_stored(whole)
+    let frames = whole.iterations.len();
+    if keep.start > keep.end || keep.end > frames {
+        return Err(StoreError::Corrupt(format!(
+            "stored result chunks hold {frames} frames, not frames {keep:?}"
+        )));
+    }
+    let mut window = frames_of(&whole, frames, keep);
+    window.method = header.method.clone();
+    window.link_lengths_mm = header.link_lengths_mm.clone();
+    window.track_fit = header.track_fit;
+    from_stored(window)
 }
 
 /// The whole stored form of a solved job.

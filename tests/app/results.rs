@@ -272,8 +272,10 @@ async fn a_million_frame_job_is_read_in_pieces_with_flat_memory() {
     );
     let http = client();
     // A steady bend, sampled every 10 ms: a CSV of a million rows, solved
-    // by the constant-curvature baseline (the storage and the reading are
-    // under test here, not a solver).
+    // on a two-link chain in closed form, a few operations a frame (the
+    // storage and the reading are under test here, not a solver; in a debug
+    // build on a loaded machine a 16-link solve of a million frames takes
+    // minutes). `bench/big_result.py` measures 16 links, release.
     let frames = 1_000_000;
     let mut csv = String::from("t,x,y\n");
     for k in 0..frames {
@@ -288,7 +290,7 @@ async fn a_million_frame_job_is_read_in_pieces_with_flat_memory() {
     }
     let started = Instant::now();
     let r = http
-        .post(server.url("/v1/jobs?method=constant-curvature"))
+        .post(server.url("/v1/jobs?method=analytic2&links=2"))
         .header("content-type", "text/csv")
         .body(csv)
         .send()
@@ -450,7 +452,7 @@ async fn a_result_stored_whole_by_an_earlier_release_reads_the_same() {
     let codec::Opened::Chunked { header, .. } = codec::open(codec::FORMAT, &header).unwrap() else {
         panic!("a new result is chunked")
     };
-    let solved = codec::decode_window(&header, &bodies).unwrap();
+    let solved = codec::decode_window(&header, &bodies, 0..1_500).unwrap();
     sqlx::query("DELETE FROM result_chunks WHERE job_id = $1")
         .bind(&id)
         .execute(&pool)
