@@ -88,11 +88,18 @@ impl FrameRange {
 pub struct OpenResult {
     store: Store,
     id: String,
-    opened: Arc<Opened>,
-    /// A result stored whole (before chunks), reported once on open.
-    whole: Option<Arc<Vec<FrameReport>>>,
+    frames: Frames,
     summary: ResultSummary,
     range: Range<usize>,
+}
+
+/// Where an open result's frames come from.
+#[derive(Clone)]
+enum Frames {
+    /// Stored chunks, read by range under this header.
+    Chunked(Arc<crate::proto::StoredSolution>),
+    /// A result stored whole (before chunks), reported once on open.
+    Reported(Arc<Vec<FrameReport>>),
 }
 
 impl std::fmt::Debug for OpenResult {
@@ -144,14 +151,14 @@ impl OpenResult {
     {
         let total = self.summary.frames;
         let range = range.start.min(total)..range.end.min(total);
-        if let Some(all) = &self.whole {
-            let all = all.clone();
-            return tokio::task::spawn_blocking(move || then(all[range].to_vec()))
-                .await
-                .map_err(|e| ServiceError::Internal(e.to_string()));
-        }
-        let Opened::Chunked { header, .. } = self.opened.as_ref() else {
-            unreachable!("a whole result is reported on open")
+        let header = match &self.frames {
+            Frames::Reported(all) => {
+                let all = all.clone();
+                return tokio::task::spawn_blocking(move || then(all[range].to_vec()))
+                    .await
+                    .map_err(|e| ServiceError::Internal(e.to_string()));
+            }
+            Frames::Chunked(header) => header.clone(),
         };
         let reach = range.start.saturating_sub(REACH_FRAMES)..(range.end + REACH_FRAMES).min(total);
         let chunks = self
@@ -165,7 +172,6 @@ impl OpenResult {
                 self.id, reach.start
             )));
         }
-        let header = header.clone();
         tokio::task::spawn_blocking(move || {
             let bodies: Vec<Vec<u8>> = chunks.into_iter().map(|c| c.1).collect();
             // Only the frames the rates reach are decoded and reported.
@@ -231,23 +237,24 @@ impl Service {
         let (format, bytes) = self.store.result(id).await?.ok_or_else(|| {
             ServiceError::Internal(format!("job {id} succeeded but has no stored result"))
         })?;
-        let (opened, whole) = tokio::task::spawn_blocking(move || {
-            let opened = codec::open(&format, &bytes)?;
-            let whole = match &opened {
-                Opened::Whole(solved) => Some(Arc::new(solved.report().frames)),
-                Opened::Chunked { .. } => None,
-            };
-            Ok::<_, ServiceError>((opened, whole))
+        let (summary, frames) = tokio::task::spawn_blocking(move || {
+            Ok::<_, ServiceError>(match codec::open(&format, &bytes)? {
+                Opened::Chunked { summary, header } => {
+                    (summary, Frames::Chunked(Arc::from(header)))
+                }
+                Opened::Whole(solved) => (
+                    ResultSummary::of(&solved),
+                    Frames::Reported(Arc::new(solved.report().frames)),
+                ),
+            })
         })
         .await
         .map_err(|e| ServiceError::Internal(e.to_string()))??;
-        let summary = opened.summary();
         let range = range.resolve(summary.frames);
         Ok(OpenResult {
             store: self.store.clone(),
             id: id.to_string(),
-            opened: Arc::new(opened),
-            whole,
+            frames,
             summary,
             range,
         })

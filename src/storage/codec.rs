@@ -62,16 +62,6 @@ pub enum Opened {
     Whole(Box<SolvedJob>),
 }
 
-impl Opened {
-    /// Of the whole track.
-    pub fn summary(&self) -> ResultSummary {
-        match self {
-            Opened::Chunked { summary, .. } => summary.clone(),
-            Opened::Whole(solved) => ResultSummary::of(solved),
-        }
-    }
-}
-
 /// Encodes a solved job: its header, and its frames in chunks of
 /// [`CHUNK_FRAMES`].
 pub fn encode(solved: &SolvedJob) -> EncodedResult {
