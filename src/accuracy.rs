@@ -1,6 +1,7 @@
 //! Accuracy measures of a solved track (paper eqs. 16-17).
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::kinematics::Point;
 use crate::solver::{FrameSolution, FrameStatus};
@@ -8,16 +9,18 @@ use crate::solver::{FrameSolution, FrameStatus};
 /// RMS tip error per axis (mm): `RMS_x = sqrt(mean_k (X_k − x_k)²)` between
 /// the measured tip `X_k` and the tip `x_k` regenerated from the solved
 /// angles; likewise y.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Rms {
     /// RMS error in x, mm.
+    #[schema(minimum = 0)]
     pub x: f64,
     /// RMS error in y, mm.
+    #[schema(minimum = 0)]
     pub y: f64,
 }
 
 /// How many frames ended in each status.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
 pub struct StatusCounts {
     /// Frames whose tip was reached.
     pub ok: usize,

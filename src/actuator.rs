@@ -5,12 +5,13 @@
 //! per noun, from the database row to the client's JSON.
 
 use serde::Serialize;
+use utoipa::ToSchema;
 
 use crate::model::VoltageModel;
 use crate::solver::SolveOptions;
 
 /// A registered actuator.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct Actuator {
     /// UUID v7, time-ordered (listings page by it).
     pub id: String,
@@ -32,11 +33,12 @@ pub struct Actuator {
 
 /// One stored version of an actuator's voltage model: every calibration
 /// adds one, and the latest is the one predictions use.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct StoredModel {
     /// Its actuator.
     pub actuator_id: String,
     /// 1 for the first calibration, +1 per refit.
+    #[schema(minimum = 1)]
     pub version: u32,
     /// ms since the epoch.
     pub created_at_ms: i64,

@@ -10,6 +10,7 @@ use std::ops::Range;
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::accuracy::TipMetrics;
 use crate::error::InputError;
@@ -21,7 +22,7 @@ use crate::solver::{Method, SolveOptions, TrackSolution};
 use crate::track::{TipTrack, TipTrackJson};
 
 /// The life of a job.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum JobStatus {
     /// Stored, waiting for a worker.
@@ -78,7 +79,7 @@ impl FromStr for JobStatus {
 
 /// How far a job has come, in frames: what a client polling a long job
 /// wants to see move.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
 pub struct Progress {
     /// Frames solved.
     pub done: u64,
@@ -88,7 +89,8 @@ pub struct Progress {
 
 /// A job as stored and as clients see it, without its (possibly large)
 /// input.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[schema(as = Job)]
 pub struct JobInfo {
     /// UUID v7, time-ordered (listings page by it).
     pub id: String,
@@ -99,7 +101,8 @@ pub struct JobInfo {
     /// Why it failed.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
-    /// `track` or `schedule` ([`JobKind::name`]).
+    /// `track` or `schedule`.
+    #[schema(value_type = JobKind)]
     pub kind: String,
     /// The actuator it was submitted for, if any.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -111,7 +114,7 @@ pub struct JobInfo {
 }
 
 /// `track` or `schedule`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum JobKind {
     /// A measured tip track.

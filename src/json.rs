@@ -6,6 +6,8 @@
 //! types that hold a struct use these helpers so that only an object (or,
 //! for an `Option`, `null`) is taken; errors inside still name their path,
 //! because the inner struct is read from the same map access.
+//!
+//! Also [`Xy`], how the documents write a pair, for the OpenAPI schema.
 
 use std::fmt;
 use std::marker::PhantomData;
@@ -119,6 +121,26 @@ impl<'de, T: Deserialize<'de>> Visitor<'de> for Objects<T> {
         Ok(items.into_iter().map(|e| e.0).collect())
     }
 }
+
+/// A pair `[x, y]`: a point (mm) or a tip rate (mm/s, mm/s²), as the
+/// report writes every pair. Only its schema is needed: the pairs
+/// themselves are `[f64; 2]`, which the schema derive cannot bound to two
+/// items.
+pub struct Xy;
+
+impl utoipa::PartialSchema for Xy {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{ArrayBuilder, ObjectBuilder, Type};
+        ArrayBuilder::new()
+            .items(ObjectBuilder::new().schema_type(Type::Number))
+            .min_items(Some(2))
+            .max_items(Some(2))
+            .description(Some("[x, y]"))
+            .into()
+    }
+}
+
+impl utoipa::ToSchema for Xy {}
 
 #[cfg(test)]
 mod tests {

@@ -4,6 +4,7 @@
 //! field names are part of the public interface (see the README).
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::accuracy::{Rms, StatusCounts, TipMetrics};
 use crate::kinematics::{Chain, Point};
@@ -13,7 +14,8 @@ use crate::solver::{FrameSolution, FrameStatus, Method, TrackSolution};
 
 /// One solved frame with its derived quantities: its shape, and the rates
 /// that need its neighbours.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[schema(as = Frame)]
 pub struct FrameReport {
     /// The frame's shape (its fields appear at the top level of the JSON).
     #[serde(flatten)]
@@ -27,12 +29,15 @@ pub struct FrameReport {
     /// α by the Jacobian method, rad/s² (n values).
     pub angular_acceleration_jacobian: Vec<f64>,
     /// Tip velocity, mm/s.
+    #[schema(value_type = crate::json::Xy)]
     pub tip_velocity: [f64; 2],
     /// Tip acceleration, mm/s².
+    #[schema(value_type = crate::json::Xy)]
     pub tip_acceleration: [f64; 2],
     /// (`track`) Standard deviation of each joint's x and y, mm (n + 1
     /// joints, as `joints`): how sure the shape is.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Vec<crate::json::Xy>>)]
     pub joints_sd_mm: Option<Vec<[f64; 2]>>,
     /// (`track`) The identified profile `[b_1, .., b_p]`: curvature along
     /// the actuator is proportional to `1 + Σ b_j P_j(2s/L − 1)` (Legendre
@@ -43,16 +48,19 @@ pub struct FrameReport {
 
 /// A frame's shape: all of a [`FrameReport`] that the frame alone decides,
 /// and so all that a live stream can send the moment it is solved.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct FrameShape {
     /// Time, s.
     pub t: f64,
     /// Measured (or predicted) tip, mm.
+    #[schema(value_type = crate::json::Xy)]
     pub target: [f64; 2],
     /// Tip regenerated from `angles`, mm: for `track`, the fitted tip.
+    #[schema(value_type = crate::json::Xy)]
     pub tip: [f64; 2],
     /// `|tip − target|`, mm. For `track` on a noisy track this is mostly
     /// the measurement's noise, not an error of the shape.
+    #[schema(minimum = 0)]
     pub residual: f64,
     /// `ok`, `unreachable`, `not_converged` or (`track`) `outlier`.
     pub status: FrameStatus,
@@ -64,6 +72,7 @@ pub struct FrameShape {
     /// Relative joint angles q_i, rad (n values; q_1 at the clamp).
     pub joint_angles: Vec<f64>,
     /// Joint points from the clamp to the tip, mm (n + 1 points).
+    #[schema(value_type = Vec<crate::json::Xy>)]
     pub joints: Vec<[f64; 2]>,
     /// Curvature at the inner joints, 1/mm (n − 1 values; + is
     /// counter-clockwise).
@@ -90,11 +99,12 @@ impl FrameShape {
 
 /// The shape report of a solved track: the document every front end and
 /// the CLI return (its field names are public interface).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct ShapeReport {
     /// The method's public name.
     pub method: Method,
     /// Number of links n.
+    #[schema(minimum = 2, maximum = 256)]
     pub links: usize,
     /// Total length L, mm.
     pub length_mm: f64,
@@ -103,12 +113,14 @@ pub struct ShapeReport {
     /// Per-axis RMS tip error (paper eqs. 16-17), mm.
     pub rms: Rms,
     /// Largest frame residual, mm.
+    #[schema(minimum = 0)]
     pub max_residual_mm: f64,
     /// Frames per status.
     pub status_counts: StatusCounts,
     /// (`track`) Tip noise σ per coordinate, mm: estimated from the track
     /// or given. The tip RMS of a good fit is about this.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0)]
     pub noise_mm: Option<f64>,
     /// (`track`) What the fit found about the track as a whole.
     #[serde(default, skip_serializing_if = "Option::is_none")]

@@ -13,6 +13,7 @@
 //! element (JSON), so a lab engineer can find the bad cell.
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::error::InputError;
 use crate::kinematics::Point;
@@ -37,15 +38,20 @@ pub struct TipTrack {
     y: Vec<f64>,
 }
 
-/// The JSON form of a track, before validation.
-#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+/// The JSON form of a track, before validation: three arrays of one
+/// length.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize, ToSchema)]
 #[serde(deny_unknown_fields)]
+#[schema(as = TipTrack)]
 pub struct TipTrackJson {
-    /// Times, seconds.
+    /// Times, s: strictly increasing, at least 1e-7 s apart.
+    #[schema(min_items = 1, minimum = -1e9, maximum = 1e9)]
     pub t: Vec<f64>,
-    /// Tip x, millimetres.
+    /// Tip x, mm (within 10 lengths of the base).
+    #[schema(min_items = 1, minimum = -1e5, maximum = 1e5)]
     pub x: Vec<f64>,
-    /// Tip y, millimetres.
+    /// Tip y, mm (within 10 lengths of the base).
+    #[schema(min_items = 1, minimum = -1e5, maximum = 1e5)]
     pub y: Vec<f64>,
 }
 
@@ -296,7 +302,7 @@ impl TryFrom<TipTrackJson> for TipTrack {
 
 /// Which columns of a CSV file a track was read from, as their header
 /// named them; returned to the client so that a surprising file is noticed.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 pub struct CsvColumns {
     /// The header cell read as time, s.
     pub t: String,

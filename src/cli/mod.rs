@@ -44,6 +44,9 @@ enum Command {
     Probe(probe::ProbeArgs),
     /// Make, list and revoke API keys (tenants) on the servers' database.
     Keys(keys::KeysArgs),
+    /// Print the HTTP API's OpenAPI 3.1 document (what `GET /openapi.json`
+    /// serves), e.g. to generate a client without a running server.
+    Openapi,
 }
 
 /// Output format.
@@ -251,6 +254,10 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Serve(config) => serve::run(config),
         Command::Probe(args) => probe::run(args),
         Command::Keys(args) => keys::run(args),
+        Command::Openapi => {
+            println!("{}", crate::http::openapi::document());
+            Ok(())
+        }
     }
 }
 

@@ -6,19 +6,34 @@ use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
 
 use super::body;
 use super::error::ApiError;
 use super::{AppState, Caller};
 use crate::service::spec::{ActuatorSpec, CalibrationSpec};
+use crate::service::{Actuator, StoredModel};
 
 /// Paging of actuator listings.
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 pub struct ListParams {
+    /// The cursor: the `next` of the previous page.
     after: Option<String>,
+    /// Page size (default 100); a page also stops at 1 MiB.
+    #[param(minimum = 1, maximum = 1000)]
     limit: Option<u32>,
+}
+
+/// A page of actuators, oldest first.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ActuatorPage {
+    /// The actuators.
+    pub actuators: Vec<Actuator>,
+    /// The cursor of the next page (`after=`); null on the last page.
+    pub next: Option<String>,
 }
 
 fn created(location: String, body: impl serde::Serialize) -> Response {
@@ -30,6 +45,20 @@ fn created(location: String, body: impl serde::Serialize) -> Response {
 }
 
 /// `POST /v1/actuators` → 201 with the actuator.
+#[utoipa::path(
+    post,
+    path = "/v1/actuators",
+    operation_id = "createActuator",
+    summary = "Register an actuator",
+    request_body = ActuatorSpec,
+    responses(
+        (status = 201, description = "the actuator", body = Actuator,
+         links(
+            ("GetActuator" = (operation_id = "getActuator", parameters(("id" = "$response.body#/id")))),
+            ("Calibrate" = (operation_id = "calibrate", parameters(("id" = "$response.body#/id")))),
+         )),
+    ),
+)]
 pub async fn create(
     State(state): State<AppState>,
     Caller(tenant): Caller,
@@ -43,6 +72,14 @@ pub async fn create(
 }
 
 /// `GET /v1/actuators`.
+#[utoipa::path(
+    get,
+    path = "/v1/actuators",
+    operation_id = "listActuators",
+    summary = "List actuators",
+    params(ListParams),
+    responses((status = 200, description = "a page of actuators", body = ActuatorPage)),
+)]
 pub async fn list(
     State(state): State<AppState>,
     Caller(tenant): Caller,
@@ -53,10 +90,22 @@ pub async fn list(
         .service
         .actuators(&tenant, p.after.as_deref(), p.limit)
         .await?;
-    Ok(Json(serde_json::json!({"actuators": page.items, "next": page.next})).into_response())
+    Ok(Json(ActuatorPage {
+        actuators: page.items,
+        next: page.next,
+    })
+    .into_response())
 }
 
 /// `GET /v1/actuators/{id}`.
+#[utoipa::path(
+    get,
+    path = "/v1/actuators/{id}",
+    operation_id = "getActuator",
+    summary = "One actuator",
+    params(("id" = String, Path, description = "the actuator's id")),
+    responses((status = 200, description = "the actuator", body = Actuator)),
+)]
 pub async fn get(
     State(state): State<AppState>,
     Caller(tenant): Caller,
@@ -66,6 +115,15 @@ pub async fn get(
 }
 
 /// `POST /v1/actuators/{id}/calibrations` → 201 with the fitted model.
+#[utoipa::path(
+    post,
+    path = "/v1/actuators/{id}/calibrations",
+    operation_id = "calibrate",
+    summary = "Fit and store the actuator's quintic voltage model (a refit replaces it; history is kept)",
+    params(("id" = String, Path, description = "the actuator's id")),
+    request_body = CalibrationSpec,
+    responses((status = 201, description = "the fitted model", body = StoredModel)),
+)]
 pub async fn calibrate(
     State(state): State<AppState>,
     Caller(tenant): Caller,
@@ -80,6 +138,14 @@ pub async fn calibrate(
 }
 
 /// `GET /v1/actuators/{id}/model`: the current model (404 if none).
+#[utoipa::path(
+    get,
+    path = "/v1/actuators/{id}/model",
+    operation_id = "getModel",
+    summary = "The actuator's current voltage model (404 until it is calibrated)",
+    params(("id" = String, Path, description = "the actuator's id")),
+    responses((status = 200, description = "the model", body = StoredModel)),
+)]
 pub async fn model(
     State(state): State<AppState>,
     Caller(tenant): Caller,

@@ -11,6 +11,7 @@ use serde::de::DeserializeOwned;
 use serde::Deserialize;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::StreamExt;
+use utoipa::IntoParams;
 
 use super::error::ApiError;
 use crate::error::InputError;
@@ -18,7 +19,7 @@ use crate::proto;
 use crate::report::ShapeReport;
 use crate::service::spec::JobSpec;
 use crate::service::{OpenResult, ServiceError};
-use crate::solver::{AngleOptOptions, TrackOptions};
+use crate::solver::{AngleOptOptions, Method, TrackOptions};
 use crate::track::{CsvColumns, TipTrack, TipTrackJson};
 
 /// The media type of protobuf bodies.
@@ -145,17 +146,48 @@ pub fn query<T: DeserializeOwned>(query: Option<&str>) -> Result<T, ApiError> {
     })
 }
 
+/// A protobuf `eapshape.v1.ShapeReport` answer, for the document: bytes.
+pub struct ProtobufReport;
+
+impl utoipa::PartialSchema for ProtobufReport {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{ObjectBuilder, SchemaFormat, Type};
+        ObjectBuilder::new()
+            .schema_type(Type::String)
+            .format(Some(SchemaFormat::Custom("binary".into())))
+            .description(Some("eapshape.v1.ShapeReport (proto/)"))
+            .into()
+    }
+}
+
+impl utoipa::ToSchema for ProtobufReport {}
+
 /// Parameters of a job given in the query string: the way to set them for
 /// a CSV body, and accepted beside a JSON body too.
-#[derive(Debug, Default, Deserialize)]
+#[derive(Debug, Default, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 pub struct JobParams {
+    /// An actuator whose geometry and defaults apply.
+    #[param(max_length = 64)]
     actuator_id: Option<String>,
+    /// Links n.
+    #[param(minimum = 2, maximum = 256)]
     links: Option<usize>,
+    /// Length L, mm.
+    #[param(minimum = 0.002, maximum = 10000.0)]
     length_mm: Option<f64>,
+    /// The method.
+    #[param(value_type = Option<Method>)]
     method: Option<String>,
+    /// `angleopt`: the tip tolerance τ, mm.
+    #[param(minimum = 0)]
     tip_tolerance_mm: Option<f64>,
+    /// `angleopt`: the temporal weight μ.
+    #[param(minimum = 0)]
     temporal_weight: Option<f64>,
+    /// `track`: the tip noise σ, mm.
+    #[param(minimum = 0)]
     noise_mm: Option<f64>,
 }
 

@@ -8,6 +8,7 @@ pub mod actuators;
 pub mod body;
 pub mod error;
 pub mod jobs;
+pub mod openapi;
 pub mod ops;
 pub mod serve;
 
@@ -108,11 +109,16 @@ async fn no_route(request: Request) -> Response {
         request.method(),
         request.uri().path()
     );
-    (
-        StatusCode::NOT_FOUND,
-        Json(serde_json::json!({"error": {"code": "no_route", "message": message}})),
-    )
-        .into_response()
+    let body = error::ErrorBody {
+        error: error::ErrorDetail {
+            code: crate::service::ErrorCode::NoRoute,
+            message,
+            field: None,
+            line: None,
+            request_id: request_id(),
+        },
+    };
+    (StatusCode::NOT_FOUND, Json(body)).into_response()
 }
 
 /// What a route answers in, best first.

@@ -23,6 +23,7 @@
 pub mod quintic;
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::error::InputError;
 use crate::kinematics::{Point, DEFAULT_LINKS};
@@ -48,20 +49,23 @@ pub struct Calibration {
 }
 
 /// The fitted response to one calibrated voltage, with its fit quality.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct StepFit {
     /// The step voltage, V.
     pub voltage: f64,
     /// `A_0..A_5` of `X(t)`, mm/s^k.
+    #[schema(value_type = Vec<f64>, min_items = 6, max_items = 6)]
     pub a: Quintic,
     /// `B_0..B_5` of `Y(t)`, mm/s^k.
+    #[schema(value_type = Vec<f64>, min_items = 6, max_items = 6)]
     pub b: Quintic,
     /// RMS of the fit in x, mm.
     pub rms_x_mm: f64,
     /// RMS of the fit in y, mm.
     pub rms_y_mm: f64,
     /// The time window the calibration track covers, s.
+    #[schema(value_type = crate::json::Xy)]
     pub window_s: [f64; 2],
     /// Number of samples fitted.
     pub samples: usize,
@@ -90,7 +94,7 @@ impl Default for FitOptions {
 
 /// A calibrated actuator: its geometry, its valid time window and one
 /// fitted step response per calibrated voltage.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct VoltageModel {
     /// Always [`MODEL_FORMAT`].
@@ -100,6 +104,7 @@ pub struct VoltageModel {
     /// Links to use when shapes are solved from predictions.
     pub links: usize,
     /// Times every calibration covers, s: predictions are valid inside.
+    #[schema(value_type = crate::json::Xy)]
     pub window_s: [f64; 2],
     /// Whether the fits were pinned to the neutral tip at t = 0.
     pub starts_at_neutral: bool,
@@ -207,7 +212,7 @@ pub struct VoltageSchedule {
 }
 
 /// One step of a schedule.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct VoltageStep {
     /// When the voltage is applied, s.

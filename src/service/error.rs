@@ -2,8 +2,43 @@
 //! status codes and gRPC codes, side by side so the two front ends cannot
 //! disagree about what a failure means.
 
+use serde::Serialize;
+use utoipa::ToSchema;
+
 use crate::error::InputError;
 use crate::storage::StoreError;
+
+/// The machine-readable kind of an error, as HTTP error bodies name it
+/// (`error.code`): what a client branches on, where the message is for
+/// people.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorCode {
+    /// Malformed or out of range (400).
+    InvalidArgument,
+    /// No such resource (404).
+    NotFound,
+    /// Not in a state that allows it (409).
+    FailedPrecondition,
+    /// Larger than the server takes (413).
+    TooLarge,
+    /// A body type or encoding the route does not read (415).
+    UnsupportedMediaType,
+    /// No format the `Accept` header allows (406).
+    NotAcceptable,
+    /// The route does not take the method (405).
+    MethodNotAllowed,
+    /// The queue is full or the request rate is too high (429).
+    ResourceExhausted,
+    /// No valid API key (401).
+    Unauthenticated,
+    /// A failure on the server's side (500).
+    Internal,
+    /// Shutting down, or the database is unavailable (503).
+    Unavailable,
+    /// HTTP only: no route has this path (404).
+    NoRoute,
+}
 
 /// Why a service operation did not succeed.
 #[derive(Debug, thiserror::Error)]
@@ -131,21 +166,23 @@ impl ServiceError {
     }
 
     /// A stable machine-readable name of the error kind.
-    pub fn code_name(&self) -> &'static str {
+    pub fn code(&self) -> ErrorCode {
         match self {
-            ServiceError::Invalid(_) => "invalid_argument",
-            ServiceError::NotFound { .. } => "not_found",
-            ServiceError::Conflict(_) => "failed_precondition",
-            ServiceError::TooLarge(_) => "too_large",
-            ServiceError::UnsupportedMediaType(_) => "unsupported_media_type",
-            ServiceError::NotAcceptable(_) => "not_acceptable",
-            ServiceError::MethodNotAllowed(_) => "method_not_allowed",
+            ServiceError::Invalid(_) => ErrorCode::InvalidArgument,
+            ServiceError::NotFound { .. } => ErrorCode::NotFound,
+            ServiceError::Conflict(_) => ErrorCode::FailedPrecondition,
+            ServiceError::TooLarge(_) => ErrorCode::TooLarge,
+            ServiceError::UnsupportedMediaType(_) => ErrorCode::UnsupportedMediaType,
+            ServiceError::NotAcceptable(_) => ErrorCode::NotAcceptable,
+            ServiceError::MethodNotAllowed(_) => ErrorCode::MethodNotAllowed,
             ServiceError::QueueFull { .. } | ServiceError::RateLimited { .. } => {
-                "resource_exhausted"
+                ErrorCode::ResourceExhausted
             }
-            ServiceError::Unauthenticated(_) => "unauthenticated",
-            ServiceError::Internal(_) => "internal",
-            ServiceError::ShuttingDown | ServiceError::DatabaseUnavailable(_) => "unavailable",
+            ServiceError::Unauthenticated(_) => ErrorCode::Unauthenticated,
+            ServiceError::Internal(_) => ErrorCode::Internal,
+            ServiceError::ShuttingDown | ServiceError::DatabaseUnavailable(_) => {
+                ErrorCode::Unavailable
+            }
         }
     }
 

@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 use tokio::sync::{watch, Semaphore};
 
-pub use error::ServiceError;
+pub use error::{ErrorCode, ServiceError};
 pub use results::{FrameRange, OpenResult, MAX_WHOLE_FRAMES, PIECE_FRAMES};
 use spec::{ActuatorDefaults, ActuatorSpec, CalibrationSpec, JobSpec};
 pub use stream::{ShapeFrame, CROSS_REPLICA_POLL};
@@ -240,6 +240,14 @@ impl Service {
 
     async fn resolve(&self, tenant: &Tenant, spec: &JobSpec) -> Result<ResolvedJob, ServiceError> {
         let actuator = match &spec.actuator_id {
+            // A path id that long is not found; a field that long is wrong.
+            Some(id) if id.chars().count() > MAX_ID_LEN => {
+                return Err(InputError::invalid(
+                    "actuator_id",
+                    format!("must be at most {MAX_ID_LEN} characters (ids are 36-character UUIDs)"),
+                )
+                .into())
+            }
             Some(id) => Some(self.actuator(tenant, id).await?),
             None => None,
         };

@@ -2,18 +2,24 @@
 //! these) and the resolved form a job is stored and solved in.
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::error::InputError;
 use crate::job::{JobKind, ResolvedJob, StoredTipRates};
 use crate::kinematics::{Chain, DEFAULT_LENGTH_MM, DEFAULT_LINKS};
 use crate::model::{Sampling, VoltageModel, VoltageSchedule, VoltageStep};
-use crate::solver::{AngleOptOptions, BaselineOptions, SolveOptions, TrackOptions};
+use crate::solver::{AngleOptOptions, BaselineOptions, Method, SolveOptions, TrackOptions};
 use crate::track::{TipTrack, TipTrackJson};
 
 /// A request to solve: a tip track, or a voltage step for a calibrated
-/// actuator, with geometry and options.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+/// actuator, with geometry and options. Query parameters may set the same
+/// scalars.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
+#[schema(example = json!({
+    "track": {"t": [0, 0.5, 1], "x": [0, 0.4, 0.8], "y": [20, 19.99, 19.96]},
+    "method": "angleopt"
+}))]
 pub struct JobSpec {
     /// The measured tip track.
     #[serde(
@@ -30,18 +36,25 @@ pub struct JobSpec {
     )]
     pub schedule: Option<ScheduleSpec>,
     /// An actuator whose geometry and defaults apply.
+    #[schema(max_length = 64)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub actuator_id: Option<String>,
     /// Links n (default 16, or the actuator's).
+    #[schema(minimum = 2, maximum = 256)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub links: Option<usize>,
-    /// Length L, mm (default 20; not with `actuator_id`).
+    /// Length L, mm (default 20; not with `actuator_id`); each link at
+    /// least 0.001 mm.
+    #[schema(minimum = 0.002, maximum = 10000.0)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub length_mm: Option<f64>,
-    /// Custom link lengths, mm (not with `actuator_id`).
+    /// Custom link lengths, base to tip, mm (not with `actuator_id`).
+    #[schema(min_items = 2, max_items = 256, minimum = 0.001, maximum = 10000.0)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub link_lengths_mm: Option<Vec<f64>>,
-    /// The method's name (default angleopt, or the actuator's).
+    /// The method (default `track`, which falls back to `angleopt` on
+    /// short tracks; or the actuator's).
+    #[schema(value_type = Option<Method>)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub method: Option<String>,
     /// AngleOPT's options (see the README).
@@ -71,26 +84,32 @@ pub struct JobSpec {
 
 /// A voltage step: `voltage` (or one entry of `steps`) at t = 0, sampled at
 /// `times` or from 0 to `duration_s` at `rate_hz`.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
+#[schema(as = Schedule)]
 pub struct ScheduleSpec {
     /// The step voltage, V (shorthand for one step at t = 0).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub voltage: Option<f64>,
     /// The steps of a schedule; only one step at t = 0 can be predicted.
+    #[schema(min_items = 1, max_items = 1)]
     #[serde(
         default,
         skip_serializing_if = "Option::is_none",
         deserialize_with = "crate::json::optional_objects"
     )]
     pub steps: Option<Vec<VoltageStep>>,
-    /// Sample times, s.
+    /// Sample times, s from the step, strictly increasing.
+    #[schema(min_items = 1, minimum = 0, maximum = 1e9)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub times: Option<Vec<f64>>,
-    /// Length of the prediction, s (with `rate_hz`).
+    /// Length of the prediction, s (with `rate_hz`): samples from 0 to
+    /// `duration_s`.
+    #[schema(minimum = 0, maximum = 1e9)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration_s: Option<f64>,
     /// Samples per second (with `duration_s`).
+    #[schema(exclusive_minimum = 0, maximum = 1e7)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rate_hz: Option<f64>,
     /// Predict outside the calibrated voltages or window (flagged).
@@ -174,21 +193,33 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(
 pub const MAX_NAME_CHARS: usize = 200;
 
 /// A new actuator.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
+#[schema(example = json!({"name": "PPy tri-layer #7", "length_mm": 20, "width_mm": 3, "thickness_mm": 0.17}))]
 pub struct ActuatorSpec {
-    /// The lab's name for it.
+    /// The lab's name for it: up to 200 characters, not blank, no control
+    /// characters.
+    #[schema(
+        min_length = 1,
+        max_length = 200,
+        pattern = r"^[^\u0000-\u001f\u007f-\u009f]*[^\s\u0000-\u001f\u007f-\u009f][^\u0000-\u001f\u007f-\u009f]*$"
+    )]
     pub name: String,
     /// Length L, mm.
+    #[schema(minimum = 0.002, maximum = 10000.0)]
     pub length_mm: f64,
     /// Width, mm.
+    #[schema(exclusive_minimum = 0)]
     pub width_mm: f64,
     /// Thickness, mm.
+    #[schema(exclusive_minimum = 0)]
     pub thickness_mm: f64,
     /// Links of its chain model (default 16).
+    #[schema(minimum = 2, maximum = 256)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub links: Option<usize>,
     /// Default method.
+    #[schema(value_type = Option<Method>)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub method: Option<String>,
     /// Default AngleOPT options.
@@ -262,10 +293,11 @@ impl ActuatorSpec {
 }
 
 /// A calibration request: step responses and their voltages.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CalibrationSpec {
     /// One step response per voltage.
+    #[schema(min_items = 1)]
     #[serde(deserialize_with = "crate::json::objects")]
     pub calibrations: Vec<CalibrationTrack>,
     /// Pin every fit to the neutral tip at t = 0.
@@ -274,7 +306,7 @@ pub struct CalibrationSpec {
 }
 
 /// One step response.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CalibrationTrack {
     /// The step voltage, V.

@@ -76,6 +76,7 @@
 
 use nalgebra::{DMatrix, DVector, Vector2};
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use super::constraints::{self, BendDirection, ConstraintOptions, FrameConstraints};
 use super::family::CurvatureFamily;
@@ -100,7 +101,7 @@ const FAST_PATH_SLACK: f64 = 1e-12;
 pub const MAX_ITERATIONS: u32 = 10_000;
 
 /// AngleOPT's options.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct AngleOptOptions {
     /// The constraint set (physical, bounds, adaptive, user rows).
@@ -110,15 +111,19 @@ pub struct AngleOptOptions {
     /// the tip exactly; a value near the tracking noise (e.g. 0.05 mm)
     /// lets the shape stay smooth and admissible where an exact match
     /// would have to bend the noise into it.
+    #[schema(minimum = 0)]
     pub tip_tolerance_mm: f64,
     /// Temporal weight μ (1/rad², relative to the dimensionless
     /// smoothness): pulls each frame towards the previous shape. `null`
     /// (default) means 1 with a tip tolerance, else 0.
+    #[schema(minimum = 0)]
     pub temporal_weight: Option<f64>,
     /// Tip weight ε (1/mm²): inside the tip tolerance, how strongly the
     /// tip is still pulled towards the measurement.
+    #[schema(minimum = 0)]
     pub tip_weight: f64,
     /// SQP iteration limit per frame.
+    #[schema(minimum = 1, maximum = 10000)]
     pub max_iterations: u32,
     /// Use the fast path when it applies. Off forces the general SQP for
     /// every frame (slower; the answers agree, which the tests check).

@@ -30,12 +30,13 @@ use std::f64::consts::PI;
 
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::error::InputError;
 use crate::kinematics::{Chain, NEUTRAL_ANGLE};
 
 /// Which way the actuator bends.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum BendDirection {
     /// Per frame, towards the side of the y axis the target lies on.
@@ -65,13 +66,15 @@ impl std::str::FromStr for BendDirection {
 }
 
 /// Parameters of the adaptive bounds (see the module docs for the formula).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AdaptiveBounds {
     /// Largest angular speed of the link at the clamp, rad/s.
+    #[schema(exclusive_minimum = 0)]
     pub q0_rad_per_s: f64,
     /// Growth of the allowed speed towards the free end (dimensionless):
     /// the tip link may turn `1 + β` times faster than `q0`.
+    #[schema(minimum = 0)]
     pub beta: f64,
 }
 
@@ -93,17 +96,19 @@ impl Default for AdaptiveBounds {
 pub const MAX_LINEAR_ROWS: usize = 256;
 
 /// User-given linear constraints `A θ ≤ b` on the absolute angles.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LinearConstraints {
     /// Rows of `A`, each with one coefficient per link.
+    #[schema(max_items = 256)]
     pub a: Vec<Vec<f64>>,
     /// Right-hand sides, one per row.
+    #[schema(max_items = 256)]
     pub b: Vec<f64>,
 }
 
 /// Everything that constrains the shape, as the user configured it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ConstraintOptions {
     /// Which way the actuator bends.
@@ -113,6 +118,7 @@ pub struct ConstraintOptions {
     /// Deflection grows (weakly) from base to tip; implies `one_direction`.
     pub monotone: bool,
     /// Largest tip deflection `|d_n|`, rad.
+    #[schema(minimum = 0)]
     pub max_tip_deflection_rad: f64,
     /// Per-link lower bounds on θ (rad); `null` for none.
     pub lower_bounds_rad: Option<Vec<f64>>,

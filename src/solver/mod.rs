@@ -32,6 +32,7 @@ use std::ops::ControlFlow;
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::error::InputError;
 use crate::kinematics::{Chain, Point};
@@ -45,7 +46,7 @@ pub use track::TrackOptions;
 pub const REACHED_MM: f64 = 1e-6;
 
 /// An inverse-kinematics method, by its public name.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
 pub enum Method {
     /// `track`: the whole track fitted at once (see [`track`]); tracks of
     /// fewer than [`TrackOptions::min_frames`] frames run `angleopt`.
@@ -120,7 +121,7 @@ impl FromStr for Method {
 }
 
 /// How a frame ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum FrameStatus {
     /// The tip was reached (within the tip tolerance) under every constraint.
@@ -224,13 +225,15 @@ impl FrameSolution {
 }
 
 /// Options of the baselines.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct BaselineOptions {
     /// Damping λ of `jacobian-dls` (mm): larger is steadier near the
     /// straight, singular configuration, smaller converges faster.
+    #[schema(exclusive_minimum = 0)]
     pub dls_damping_mm: f64,
     /// Iteration limit per frame of `jacobian-dls` and the curvature fit.
+    #[schema(minimum = 1, maximum = 10000)]
     pub max_iterations: u32,
 }
 
@@ -244,7 +247,7 @@ impl Default for BaselineOptions {
 }
 
 /// Everything that selects and tunes a method.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct SolveOptions {
     /// The method.

@@ -79,6 +79,7 @@ use std::ops::ControlFlow;
 
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use super::banded::{Factor, SymBanded};
 use super::constraints::{self, BendDirection, FrameConstraints};
@@ -93,17 +94,20 @@ use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
 use crate::track::TipTrack;
 
 /// The `track` method's options.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrackOptions {
     /// The tip noise σ per coordinate (mm), when known; `null` (default)
-    /// estimates it from the track (see [`super::smoothing`]).
+    /// estimates it from the track (from its smoothing-spline residuals).
+    #[schema(minimum = 0)]
     pub noise_mm: Option<f64>,
     /// Profile terms `p` beyond the uniform bend: 1 is a linear curvature
     /// profile, 2 (default) a quadratic one, at most 4.
+    #[schema(minimum = 1, maximum = 4)]
     pub profile_terms: usize,
     /// Tracks with fewer frames run per-frame `angleopt` instead (the noise
     /// and the prior cannot be estimated from a handful of frames).
+    #[schema(minimum = 8)]
     pub min_frames: usize,
 }
 
@@ -151,7 +155,7 @@ impl TrackOptions {
 }
 
 /// What the `track` method found about a track as a whole.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct TrackSummary {
     /// Tip noise σ per coordinate, mm (estimated, or the user's).
     pub noise_mm: f64,
@@ -178,7 +182,7 @@ pub struct TrackSummary {
 }
 
 /// Where a track's noise level came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum NoiseSource {
     /// From the track's smoothing-spline residuals.

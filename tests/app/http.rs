@@ -563,7 +563,7 @@ async fn operations_endpoints_and_the_openapi_document_match_the_routes() {
     assert_eq!(get_json(&http, &server, "/healthz").await["status"], "ok");
     assert_eq!(get_json(&http, &server, "/readyz").await["status"], "ready");
     let doc: Value = get_json(&http, &server, "/openapi.json").await;
-    assert_eq!(doc["openapi"], "3.0.3");
+    assert_eq!(doc["openapi"], "3.1.0");
     let paths = doc["paths"].as_object().unwrap();
     let mut documented: Vec<(String, Vec<String>)> = paths
         .iter()

@@ -14,6 +14,7 @@ mod support;
 
 mod cli;
 mod cli_model;
+mod contract;
 mod deploy;
 mod grpc;
 mod http;

@@ -138,14 +138,23 @@ fn a_client_with_only_reflection_lists_and_calls_the_service() {
 #[test]
 fn schemathesis_finds_nothing_wrong_with_the_api() {
     let scratch = Scratch::new("py-schemathesis");
+    // Keyed, as in production: every /v1 request carries the key, and the
+    // `ignored_auth` check sends requests without it, which must be 401.
+    // The tenant's request rate is set past what one client sends, so a
+    // 429 cannot stand in for an answer.
+    let key = support::new_key(&scratch.database_url(), "schemathesis");
     // A synchronous solve answers within 5 s (413 past it: submit a job),
     // well inside schemathesis' request timeout even on a debug build.
-    let server = Server::start(&scratch, &["--sync-timeout-s", "5"]);
+    let server = Server::start(
+        &scratch,
+        &["--sync-timeout-s", "5", "--tenant-rate", "100000"],
+    );
     let schema = format!("{}/openapi.json", server.http);
     let out = Command::new(python())
         .args(["-m", "schemathesis.cli", "--config-file"])
         .arg(root().join("tests/python/schemathesis.toml"))
         .args(["run", &schema])
+        .args(["--header", &format!("Authorization: Bearer {key}")])
         .args([
             "--checks",
             "all",

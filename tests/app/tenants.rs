@@ -15,31 +15,9 @@ use crate::support;
 use eapshape::proto::shape_service_client::ShapeServiceClient;
 use eapshape::proto::{self, job_spec::Input};
 use serde_json::{json, Value};
-use support::{client, long_track, Scratch, Server};
+use support::{client, keys, long_track, new_key, Scratch, Server};
 use tonic::metadata::MetadataValue;
 use tonic::Code;
-
-/// Runs `eapshape keys ARGS --database-url URL`; its stdout.
-fn keys(url: &str, args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_eapshape"))
-        .arg("keys")
-        .args(args)
-        .args(["--database-url", url])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "keys {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
-
-/// A new key of `tenant`: the last line `keys create` prints.
-fn new_key(url: &str, tenant: &str) -> String {
-    let out = keys(url, &["create", "--tenant", tenant]);
-    out.lines().last().unwrap().to_string()
-}
 
 /// An HTTP request as one tenant.
 struct As<'a> {

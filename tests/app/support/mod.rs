@@ -543,3 +543,25 @@ pub async fn post_body(
     }
     request.body(body).send().await.unwrap()
 }
+
+/// Runs `eapshape keys ARGS --database-url URL`; its stdout.
+pub fn keys(url: &str, args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_eapshape"))
+        .arg("keys")
+        .args(args)
+        .args(["--database-url", url])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "keys {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// A new key of `tenant`: the last line `keys create` prints.
+pub fn new_key(url: &str, tenant: &str) -> String {
+    let out = keys(url, &["create", "--tenant", tenant]);
+    out.lines().last().unwrap().to_string()
+}
