@@ -32,6 +32,7 @@ pub mod job;
 pub mod json;
 pub mod kinematics;
 pub mod model;
+pub mod plot;
 pub mod proto;
 pub mod rates;
 pub mod report;

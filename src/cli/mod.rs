@@ -7,6 +7,7 @@
 
 mod keys;
 mod model;
+mod plot;
 mod probe;
 mod serve;
 mod solve;
@@ -44,6 +45,8 @@ enum Command {
     Probe(probe::ProbeArgs),
     /// Make, list and revoke API keys (tenants) on the servers' database.
     Keys(keys::KeysArgs),
+    /// Draw a result or a model as SVG (shapes, tip, angles, rates, model).
+    Plot(plot::PlotArgs),
     /// Print the HTTP API's OpenAPI 3.1 document (what `GET /openapi.json`
     /// serves), e.g. to generate a client without a running server.
     Openapi,
@@ -254,6 +257,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Serve(config) => serve::run(config),
         Command::Probe(args) => probe::run(args),
         Command::Keys(args) => keys::run(args),
+        Command::Plot(args) => plot::run(args),
         Command::Openapi => {
             println!("{}", crate::http::openapi::document());
             Ok(())

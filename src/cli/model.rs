@@ -35,8 +35,20 @@ pub struct FitArgs {
 }
 
 pub(super) fn fit(args: FitArgs) -> Result<(), CliError> {
-    let mut calibrations = Vec::with_capacity(args.tracks.len());
-    for (i, spec) in args.tracks.iter().enumerate() {
+    let calibrations = read_calibrations(&args.tracks)?;
+    let options = FitOptions {
+        length_mm: args.length_mm,
+        links: args.links,
+        start_at_neutral: args.start_at_neutral,
+    };
+    let model = VoltageModel::fit(&calibrations, &options)?;
+    write_stdout(&serde_json::to_string_pretty(&model).expect("a model always serialises"))
+}
+
+/// Calibrations given as `V:FILE` (`--track`), read.
+pub(super) fn read_calibrations(specs: &[String]) -> Result<Vec<Calibration>, CliError> {
+    let mut calibrations = Vec::with_capacity(specs.len());
+    for (i, spec) in specs.iter().enumerate() {
         let (voltage, path) = spec.split_once(':').ok_or_else(|| {
             InputError::invalid(
                 format!("--track {spec}"),
@@ -54,13 +66,7 @@ pub(super) fn fit(args: FitArgs) -> Result<(), CliError> {
             .map_err(|e| InputError::invalid(format!("tracks[{i}] ({path})"), e.to_string()))?;
         calibrations.push(Calibration { voltage, track });
     }
-    let options = FitOptions {
-        length_mm: args.length_mm,
-        links: args.links,
-        start_at_neutral: args.start_at_neutral,
-    };
-    let model = VoltageModel::fit(&calibrations, &options)?;
-    write_stdout(&serde_json::to_string_pretty(&model).expect("a model always serialises"))
+    Ok(calibrations)
 }
 
 /// Arguments of `eapshape predict`.

@@ -153,3 +153,21 @@ pub async fn model(
 ) -> Result<Response, ApiError> {
     Ok(Json(state.service.model(&tenant, &id).await?).into_response())
 }
+
+/// `GET /v1/actuators/{id}/plots/model.svg`: the model over its
+/// calibration tracks.
+#[utoipa::path(
+    get,
+    path = "/v1/actuators/{id}/plots/model.svg",
+    operation_id = "getModelPlot",
+    summary = "A picture of the actuator's voltage model: the fitted quintics per voltage over the calibration tracks (404 until it is calibrated)",
+    params(("id" = String, Path, description = "the actuator's id")),
+    responses((status = 200, description = "the picture", body = String, content_type = "image/svg+xml")),
+)]
+pub async fn model_plot(
+    State(state): State<AppState>,
+    Caller(tenant): Caller,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    Ok(body::svg(state.service.model_plot(&tenant, &id).await?))
+}

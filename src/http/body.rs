@@ -146,6 +146,14 @@ pub fn query<T: DeserializeOwned>(query: Option<&str>) -> Result<T, ApiError> {
     })
 }
 
+/// The content type of pictures.
+pub const SVG: &str = "image/svg+xml";
+
+/// An SVG picture as the answer.
+pub fn svg(picture: String) -> Response {
+    ([(header::CONTENT_TYPE, SVG)], picture).into_response()
+}
+
 /// A protobuf `eapshape.v1.ShapeReport` answer, for the document: bytes.
 pub struct ProtobufReport;
 

@@ -14,6 +14,7 @@ use super::error::{ApiError, ErrorBody};
 use super::{AppState, Caller};
 use crate::error::InputError;
 use crate::job::JobStatus;
+use crate::plot::PlotKind;
 use crate::report::ShapeReport;
 use crate::service::spec::JobSpec;
 use crate::service::{FrameRange, JobInfo, ServiceError};
@@ -279,6 +280,69 @@ pub async fn result(
             body::streamed_ndjson(state.service.open_result(&tenant, &id, range).await?)
         }
     })
+}
+
+/// The pictures of a job, as the document names them (the handler reads
+/// the name with [`PlotKind`]'s parser).
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub enum JobPlotFile {
+    /// `shapes.svg`.
+    #[schema(rename = "shapes.svg")]
+    Shapes,
+    /// `tip.svg`.
+    #[schema(rename = "tip.svg")]
+    Tip,
+    /// `angles.svg`.
+    #[schema(rename = "angles.svg")]
+    Angles,
+    /// `rates.svg`.
+    #[schema(rename = "rates.svg")]
+    Rates,
+}
+
+/// `GET /v1/jobs/{id}/plots/{kind}.svg`: a picture of the result.
+#[utoipa::path(
+    get,
+    path = "/v1/jobs/{id}/plots/{file}",
+    operation_id = "getJobPlot",
+    summary = "A picture of a succeeded job's result (409 while not finished)",
+    description = "shapes.svg: the chain at every k-th frame coloured by time, the final shape \
+        with its ±2σ joint band (track method), measured and model tip paths, flagged frames \
+        marked, one scale on both axes. tip.svg: measured and model x(t), y(t) with the RMS. \
+        angles.svg: the joint angles per link. rates.svg: angular velocity and acceleration \
+        per link, finite differences against the Jacobian method. A long result is drawn from \
+        a sample of its frames (at most 25 shapes and 1500 points per series; the caption \
+        says how many).",
+    params(
+        ("id" = String, Path, description = "the job's id"),
+        ("file" = JobPlotFile, Path, description = "the picture"),
+    ),
+    responses(
+        (status = 200, description = "the picture", body = String, content_type = "image/svg+xml"),
+        (status = 409, description = "the job has not succeeded (yet)", body = ErrorBody),
+    ),
+)]
+pub async fn plot(
+    State(state): State<AppState>,
+    Caller(tenant): Caller,
+    Path((id, file)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let kind = file
+        .strip_suffix(".svg")
+        .and_then(|k| k.parse::<PlotKind>().ok())
+        .filter(|k| PlotKind::OF_JOBS.contains(k))
+        .ok_or_else(|| ServiceError::NotFound {
+            what: "plot",
+            id: format!(
+                "{file} (a job's plots are {})",
+                PlotKind::OF_JOBS
+                    .map(|k| format!("{}.svg", k.name()))
+                    .join(", ")
+            ),
+        })?;
+    let svg = state.service.job_plot(&tenant, &id, kind).await?;
+    Ok(body::svg(svg))
 }
 
 /// `POST /v1/solve`: solves a short track and answers with the report.

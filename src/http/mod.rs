@@ -1,6 +1,7 @@
 //! The HTTP front end (axum): JSON and CSV in, JSON and protobuf out.
 //!
-//! Handlers are grouped by resource ([`actuators`], [`jobs`], [`ops`]) and
+//! Handlers are grouped by resource ([`actuators`], [`jobs`], [`ops`], and
+//! the browser [`viewer`]) and
 //! only translate: every decision is the [`Service`]'s, every error an
 //! [`error::ApiError`] built from its one mapping.
 
@@ -11,6 +12,7 @@ pub mod jobs;
 pub mod openapi;
 pub mod ops;
 pub mod serve;
+pub mod viewer;
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -47,6 +49,8 @@ pub const ROUTES: &[(&str, &[&str])] = &[
     ("/v1/jobs", &["get", "post"]),
     ("/v1/jobs/{id}", &["get", "delete"]),
     ("/v1/jobs/{id}/result", &["get"]),
+    ("/v1/jobs/{id}/plots/{file}", &["get"]),
+    ("/v1/actuators/{id}/plots/model.svg", &["get"]),
     ("/v1/solve", &["post"]),
     ("/healthz", &["get"]),
     ("/readyz", &["get"]),
@@ -74,11 +78,21 @@ pub fn router(service: Arc<Service>, max_body_bytes: usize) -> Router {
         .route("/v1/jobs", get(jobs::list).post(jobs::submit))
         .route("/v1/jobs/{id}", get(jobs::get).delete(jobs::cancel))
         .route("/v1/jobs/{id}/result", get(jobs::result))
+        .route("/v1/jobs/{id}/plots/{file}", get(jobs::plot))
+        .route(
+            "/v1/actuators/{id}/plots/model.svg",
+            get(actuators::model_plot),
+        )
         .route("/v1/solve", post(jobs::solve))
         .route("/healthz", get(ops::healthz))
         .route("/readyz", get(ops::readyz))
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi))
+        .route("/", get(viewer::index))
+        .route("/jobs/{id}", get(viewer::job))
+        .route("/upload", get(viewer::upload))
+        .route("/viewer/viewer.js", get(viewer::script))
+        .route("/viewer/viewer.css", get(viewer::style))
         .fallback(no_route)
         .layer(middleware::from_fn(negotiate))
         .layer(middleware::from_fn_with_state(state.clone(), observe))
@@ -127,6 +141,10 @@ fn produces(route: &str) -> &'static [&'static str] {
         "/v1/jobs/{id}/result" => &["application/json", body::NDJSON, body::PROTOBUF],
         "/v1/solve" => &["application/json", body::PROTOBUF],
         "/metrics" => &["text/plain"],
+        "/" | "/jobs/{id}" | "/upload" => &["text/html"],
+        "/viewer/viewer.js" => &["text/javascript"],
+        "/viewer/viewer.css" => &["text/css"],
+        "/v1/jobs/{id}/plots/{file}" | "/v1/actuators/{id}/plots/model.svg" => &[body::SVG],
         _ => &["application/json"],
     }
 }

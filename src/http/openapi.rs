@@ -197,12 +197,15 @@ const BEARER: &str = "bearer";
         jobs::cancel,
         jobs::result,
         jobs::solve,
+        jobs::plot,
+        actuators::model_plot,
         ops::healthz,
         ops::readyz,
         ops::metrics,
         ops::openapi,
     ),
-    components(schemas(ErrorBody)),
+    // The schemas no body refers to, which the derive would not collect.
+    components(schemas(ErrorBody, jobs::JobPlotFile)),
     modifiers(&SharedAnswers),
 )]
 struct ApiDoc;

@@ -7,6 +7,7 @@
 
 mod access;
 pub mod error;
+mod plots;
 mod rate;
 mod results;
 pub mod spec;
@@ -470,6 +471,7 @@ impl Service {
             links: actuator.links as usize,
             start_at_neutral: spec.start_at_neutral,
         };
+        let kept = calibrations.clone();
         let model = tokio::task::spawn_blocking(move || VoltageModel::fit(&calibrations, &options))
             .await
             .map_err(|e| ServiceError::Internal(e.to_string()))?
@@ -479,7 +481,7 @@ impl Service {
                 }
                 other => other,
             })?;
-        let stored = self.store.insert_model(actuator_id, model).await?;
+        let stored = self.store.insert_model(actuator_id, model, &kept).await?;
         tracing::info!(actuator = actuator_id, version = stored.version,
             voltages = ?stored.model.voltages(), "voltage model stored");
         Ok(stored)

@@ -86,6 +86,7 @@ const SQLITE_MIGRATIONS: Embedded = migrations!("sqlite":
     3 "0003_readiness_probe",
     4 "0004_result_chunks",
     5 "0005_tenants",
+    6 "0006_model_calibrations",
 );
 const POSTGRES_MIGRATIONS: Embedded = migrations!("postgres":
     1 "0001_init",
@@ -93,6 +94,7 @@ const POSTGRES_MIGRATIONS: Embedded = migrations!("postgres":
     3 "0003_readiness_probe",
     4 "0004_result_chunks",
     5 "0005_tenants",
+    6 "0006_model_calibrations",
 );
 
 impl Dialect {

@@ -37,8 +37,9 @@ pub use dialect::Dialect;
 use crate::actuator::{Actuator, StoredModel};
 use crate::job::{JobInfo, JobStatus, Progress, ResolvedJob};
 use crate::model::quintic::Quintic;
-use crate::model::{StepFit, VoltageModel};
+use crate::model::{Calibration, StepFit, VoltageModel};
 use crate::tenant::{KeyInfo, Tenant};
+use crate::track::{TipTrack, TipTrackJson};
 
 /// A failure of the database itself (not of the caller's input).
 #[derive(Debug, thiserror::Error)]
@@ -669,6 +670,7 @@ impl Store {
         &self,
         actuator_id: &str,
         model: VoltageModel,
+        calibrations: &[Calibration],
     ) -> Result<StoredModel, StoreError> {
         let created_at_ms = now_ms();
         let mut tx = self.pool.begin().await?;
@@ -726,6 +728,19 @@ impl Store {
                 }
             }
         }
+        for c in calibrations {
+            let track = TipTrackJson::from(&c.track);
+            sqlx::query(
+                "INSERT INTO model_calibrations (actuator_id, version, voltage_v, track)
+                 VALUES ($1, $2, $3, $4)",
+            )
+            .bind(actuator_id)
+            .bind(version)
+            .bind(c.voltage)
+            .bind(serde_json::to_string(&track).map_err(|e| StoreError::Corrupt(e.to_string()))?)
+            .execute(&mut *tx)
+            .await?;
+        }
         tx.commit().await?;
         Ok(StoredModel {
             actuator_id: actuator_id.to_string(),
@@ -733,6 +748,38 @@ impl Store {
             created_at_ms,
             model,
         })
+    }
+
+    /// The calibration tracks model `version` of an actuator was fitted
+    /// to, by increasing voltage (none for models stored before they were
+    /// kept).
+    pub async fn model_calibrations(
+        &self,
+        actuator_id: &str,
+        version: u32,
+    ) -> Result<Vec<Calibration>, StoreError> {
+        sqlx::query(
+            "SELECT voltage_v, track FROM model_calibrations
+             WHERE actuator_id = $1 AND version = $2 ORDER BY voltage_v",
+        )
+        .bind(actuator_id)
+        .bind(version as i64)
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(|row| {
+            let text: String = row.try_get("track")?;
+            let corrupt = |e: String| {
+                StoreError::Corrupt(format!("calibration of {actuator_id} v{version}: {e}"))
+            };
+            let json: TipTrackJson =
+                serde_json::from_str(&text).map_err(|e| corrupt(e.to_string()))?;
+            Ok(Calibration {
+                voltage: row.try_get("voltage_v")?,
+                track: TipTrack::try_from(json).map_err(|e| corrupt(e.to_string()))?,
+            })
+        })
+        .collect()
     }
 
     /// The current (latest) model of an actuator.

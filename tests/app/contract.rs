@@ -223,6 +223,28 @@ async fn every_documented_bound_is_the_servers_bound() {
         .await
         .unwrap();
 
+    // Every reference resolves (a client generator stops at the first
+    // that does not).
+    fn refs(v: &Value, out: &mut Vec<String>) {
+        match v {
+            Value::Object(m) => {
+                if let Some(Value::String(r)) = m.get("$ref") {
+                    out.push(r.clone());
+                }
+                m.values().for_each(|v| refs(v, out));
+            }
+            Value::Array(a) => a.iter().for_each(|v| refs(v, out)),
+            _ => {}
+        }
+    }
+    let mut all = Vec::new();
+    refs(&doc, &mut all);
+    for r in &all {
+        let pointer = r.trim_start_matches('#');
+        assert!(doc.pointer(pointer).is_some(), "dangling reference {r}");
+    }
+    assert!(all.len() > 50, "{} references", all.len());
+
     let mut probes = Vec::new();
     for (method, path, schema) in [
         ("POST", "/v1/solve", "JobSpec"),

@@ -24,6 +24,7 @@ const LAYERS: &[(&str, Peers, &[&str])] = &[
         Peers::Ordered,
         &["report", "job", "actuator", "tenant"],
     ),
+    ("pictures", Peers::Ordered, &["plot"]),
     ("wire", Peers::Ordered, &["proto", "telemetry"]),
     ("storage", Peers::Ordered, &["storage"]),
     ("pool", Peers::Ordered, &["workers"]),

@@ -20,6 +20,7 @@ mod grpc;
 mod http;
 mod layers;
 mod outage;
+mod pictures;
 mod postgres;
 mod python_clients;
 mod results;

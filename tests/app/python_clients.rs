@@ -22,7 +22,7 @@ fn root() -> &'static Path {
 }
 
 /// A Python interpreter with the test clients' packages, made once.
-fn python() -> &'static Path {
+pub fn python() -> &'static Path {
     static PYTHON: OnceLock<PathBuf> = OnceLock::new();
     PYTHON.get_or_init(|| {
         if let Some(python) = std::env::var_os("EAPSHAPE_PYTHON") {

@@ -290,15 +290,15 @@ async fn contract(store: Store) {
     // back exactly as it went in.
     let (first, refit) = (model(&[0.5, 1.0]), model(&[0.25, 0.75, 1.0]));
     assert!(store.model("a1").await.unwrap().is_none());
-    let stored = store.insert_model("a1", first.clone()).await.unwrap();
+    let stored = store.insert_model("a1", first.clone(), &[]).await.unwrap();
     assert_eq!((stored.actuator_id.as_str(), stored.version), ("a1", 1));
     let version = |m: eapshape::actuator::StoredModel| m.version;
     assert_eq!(
-        version(store.insert_model("a1", refit.clone()).await.unwrap()),
+        version(store.insert_model("a1", refit.clone(), &[]).await.unwrap()),
         2
     );
     assert_eq!(
-        version(store.insert_model("a2", first.clone()).await.unwrap()),
+        version(store.insert_model("a2", first.clone(), &[]).await.unwrap()),
         1
     );
     let current = store.model("a1").await.unwrap().unwrap();
@@ -308,6 +308,33 @@ async fn contract(store: Store) {
     assert_eq!(old.model, first);
     assert_eq!(store.model_versions("a1").await.unwrap(), [1, 2]);
     assert!(store.model_version("a1", 3).await.unwrap().is_none());
+    // The calibration tracks a model was fitted to, kept beside it.
+    assert!(store.model_calibrations("a1", 2).await.unwrap().is_empty());
+    let calibrations = vec![
+        eapshape::model::Calibration {
+            voltage: 0.5,
+            track: eapshape::TipTrack::new(vec![0.0, 0.1], vec![0.0, 0.3], vec![20.0, 19.9])
+                .unwrap(),
+        },
+        eapshape::model::Calibration {
+            voltage: 0.25,
+            track: eapshape::TipTrack::new(vec![0.0], vec![0.1], vec![19.99]).unwrap(),
+        },
+    ];
+    let with = store
+        .insert_model("a2", first.clone(), &calibrations)
+        .await
+        .unwrap();
+    let back = store.model_calibrations("a2", with.version).await.unwrap();
+    assert_eq!(back.len(), 2);
+    assert_eq!(
+        (back[0].voltage, &back[0].track),
+        (0.25, &calibrations[1].track)
+    );
+    assert_eq!(
+        (back[1].voltage, &back[1].track),
+        (0.5, &calibrations[0].track)
+    );
 }
 
 /// The coefficients are rows a lab can query: A_3 of actuator a1 at 0.75 V.
@@ -544,7 +571,11 @@ async fn an_old_database_is_migrated(url: &str, old_schema: &str) {
     let a = store.actuator(&open, "old").await.unwrap().unwrap();
     assert_eq!(a.options, SolveOptions::default());
     assert_eq!(
-        store.insert_model("old", original).await.unwrap().version,
+        store
+            .insert_model("old", original, &[])
+            .await
+            .unwrap()
+            .version,
         2
     );
     store.close().await;
