@@ -7,10 +7,10 @@
 //! The answers that every route shares are added here by rule, so that no
 //! route can forget one: 406 everywhere; 400, 401, 429, 500 and 503 on the
 //! `/v1` routes, which also carry the bearer-key requirement; 404 where the
-//! path names a resource; 413 and 415 where a body is read. A test holds
-//! the document to the router (every route, every method) and probes the
-//! server at each documented bound (`tests/app/http.rs`); schemathesis
-//! holds the server to the document.
+//! path names a resource; 413 and 415 where a body is read. Tests hold the
+//! document to the router (every route, every method: `tests/app/http.rs`)
+//! and probe a server at each documented bound (`tests/app/contract.rs`);
+//! schemathesis holds the server to the document.
 
 use std::collections::BTreeSet;
 use std::sync::LazyLock;
@@ -170,6 +170,8 @@ fn prune_unreferenced(doc: &mut Value) {
 /// The name of the bearer-key security scheme.
 const BEARER: &str = "bearer";
 
+/// The document's parts: the handlers' operations, the schemas they reach,
+/// and the answers added by [`SharedAnswers`].
 #[derive(OpenApi)]
 #[openapi(
     info(

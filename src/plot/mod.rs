@@ -130,6 +130,13 @@ impl Sampler {
     pub fn is_shape(&self, index: usize) -> bool {
         index % self.shape_stride == 0 || index + 1 == self.total
     }
+
+    /// Whether a picture may draw frame `index` ending in `status`: as a
+    /// point of the series, as a shape, or as a flagged frame (those are
+    /// capped at [`MAX_MARKED`] by [`JobPlot::push`], which counts them).
+    pub fn keeps(&self, index: usize, status: FrameStatus) -> bool {
+        status != FrameStatus::Ok || self.in_series(index) || self.is_shape(index)
+    }
 }
 
 /// A result as a picture needs it: its summary and a sample of its frames
@@ -192,11 +199,10 @@ impl JobPlot {
     /// Offers frame `index`; it is kept if the picture draws it. Frames
     /// must come in order.
     pub fn push(&mut self, index: usize, frame: &FrameReport) {
+        let sampled = self.sampler.in_series(index) || self.sampler.is_shape(index);
         let flagged = frame.shape.status != FrameStatus::Ok && self.marked < MAX_MARKED;
-        if flagged {
-            self.marked += 1;
-        }
-        if flagged || self.sampler.in_series(index) || self.sampler.is_shape(index) {
+        self.marked += usize::from(flagged);
+        if sampled || flagged {
             self.frames.push((index, frame.clone()));
         }
     }

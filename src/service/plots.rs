@@ -8,7 +8,6 @@ use tokio_stream::StreamExt;
 use super::{FrameRange, Service, ServiceError};
 use crate::plot::{render_model, JobPlot, PlotError, PlotKind, Sampler};
 use crate::report::FrameReport;
-use crate::solver::FrameStatus;
 use crate::tenant::Tenant;
 
 impl From<PlotError> for ServiceError {
@@ -47,11 +46,7 @@ impl Service {
                 .into_iter()
                 .enumerate()
                 .map(|(k, f)| (start + k, f))
-                .filter(|(k, f)| {
-                    sampler.in_series(*k)
-                        || sampler.is_shape(*k)
-                        || f.shape.status != FrameStatus::Ok
-                })
+                .filter(|(k, f)| sampler.keeps(*k, f.shape.status))
                 .collect::<Vec<(usize, FrameReport)>>()
         });
         while let Some(piece) = pieces.next().await {
