@@ -64,7 +64,15 @@ fn frame(c: &mut Criterion) {
     let chain = Chain::uniform(16, 20.0).unwrap();
     let track = example();
     let mut group = c.benchmark_group("frame");
-    for (name, fast_path) in [("angleopt-16-warm", true), ("angleopt-16-general", false)] {
+    // The example's frame 41, and the same direction 0.03 mm beyond reach
+    // (a noisy tip near the straight pose): by the straight chain's fast
+    // path, and by the general path.
+    for (name, fast_path, beyond) in [
+        ("angleopt-16-warm", true, false),
+        ("angleopt-16-general", false, false),
+        ("angleopt-16-beyond-reach", true, true),
+        ("angleopt-16-beyond-reach-general", false, true),
+    ] {
         let options = AngleOptOptions {
             fast_path,
             ..AngleOptOptions::default()
@@ -74,7 +82,10 @@ fn frame(c: &mut Criterion) {
         for k in 0..41 {
             solver.solve_frame(track.times()[k], track.point(k));
         }
-        let (t, target) = (track.times()[41], track.point(41));
+        let (t, mut target) = (track.times()[41], track.point(41));
+        if beyond {
+            target *= (chain.length_mm() + 0.03) / target.norm();
+        }
         group.bench_function(name, |b| {
             b.iter_batched(
                 || solver.clone(),

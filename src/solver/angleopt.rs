@@ -52,6 +52,12 @@
 //! target: the straight chain is singular). If that shape satisfies every
 //! constraint it *is* the solution (E = 0 is the global minimum).
 //!
+//! *Beyond reach* (a target farther than L from the clamp, beyond the tip
+//! tolerance): the closest tip any shape has is the straight chain's,
+//! pointing at the target (residual `|X_k| − L`, in closed form). If that
+//! chain is admissible it is the answer, and the frame is `unreachable`
+//! without an SQP; noisy tips near the straight pose land there often.
+//!
 //! *General path* (otherwise, or when the fast candidate violates a
 //! constraint): SQP with a trust region. Each step solves, with Clarabel,
 //!
@@ -326,6 +332,18 @@ impl AngleOpt {
             && self.options.tip_tolerance_mm == 0.0
             && self.options.effective_temporal_weight() == 0.0;
 
+        // Beyond the chain's length, the only shape whose tip comes closest
+        // is the straight chain pointing at the target (every tip lies within
+        // L of the clamp, and only the straight chain reaches L). The
+        // general path's exact penalty on the tip makes that its answer too,
+        // for any tolerance τ the target is beyond and any weight of E; so
+        // where that chain is admissible, it is the answer, without the SQP.
+        if self.options.fast_path {
+            if let Some(solution) = self.beyond_reach(t_s, target, &set) {
+                return solution;
+            }
+        }
+
         // The linear-curvature candidate: the answer itself when it is
         // admissible, else the general path's start.
         // Warm start: the previous frame's parameters, moved on along their
@@ -373,6 +391,33 @@ impl AngleOpt {
             SqpState::IterationLimit => FrameStatus::NotConverged,
         };
         self.finish(t_s, outcome.theta, None, target, outcome.iterations, status)
+    }
+
+    /// The straight chain pointing at a target beyond its length, if it
+    /// satisfies `set`: `unreachable` (or `ok` on the circle of reach
+    /// itself). A target within the tip tolerance τ of that circle is left
+    /// to the general path: inside the tolerance, bent shapes compete.
+    fn beyond_reach(
+        &mut self,
+        t_s: f64,
+        target: Point,
+        set: &FrameConstraints,
+    ) -> Option<FrameSolution> {
+        let gap = target.norm() - self.chain.length_mm();
+        let tolerance = self.options.tip_tolerance_mm;
+        if gap < 0.0 || (tolerance > 0.0 && gap <= tolerance + REACHED_MM) {
+            return None;
+        }
+        let theta = vec![target.y.atan2(target.x); self.chain.links()];
+        if set.violation(&theta) > FAST_PATH_SLACK {
+            return None;
+        }
+        let status = if gap <= REACHED_MM {
+            FrameStatus::Ok
+        } else {
+            FrameStatus::Unreachable
+        };
+        Some(self.finish(t_s, theta, None, target, 0, status))
     }
 
     fn finish(

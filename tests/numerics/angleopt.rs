@@ -267,6 +267,78 @@ fn out_of_reach_targets_get_the_closest_shape() {
     assert!(set.violation(&sol.angles) <= 1e-9);
 }
 
+/// Beyond reach, the answer is known in closed form: the straight chain
+/// pointing at the target, residual |target| − L. The fast path returns
+/// it exactly; the general path (fast path off) settles on it; both
+/// satisfy every constraint, over a track whose noisy tips near the
+/// straight pose fall just beyond reach.
+#[test]
+fn beyond_reach_the_fast_path_gives_the_straight_chain_the_general_path_finds() {
+    let chain = Chain::uniform(16, L).unwrap();
+    let mut noise = common::Noise::new(11);
+    let frames = 40;
+    let mut targets = Vec::new();
+    for k in 0..frames {
+        // Tips along the straight pose's arc of reach, some inside, some
+        // up to 0.1 mm beyond.
+        let angle = FRAC_PI_2 - 0.002 * k as f64;
+        let r = L + noise.normal(0.05);
+        targets.push(Point::new(r * angle.cos(), r * angle.sin()));
+    }
+    let run = |fast_path: bool| {
+        let options = AngleOptOptions {
+            fast_path,
+            ..AngleOptOptions::default()
+        };
+        let mut solver = AngleOpt::new(&chain, &options).unwrap();
+        targets
+            .iter()
+            .enumerate()
+            .map(|(k, &target)| {
+                let t = k as f64 / 30.0;
+                let set = solver.constraints_for(t, target);
+                (solver.solve_frame(t, target), set)
+            })
+            .collect::<Vec<_>>()
+    };
+    let (fast, general) = (run(true), run(false));
+    let (mut beyond, mut straight) = (0, 0);
+    for (k, ((f, set), (g, _))) in fast.iter().zip(&general).enumerate() {
+        let target = targets[k];
+        assert!(set.violation(&f.angles) <= 1e-9, "frame {k}");
+        if target.norm() > L + 1e-6 {
+            beyond += 1;
+            assert_eq!(f.status, FrameStatus::Unreachable, "frame {k}");
+            assert_eq!(g.status, FrameStatus::Unreachable, "frame {k}");
+            // The general path trades a sliver of tip distance for
+            // smoothness against its penalty ρ (a bend of 1e-4 rad costs
+            // only ~1e-8 mm of reach) and starts each frame from its own
+            // previous answer, so it agrees to 1e-3 rad and 1e-5 mm.
+            for (i, (a, b)) in f.angles.iter().zip(&g.angles).enumerate() {
+                assert!((a - b).abs() < 1e-3, "frame {k} link {i}: {a} vs {b}");
+            }
+            assert!(
+                (g.residual_mm - f.residual_mm).abs() < 1e-5,
+                "frame {k}: {} vs {}",
+                f.residual_mm,
+                g.residual_mm
+            );
+            // Where the straight chain is admissible (the adaptive bounds
+            // allow the step from the previous frame), it is the answer:
+            // its residual is the closed-form |target| − L, and the
+            // general path comes no closer.
+            let pointing = target.y.atan2(target.x);
+            if f.angles.iter().all(|a| (a - pointing).abs() < 1e-12) {
+                straight += 1;
+                assert!((f.residual_mm - (target.norm() - L)).abs() < 1e-9);
+                assert!(g.residual_mm >= f.residual_mm - 1e-9, "frame {k}");
+            }
+        }
+    }
+    assert!(beyond >= 10, "{beyond} frames beyond reach");
+    assert!(straight >= beyond / 2, "{straight} of {beyond} straight");
+}
+
 #[test]
 fn user_linear_constraints_hold() {
     let chain = Chain::uniform(16, L).unwrap();
