@@ -471,17 +471,22 @@ impl Service {
             links: actuator.links as usize,
             start_at_neutral: spec.start_at_neutral,
         };
-        let kept = calibrations.clone();
-        let model = tokio::task::spawn_blocking(move || VoltageModel::fit(&calibrations, &options))
-            .await
-            .map_err(|e| ServiceError::Internal(e.to_string()))?
-            .map_err(|e| match e {
-                InputError::Invalid { field, message } => {
-                    InputError::invalid(field.replacen("tracks", "calibrations", 1), message)
-                }
-                other => other,
-            })?;
-        let stored = self.store.insert_model(actuator_id, model, &kept).await?;
+        // The tracks come back from the fit to be stored beside the model.
+        let (model, calibrations) = tokio::task::spawn_blocking(move || {
+            (VoltageModel::fit(&calibrations, &options), calibrations)
+        })
+        .await
+        .map_err(|e| ServiceError::Internal(e.to_string()))?;
+        let model = model.map_err(|e| match e {
+            InputError::Invalid { field, message } => {
+                InputError::invalid(field.replacen("tracks", "calibrations", 1), message)
+            }
+            other => other,
+        })?;
+        let stored = self
+            .store
+            .insert_model(actuator_id, model, &calibrations)
+            .await?;
         tracing::info!(actuator = actuator_id, version = stored.version,
             voltages = ?stored.model.voltages(), "voltage model stored");
         Ok(stored)
