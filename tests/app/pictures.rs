@@ -352,15 +352,50 @@ fn the_cli_draws_a_solved_report() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("shapes, tip, angles, rates, model"));
 }
 
-/// The viewer in headless Chromium (Debian's `chromium`; `.ci/run` installs
-/// it): `tests/python/viewer_check.py` drives it with Playwright and says
-/// what the page drew; screenshots are left in `target/viewer/`.
+/// Debian's Chromium at `/usr/bin/chromium`, installed with apt on the
+/// first run where it is missing and the tests run as root (as the Python
+/// clients are installed from PyPI), so that `cargo test` alone suffices.
+fn chromium() -> &'static Path {
+    static INSTALLED: std::sync::OnceLock<()> = std::sync::OnceLock::new();
+    let path = Path::new("/usr/bin/chromium");
+    INSTALLED.get_or_init(|| {
+        if path.exists() {
+            return;
+        }
+        let root = Command::new("id")
+            .arg("-u")
+            .output()
+            .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0");
+        assert!(
+            root,
+            "the viewer test needs Debian's chromium: apt-get install chromium (as root)"
+        );
+        for args in [
+            &["update", "-q"][..],
+            &["install", "-y", "-q", "--no-install-recommends", "chromium"][..],
+        ] {
+            let out = Command::new("apt-get")
+                .args(args)
+                .env("DEBIAN_FRONTEND", "noninteractive")
+                .output()
+                .expect("apt-get runs");
+            assert!(
+                out.status.success(),
+                "apt-get {args:?}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+    });
+    assert!(path.exists(), "apt-get installed no /usr/bin/chromium");
+    path
+}
+
+/// The viewer in headless Chromium (see [`chromium`]):
+/// `tests/python/viewer_check.py` drives it with Playwright and says what
+/// the page drew; screenshots are left in `target/viewer/`.
 #[tokio::test]
 async fn the_viewer_animates_the_jobs_own_frames_in_a_browser() {
-    assert!(
-        Path::new("/usr/bin/chromium").exists(),
-        "the viewer test needs Debian's chromium (apt-get install chromium; .ci/run does)"
-    );
+    let browser = tokio::task::spawn_blocking(chromium).await.unwrap();
     let scratch = Scratch::new("viewer");
     let server = Server::start(&scratch, &[]);
     let http = client();
@@ -380,6 +415,7 @@ async fn the_viewer_animates_the_jobs_own_frames_in_a_browser() {
         Command::new(crate::python_clients::python())
             .arg("tests/python/viewer_check.py")
             .args([&base, &id])
+            .arg(browser)
             .arg(&shots)
             .arg(&csv)
             .current_dir(env!("CARGO_MANIFEST_DIR"))

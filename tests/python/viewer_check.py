@@ -9,7 +9,7 @@ pictures load. It also checks that / lists the job and that a CSV dropped
 on /upload becomes a job the page follows to its end. Screenshots go to
 the directory given. Prints one JSON line of what it saw.
 
-usage: viewer_check.py BASE_URL JOB_ID SCREENSHOT_DIR CSV_FILE
+usage: viewer_check.py BASE_URL JOB_ID CHROMIUM SCREENSHOT_DIR CSV_FILE
 """
 
 import json
@@ -18,7 +18,7 @@ import urllib.request
 
 from playwright.sync_api import sync_playwright
 
-base, job_id, shots, csv_file = sys.argv[1:5]
+base, job_id, chromium, shots, csv_file = sys.argv[1:6]
 result = json.load(urllib.request.urlopen(f"{base}/v1/jobs/{job_id}/result"))
 frames = result["frames"]
 
@@ -35,7 +35,7 @@ def near(a, b):
 seen = {}
 with sync_playwright() as p:
     browser = p.chromium.launch(
-        executable_path="/usr/bin/chromium",
+        executable_path=chromium,
         args=["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
               "--disable-background-networking", "--disable-component-update", "--disable-sync"],
     )
