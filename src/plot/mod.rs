@@ -207,6 +207,12 @@ impl JobPlot {
         }
     }
 
+    /// Which frames this picture draws (for a caller that thins frames
+    /// before offering them).
+    pub fn sampler(&self) -> Sampler {
+        self.sampler
+    }
+
     /// The frames of the time series.
     fn series(&self) -> impl Iterator<Item = &FrameReport> {
         self.frames

@@ -6,7 +6,7 @@
 use tokio_stream::StreamExt;
 
 use super::{FrameRange, Service, ServiceError};
-use crate::plot::{render_model, JobPlot, PlotError, PlotKind, Sampler};
+use crate::plot::{render_model, JobPlot, PlotError, PlotKind};
 use crate::report::FrameReport;
 use crate::tenant::Tenant;
 
@@ -38,7 +38,7 @@ impl Service {
             summary.fit.as_ref().map(|f| f.noise_mm),
             summary.frames,
         );
-        let sampler = Sampler::new(summary.frames);
+        let sampler = plot.sampler();
         // Each piece is thinned on its blocking thread; the flagged-frame
         // cap, which needs the count so far, is applied here.
         let mut pieces = open.pieces(move |start, frames| {
