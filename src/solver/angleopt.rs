@@ -58,8 +58,20 @@
 //! chain is admissible it is the answer, and the frame is `unreachable`
 //! without an SQP; noisy tips near the straight pose land there often.
 //!
-//! *General path* (otherwise, or when the fast candidate violates a
-//! constraint): SQP with a trust region. Each step solves, with Clarabel,
+//! *Quick SQP* (τ = 0, when the candidate violates a constraint — a noisy
+//! tip's family member often bends against the monotone or adaptive
+//! constraints): Newton's method on the optimality conditions, each step a
+//! QP with the tip condition linearised as two equalities and every linear
+//! constraint as a row, solved by the dual active-set method of
+//! [`super::active_set`] in a few microseconds. Where the linearised tip
+//! misses every admissible shape (an unreachable tip, or a start where the
+//! tip's curvature matters) it takes elastic steps, Gauss-Newton on the
+//! tip distance with E breaking ties, which lead to the closest admissible
+//! tip. If the steps do not settle, the frame goes to the general path.
+//!
+//! *General path* (otherwise, with a tip tolerance, with the fast path
+//! off, or when the quick SQP gives up): SQP with a trust region. Each
+//! step solves, with Clarabel,
 //!
 //! ```text
 //! minimise  ∇Eᵀδ + ½ δᵀ (∇²E + Λ) δ + ρ t + ½ ε ‖r − J δ‖²
@@ -84,6 +96,7 @@ use nalgebra::{DMatrix, DVector, Vector2};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::active_set::{self, Dense};
 use super::constraints::{self, BendDirection, ConstraintOptions, FrameConstraints};
 use super::family::CurvatureFamily;
 use super::qp::{self, Cone, Outcome};
@@ -101,6 +114,20 @@ const TIP_PENALTY: f64 = 1e9;
 const STEP_TOLERANCE: f64 = 1e-11;
 /// Largest violation the fast path accepts before handing over (rad).
 const FAST_PATH_SLACK: f64 = 1e-12;
+
+/// Steps the quick exact-tip SQP may take before it hands the frame to the
+/// trust-region SQP: Newton's method from a nearby start needs a handful.
+const QUICK_ITERATIONS: u32 = 30;
+/// Its steps (rad) below this end the iteration: the subproblems' own
+/// precision, well inside the trust-region SQP's agreement tests.
+const QUICK_STEP_TOLERANCE: f64 = 1e-11;
+/// The elastic steps end below this step (rad): a tip 2e-8 mm from where
+/// exact arithmetic would put it, far inside what a frame reports.
+const QUICK_ELASTIC_STEP_TOLERANCE: f64 = 1e-9;
+/// The elastic step's weight on the tip distance, relative to E's scale:
+/// the tip condition dominates by this factor, so the tip comes closest
+/// first and E only chooses among shapes that tie.
+const ELASTIC_WEIGHT: f64 = 1e4;
 
 /// Largest iteration limit a request may set (per frame): enough for any
 /// frame that converges at all, and it bounds what one frame can cost.
@@ -131,8 +158,10 @@ pub struct AngleOptOptions {
     /// SQP iteration limit per frame.
     #[schema(minimum = 1, maximum = 10000)]
     pub max_iterations: u32,
-    /// Use the fast path when it applies. Off forces the general SQP for
-    /// every frame (slower; the answers agree, which the tests check).
+    /// Use the fast paths when they apply (the linear-curvature candidate,
+    /// the straight chain beyond reach, the quick SQP). Off forces the
+    /// general trust-region SQP for every frame (slower; the answers
+    /// agree, which the tests check).
     pub fast_path: bool,
 }
 
@@ -380,7 +409,9 @@ impl AngleOpt {
             theta = start;
         }
 
-        let outcome = self.sqp(target, theta, &set);
+        let outcome = self
+            .exact_tip_sqp(target, &theta, &set)
+            .unwrap_or_else(|| self.sqp(target, theta, &set));
         let status = match outcome.state {
             SqpState::Converged
                 if outcome.residual <= self.options.tip_tolerance_mm + REACHED_MM =>
@@ -440,6 +471,126 @@ impl AngleOpt {
             family_rate,
         });
         FrameSolution::new(&self.chain, theta, target, iterations, status)
+    }
+
+    /// The general path's quick form, for an exact tip (τ = 0): Newton's
+    /// method on the optimality conditions (SQP with full steps), each
+    /// subproblem — the tip condition linearised as two equalities, every
+    /// linear constraint as a row — solved by the dual active-set method.
+    /// From the candidate (or the previous shape) it settles in a few steps
+    /// of a few microseconds each.
+    ///
+    /// `None`, and the caller runs the trust-region SQP, when the fast path
+    /// is off, a subproblem is inconsistent (the target is out of the
+    /// admissible shapes' reach: that SQP then finds the closest tip) or
+    /// the steps do not settle within [`QUICK_ITERATIONS`].
+    fn exact_tip_sqp(
+        &self,
+        target: Point,
+        start: &[f64],
+        set: &FrameConstraints,
+    ) -> Option<SqpOutcome> {
+        if !self.options.fast_path || self.options.tip_tolerance_mm > 0.0 {
+            return None;
+        }
+        let n = self.chain.links();
+        let mu = self.options.effective_temporal_weight();
+        let reference: Option<DVector<f64>> = self
+            .previous
+            .as_ref()
+            .filter(|_| mu > 0.0)
+            .map(|p| DVector::from_column_slice(&p.theta));
+        let (rows, rhs) = set.as_rows();
+        let c = DMatrix::from_fn(rows.len(), n, |i, j| rows[i][j]);
+        let mut theta = DVector::from_column_slice(start);
+        let mut multipliers = Point::zeros();
+        let mut jacobian = DMatrix::zeros(2, n);
+        let mut elastic = false;
+        for iterations in 1..=QUICK_ITERATIONS {
+            let tip = self
+                .chain
+                .tip_and_jacobian_into(theta.as_slice(), &mut jacobian);
+            let r = target - tip;
+            // The Lagrangian's Hessian: E's, plus the tip condition's
+            // curvature weighted by its multipliers (clipped to ≥ 0, as in
+            // the trust-region SQP, so that the subproblem stays convex).
+            let mut hessian = self.smoothness.gtg.clone();
+            let mut grad = self.smoothness.g.transpose() * self.smoothness.residual(&theta);
+            if let Some(p) = &reference {
+                grad += (&theta - p) * mu;
+                for i in 0..n {
+                    hessian[(i, i)] += mu;
+                }
+            }
+            for (i, (l, t)) in self.chain.lengths_mm().iter().zip(theta.iter()).enumerate() {
+                let curvature = -l * (multipliers.x * t.cos() + multipliers.y * t.sin());
+                hessian[(i, i)] += curvature.max(0.0);
+            }
+            // E's Hessian is singular along the linear-curvature family;
+            // adding w ‖J δ − r‖², zero wherever the equalities hold, makes
+            // the subproblem strictly convex without changing its answer.
+            let jtj = jacobian.transpose() * &jacobian;
+            let w = hessian.trace() / jtj.trace();
+            let lhs = &c * &theta;
+            let slack: Vec<f64> = rhs.iter().zip(lhs.iter()).map(|(d, v)| d - v).collect();
+            let exact = if elastic && r.norm() > REACHED_MM {
+                Dense::Infeasible
+            } else {
+                active_set::solve(
+                    &(&hessian + &jtj * w),
+                    &(&grad - jacobian.transpose() * r * w),
+                    &jacobian,
+                    r.as_slice(),
+                    &c,
+                    &slack,
+                )
+            };
+            let delta = match exact {
+                Dense::Solved {
+                    x,
+                    equality_multipliers,
+                    ..
+                } => {
+                    multipliers = Point::new(equality_multipliers[0], equality_multipliers[1]);
+                    x
+                }
+                // The linearised tip condition misses every admissible
+                // shape: an unreachable target, or a start where the tip's
+                // curvature matters. The elastic step weights the tip
+                // condition instead of imposing it — Gauss-Newton on the
+                // tip distance, with E only breaking ties — which leads to
+                // the admissible shape whose tip is closest, or to where
+                // the equalities become consistent again.
+                Dense::Infeasible => {
+                    elastic = true;
+                    let weight = w * ELASTIC_WEIGHT;
+                    match active_set::solve(
+                        &(&hessian + &jtj * weight),
+                        &(&grad - jacobian.transpose() * r * weight),
+                        &DMatrix::zeros(0, n),
+                        &[],
+                        &c,
+                        &slack,
+                    ) {
+                        Dense::Solved { x, .. } => x,
+                        _ => return None,
+                    }
+                }
+                Dense::Failed => return None,
+            };
+            theta += &delta;
+            // The elastic steps weight the tip 1e4 times E's scale, which
+            // leaves their last digits noisy: they settle at 1e-9 rad.
+            let tolerance = if elastic {
+                QUICK_ELASTIC_STEP_TOLERANCE
+            } else {
+                QUICK_STEP_TOLERANCE
+            };
+            if delta.amax() <= tolerance {
+                return Some(self.outcome(theta, target, SqpState::Converged, iterations));
+            }
+        }
+        None
     }
 
     /// The general path: SQP with a trust region and an exact SOC penalty.

@@ -16,6 +16,7 @@
 //! - [`Method::Analytic2`], the closed-form two-link solution (eqs. 13-15);
 //! - [`Method::ConstantCurvature`], the arc of length L nearest the tip.
 
+mod active_set;
 pub mod angleopt;
 mod banded;
 pub mod closed_form;

@@ -466,3 +466,98 @@ fn the_noise_aware_setting_respects_its_tolerance() {
         }
     }
 }
+
+/// Noisy frames leave the linear-curvature family (its member through a
+/// noisy tip often bends against the monotone or adaptive constraints),
+/// so their answers come from an SQP. With the fast path on, that is the
+/// quick exact-tip SQP (dual active-set subproblems, elastic steps for
+/// unreachable tips); off, the trust-region SQP with Clarabel. Over noisy
+/// tracks — the shipped example, and arcs bending both ways through
+/// neutral with a 2.5 mm tracking glitch — both give the same shapes under
+/// every constraint, frame by frame.
+#[test]
+fn on_noisy_tracks_the_quick_sqp_and_the_trust_region_sqp_agree() {
+    let chain = Chain::uniform(16, L).unwrap();
+    let ex = common::example();
+    let mut noise = Noise::new(23);
+    let (mut times, mut targets) = (Vec::new(), Vec::new());
+    for k in 0..64 {
+        let t = k as f64 / 4.0;
+        let arc = common::Arc {
+            kappa: 0.06 * (2.0 * std::f64::consts::PI * t / 8.0).sin(),
+        };
+        use common::Backbone;
+        let mut tip = arc.at(L) + Point::new(noise.normal(0.05), noise.normal(0.05));
+        if k == 21 {
+            tip += Point::new(2.5, -0.5);
+        }
+        times.push(t);
+        targets.push(tip);
+    }
+    let example: Vec<(f64, Point)> = (0..ex.noisy.len())
+        .map(|k| (ex.noisy.times()[k], ex.noisy.point(k)))
+        .collect();
+    let sine: Vec<(f64, Point)> = times.into_iter().zip(targets).collect();
+    let (mut constrained, mut unreachable) = (0, 0);
+    for (name, track) in [("example", &example), ("sine", &sine)] {
+        let run = |fast_path: bool| {
+            let options = AngleOptOptions {
+                fast_path,
+                ..AngleOptOptions::default()
+            };
+            let mut solver = AngleOpt::new(&chain, &options).unwrap();
+            track
+                .iter()
+                .map(|&(t, target)| {
+                    let set = solver.constraints_for(t, target);
+                    (solver.solve_frame(t, target), set)
+                })
+                .collect::<Vec<_>>()
+        };
+        let (quick, reference) = (run(true), run(false));
+        for (k, ((q, set), (r, _))) in quick.iter().zip(&reference).enumerate() {
+            let what = format!("{name} frame {k}");
+            assert_eq!(q.status, r.status, "{what}");
+            assert!(set.violation(&q.angles) <= 1e-9, "{what}");
+            assert_physical(&q.angles, &what);
+            // A frame some constraint holds off the family: a joint angle
+            // at zero (monotone deflection) or an adaptive bound reached.
+            let q_rel: Vec<f64> = std::iter::once(q.angles[0] - NEUTRAL_ANGLE)
+                .chain(q.angles.windows(2).map(|w| w[1] - w[0]))
+                .collect();
+            let at_bound = (0..16).any(|i| {
+                (q.angles[i] - set.lower[i]).abs() < 1e-10
+                    || (q.angles[i] - set.upper[i]).abs() < 1e-10
+            });
+            if at_bound || q_rel.iter().any(|v| v.abs() < 1e-10) {
+                constrained += 1;
+            }
+            let worst = q
+                .angles
+                .iter()
+                .zip(&r.angles)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            if q.status == FrameStatus::Ok {
+                assert!(q.residual_mm <= 1e-9, "{what}: residual {}", q.residual_mm);
+                assert!(worst < 1e-6, "{what}: paths differ by {worst} rad");
+            } else {
+                // Unreachable: both find the admissible shape whose tip is
+                // closest; each weighs E against the tip by a large finite
+                // factor, so they agree to the tests' beyond-reach margins.
+                unreachable += 1;
+                assert_eq!(q.status, FrameStatus::Unreachable, "{what}");
+                assert!(worst < 1e-3, "{what}: paths differ by {worst} rad");
+                assert!(
+                    (q.residual_mm - r.residual_mm).abs() < 1e-5,
+                    "{what}: residual {} vs {}",
+                    q.residual_mm,
+                    r.residual_mm
+                );
+            }
+        }
+    }
+    // The tracks exercise the constrained path, reachable and not.
+    assert!(constrained >= 10, "only {constrained} constrained frames");
+    assert!(unreachable >= 1, "no unreachable frame");
+}
