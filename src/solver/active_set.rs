@@ -43,9 +43,9 @@ pub(crate) enum Dense {
     Solved {
         x: DVector<f64>,
         equality_multipliers: Vec<f64>,
-        // Read by the tests' KKT check; the SQP needs only the tip's.
-        #[cfg_attr(not(test), allow(dead_code))]
         row_multipliers: Vec<f64>,
+        /// The rows that bind, a warm start for the next, similar QP.
+        binding: Vec<usize>,
     },
     /// No point satisfies the constraints.
     Infeasible,
@@ -71,6 +71,8 @@ enum Row {
 struct Active {
     rows: Vec<Row>,
     normals: Vec<DVector<f64>>,
+    /// GI's right-hand sides `b` (`nᵀx ≥ b`).
+    rhs: Vec<f64>,
     projected: Vec<DVector<f64>>,
     multipliers: Vec<f64>,
     factor: Vec<Vec<f64>>,
@@ -81,6 +83,7 @@ impl Active {
         Self {
             rows: Vec::new(),
             normals: Vec::new(),
+            rhs: Vec::new(),
             projected: Vec::new(),
             multipliers: Vec::new(),
             factor: Vec::new(),
@@ -89,13 +92,20 @@ impl Active {
 
     /// Adds a row with `w = G⁻¹ n`; `false` when it is dependent on the
     /// active ones (its pivot vanishes), and then nothing changes.
-    fn push(&mut self, row: Row, normal: DVector<f64>, w: DVector<f64>, multiplier: f64) -> bool {
+    fn push(
+        &mut self,
+        row: Row,
+        (normal, b): (DVector<f64>, f64),
+        w: DVector<f64>,
+        multiplier: f64,
+    ) -> bool {
         let Some(factor_row) = self.factor_row(&normal, &w) else {
             return false;
         };
         self.factor.push(factor_row);
         self.rows.push(row);
         self.normals.push(normal);
+        self.rhs.push(b);
         self.projected.push(w);
         self.multipliers.push(multiplier);
         true
@@ -125,6 +135,7 @@ impl Active {
     /// Drops entry `i` and refactorises what is left.
     fn remove(&mut self, i: usize) -> bool {
         self.rows.remove(i);
+        self.rhs.remove(i);
         let normals = std::mem::take(&mut self.normals);
         let projected = std::mem::take(&mut self.projected);
         self.multipliers.remove(i);
@@ -143,41 +154,69 @@ impl Active {
         true
     }
 
+    /// Solves `M v = v₀` in place with the factor: forward, then backward.
+    fn solve_gram(&self, v: &mut [f64]) {
+        let q = self.factor.len();
+        for i in 0..q {
+            for k in 0..i {
+                v[i] -= self.factor[i][k] * v[k];
+            }
+            v[i] /= self.factor[i][i];
+        }
+        for i in (0..q).rev() {
+            for k in i + 1..q {
+                v[i] -= self.factor[k][i] * v[k];
+            }
+            v[i] /= self.factor[i][i];
+        }
+    }
+
     /// For a new normal `n` with `w = G⁻¹ n`: the primal direction
     /// `z = w − W r` (which keeps every active row where it is) and the dual
     /// direction `r = M⁻¹ Nᵀ w`.
     fn directions(&self, w: &DVector<f64>) -> (DVector<f64>, Vec<f64>) {
-        let q = self.factor.len();
-        // R Rᵀ r = Nᵀ w: forward, then backward.
         let mut r: Vec<f64> = self.normals.iter().map(|n| n.dot(w)).collect();
-        for i in 0..q {
-            for k in 0..i {
-                r[i] -= self.factor[i][k] * r[k];
-            }
-            r[i] /= self.factor[i][i];
-        }
-        for i in (0..q).rev() {
-            for k in i + 1..q {
-                r[i] -= self.factor[k][i] * r[k];
-            }
-            r[i] /= self.factor[i][i];
-        }
+        self.solve_gram(&mut r);
         let mut z = w.clone();
         for (wi, ri) in self.projected.iter().zip(&r) {
             z.axpy(-ri, wi, 1.0);
         }
         (z, r)
     }
+
+    /// The minimiser over the active rows held as equalities, from the
+    /// unconstrained minimum `x₀`: multipliers `u = M⁻¹ (b − Nᵀ x₀)`, point
+    /// `x₀ + W u`.
+    fn minimise_from(&mut self, x0: &DVector<f64>) -> DVector<f64> {
+        let mut u: Vec<f64> = self
+            .normals
+            .iter()
+            .zip(&self.rhs)
+            .map(|(n, b)| b - n.dot(x0))
+            .collect();
+        self.solve_gram(&mut u);
+        let mut x = x0.clone();
+        for (wi, ui) in self.projected.iter().zip(&u) {
+            x.axpy(*ui, wi, 1.0);
+        }
+        self.multipliers = u;
+        x
+    }
 }
 
 /// Solves the QP of the module docs (see [`Dense`] for what comes back).
+///
+/// `warm` names rows expected to bind (say, the previous SQP step's): they
+/// start active, those whose multipliers come out negative are dropped
+/// again, and the method goes on from there — a valid dual start, so the
+/// answer is the same, with fewer changes of the active set when the guess
+/// is good.
 pub(crate) fn solve(
     g: &DMatrix<f64>,
     a: &DVector<f64>,
-    eq_rows: &DMatrix<f64>,
-    eq_rhs: &[f64],
-    rows: &DMatrix<f64>,
-    rhs: &[f64],
+    (eq_rows, eq_rhs): (&DMatrix<f64>, &[f64]),
+    (rows, rhs): (&DMatrix<f64>, &[f64]),
+    warm: &[usize],
 ) -> Dense {
     let Some(chol) = g.clone().cholesky() else {
         return Dense::Failed;
@@ -206,7 +245,7 @@ pub(crate) fn solve(
         for (u, ri) in active.multipliers.iter_mut().zip(&r) {
             *u -= t * ri;
         }
-        if !active.push(Row::Equality { k, sign }, normal, w, t) {
+        if !active.push(Row::Equality { k, sign }, (normal, b), w, t) {
             return Dense::Failed;
         }
     }
@@ -215,6 +254,37 @@ pub(crate) fn solve(
     let limit = 4 * (rows.nrows() + eq_rows.nrows()) + 20;
     let mut changes = 0;
     let mut is_active = vec![false; rows.nrows()];
+    if !warm.is_empty() {
+        let x0 = -chol.solve(a);
+        for &j in warm {
+            if j >= rows.nrows() || is_active[j] || norms[j] == 0.0 {
+                continue;
+            }
+            let normal: DVector<f64> = -rows.row(j).transpose();
+            let w = chol.solve(&normal);
+            if active.push(Row::Inequality(j), (normal, -rhs[j]), w, 0.0) {
+                is_active[j] = true;
+            }
+        }
+        loop {
+            x = active.minimise_from(&x0);
+            let negative = active
+                .rows
+                .iter()
+                .zip(&active.multipliers)
+                .enumerate()
+                .filter(|(_, (row, u))| matches!(row, Row::Inequality(_)) && **u < 0.0)
+                .min_by(|(_, (_, u)), (_, (_, v))| u.total_cmp(v))
+                .map(|(i, _)| i);
+            let Some(i) = negative else { break };
+            if let Row::Inequality(j) = active.rows[i] {
+                is_active[j] = false;
+            }
+            if !active.remove(i) {
+                return Dense::Failed;
+            }
+        }
+    }
     loop {
         // The most violated row not yet active, relative to its norm.
         let mut worst: Option<(usize, f64)> = None;
@@ -273,7 +343,7 @@ pub(crate) fn solve(
             }
             added += t;
             if full <= partial.0 {
-                if !active.push(Row::Inequality(p), normal, w, added) {
+                if !active.push(Row::Inequality(p), (normal, b), w, added) {
                     return Dense::Failed;
                 }
                 is_active[p] = true;
@@ -292,18 +362,23 @@ pub(crate) fn solve(
 fn solved(x: DVector<f64>, active: &Active, equalities: usize, rows: usize) -> Dense {
     let mut equality_multipliers = vec![0.0; equalities];
     let mut row_multipliers = vec![0.0; rows];
+    let mut binding = Vec::new();
     for (row, u) in active.rows.iter().zip(&active.multipliers) {
         match *row {
             // G x + a = Σ u n: an equality's λ is −u times its sign, an
             // inequality's ν is u (its GI normal is −C_j).
             Row::Equality { k, sign } => equality_multipliers[k] = -u * sign,
-            Row::Inequality(j) => row_multipliers[j] = u.max(0.0),
+            Row::Inequality(j) => {
+                row_multipliers[j] = u.max(0.0);
+                binding.push(j);
+            }
         }
     }
     Dense::Solved {
         x,
         equality_multipliers,
         row_multipliers,
+        binding,
     }
 }
 
@@ -336,6 +411,7 @@ mod tests {
             x,
             equality_multipliers: lambda,
             row_multipliers: nu,
+            ..
         } = out
         else {
             panic!("not solved: {out:?}");
@@ -377,8 +453,26 @@ mod tests {
             let e: Vec<f64> = (0..me)
                 .map(|k| e_rows.row(k).dot(&point.transpose()))
                 .collect();
-            let out = solve(&g, &a, &e_rows, &e, &c_rows, &d);
+            let out = solve(&g, &a, (&e_rows, &e), (&c_rows, &d), &[]);
             binding += assert_kkt(&g, &a, (&e_rows, &e), (&c_rows, &d), &out);
+            // Warm starts, right and wrong, reach the same answer.
+            let Dense::Solved {
+                x: cold,
+                binding: rows_that_bind,
+                ..
+            } = &out
+            else {
+                unreachable!()
+            };
+            let guess: Vec<usize> = (0..m).filter(|_| rng.next() > 0.3).collect();
+            for warm in [rows_that_bind.clone(), guess] {
+                let out = solve(&g, &a, (&e_rows, &e), (&c_rows, &d), &warm);
+                assert_kkt(&g, &a, (&e_rows, &e), (&c_rows, &d), &out);
+                let Dense::Solved { x, .. } = &out else {
+                    unreachable!()
+                };
+                assert!((x - cold).amax() < 1e-8, "warm start moved the answer");
+            }
         }
         // The cases exercise the active set, not only the unconstrained
         // minimum.
@@ -392,7 +486,7 @@ mod tests {
         let a = DVector::zeros(1);
         let rows = DMatrix::from_row_slice(2, 1, &[1.0, -1.0]);
         let none = DMatrix::zeros(0, 1);
-        let out = solve(&g, &a, &none, &[], &rows, &[-1.0, -1.0]);
+        let out = solve(&g, &a, (&none, &[]), (&rows, &[-1.0, -1.0]), &[]);
         assert!(matches!(out, Dense::Infeasible), "{out:?}");
     }
 
@@ -400,7 +494,7 @@ mod tests {
     fn an_indefinite_hessian_is_refused() {
         let g = DMatrix::from_row_slice(2, 2, &[1.0, 0.0, 0.0, -1.0]);
         let none = DMatrix::zeros(0, 2);
-        let out = solve(&g, &DVector::zeros(2), &none, &[], &none, &[]);
+        let out = solve(&g, &DVector::zeros(2), (&none, &[]), (&none, &[]), &[]);
         assert!(matches!(out, Dense::Failed));
     }
 }

@@ -58,20 +58,25 @@
 //! chain is admissible it is the answer, and the frame is `unreachable`
 //! without an SQP; noisy tips near the straight pose land there often.
 //!
-//! *Quick SQP* (τ = 0, when the candidate violates a constraint — a noisy
-//! tip's family member often bends against the monotone or adaptive
-//! constraints): Newton's method on the optimality conditions, each step a
-//! QP with the tip condition linearised as two equalities and every linear
-//! constraint as a row, solved by the dual active-set method of
-//! [`super::active_set`] in a few microseconds. Where the linearised tip
-//! misses every admissible shape (an unreachable tip, or a start where the
-//! tip's curvature matters) it takes elastic steps, Gauss-Newton on the
-//! tip distance with E breaking ties, which lead to the closest admissible
+//! *Quick SQP* (when the candidate violates a constraint — a noisy tip's
+//! family member often bends against the monotone or adaptive constraints
+//! — and for every frame with a tip tolerance): Newton's method on the
+//! optimality conditions, each step a QP solved by the dual active-set
+//! method of [`super::active_set`] in a few microseconds. The tip condition
+//! is linearised as two equalities (τ = 0) or as a polygon of 16 tangents
+//! to the tip's disc turned to touch it where the tip lies (τ > 0); every
+//! linear constraint is a row. Where the linearised tip misses every
+//! admissible shape (an unreachable tip, or a start where the tip's
+//! curvature matters) it takes elastic steps, Gauss-Newton on the tip
+//! distance with E breaking ties, which lead to the closest admissible
 //! tip. If the steps do not settle, the frame goes to the general path.
+//! With τ = 0 both paths give the same shapes (to 1e-11 rad on noisy
+//! tracks); with τ > 0 the problem is not convex and they may settle in
+//! different admissible minima, the quick SQP's as accurate or better
+//! against independent truth.
 //!
-//! *General path* (otherwise, with a tip tolerance, with the fast path
-//! off, or when the quick SQP gives up): SQP with a trust region. Each
-//! step solves, with Clarabel,
+//! *General path* (the fast path off, or when the quick SQP gives up): SQP
+//! with a trust region. Each step solves, with Clarabel,
 //!
 //! ```text
 //! minimise  ∇Eᵀδ + ½ δᵀ (∇²E + Λ) δ + ρ t + ½ ε ‖r − J δ‖²
@@ -121,9 +126,13 @@ const QUICK_ITERATIONS: u32 = 30;
 /// Its steps (rad) below this end the iteration: the subproblems' own
 /// precision, well inside the trust-region SQP's agreement tests.
 const QUICK_STEP_TOLERANCE: f64 = 1e-11;
-/// The elastic steps end below this step (rad): a tip 2e-8 mm from where
-/// exact arithmetic would put it, far inside what a frame reports.
-const QUICK_ELASTIC_STEP_TOLERANCE: f64 = 1e-9;
+/// Sides of the polygon that stands for the tip's disc of radius τ in the
+/// quick SQP's subproblems (at most 2 % wider than the disc).
+const BALL_SIDES: usize = 16;
+/// Elastic steps, and steps that stop shrinking, end below this (rad): a
+/// tip 2e-8 mm from where exact arithmetic would put it, far inside what a
+/// frame reports.
+const QUICK_FLOOR_STEP: f64 = 1e-9;
 /// The elastic step's weight on the tip distance, relative to E's scale:
 /// the tip condition dominates by this factor, so the tip comes closest
 /// first and E only chooses among shapes that tie.
@@ -410,7 +419,7 @@ impl AngleOpt {
         }
 
         let outcome = self
-            .exact_tip_sqp(target, &theta, &set)
+            .quick_sqp(target, &theta, &set)
             .unwrap_or_else(|| self.sqp(target, theta, &set));
         let status = match outcome.state {
             SqpState::Converged
@@ -473,27 +482,30 @@ impl AngleOpt {
         FrameSolution::new(&self.chain, theta, target, iterations, status)
     }
 
-    /// The general path's quick form, for an exact tip (τ = 0): Newton's
-    /// method on the optimality conditions (SQP with full steps), each
-    /// subproblem — the tip condition linearised as two equalities, every
-    /// linear constraint as a row — solved by the dual active-set method.
-    /// From the candidate (or the previous shape) it settles in a few steps
-    /// of a few microseconds each.
+    /// The general path's quick form: Newton's method on the optimality
+    /// conditions (SQP with full steps), each subproblem solved by the dual
+    /// active-set method. With an exact tip (τ = 0) the tip condition is
+    /// linearised as two equalities; with a tolerance it is the ball
+    /// `½ (‖X − tip‖² − τ²) ≤ 0`, linearised as one more row, and the tip
+    /// weight ε enters the objective as in the trust-region SQP. From the
+    /// candidate (or the previous shape) it settles in a few steps of a few
+    /// microseconds each.
     ///
     /// `None`, and the caller runs the trust-region SQP, when the fast path
-    /// is off, a subproblem is inconsistent (the target is out of the
-    /// admissible shapes' reach: that SQP then finds the closest tip) or
-    /// the steps do not settle within [`QUICK_ITERATIONS`].
-    fn exact_tip_sqp(
+    /// is off, a subproblem is not strictly convex, or the steps do not
+    /// settle within [`QUICK_ITERATIONS`].
+    fn quick_sqp(
         &self,
         target: Point,
         start: &[f64],
         set: &FrameConstraints,
     ) -> Option<SqpOutcome> {
-        if !self.options.fast_path || self.options.tip_tolerance_mm > 0.0 {
+        if !self.options.fast_path {
             return None;
         }
         let n = self.chain.links();
+        let tau = self.options.tip_tolerance_mm;
+        let epsilon = self.options.tip_weight;
         let mu = self.options.effective_temporal_weight();
         let reference: Option<DVector<f64>> = self
             .previous
@@ -501,19 +513,35 @@ impl AngleOpt {
             .filter(|_| mu > 0.0)
             .map(|p| DVector::from_column_slice(&p.theta));
         let (rows, rhs) = set.as_rows();
-        let c = DMatrix::from_fn(rows.len(), n, |i, j| rows[i][j]);
+        let m = rows.len();
+        // With a tolerance, the tip's disc is rows m.. (see below).
+        let extra = if tau > 0.0 { BALL_SIDES } else { 0 };
+        let mut c = DMatrix::from_fn(m + extra, n, |i, j| if i < m { rows[i][j] } else { 0.0 });
         let mut theta = DVector::from_column_slice(start);
+        // The tip condition's multipliers: λ of the equalities (τ = 0), or
+        // ν of `‖X − tip‖ ≤ τ` (τ > 0, in `ball`, along `towards`).
         let mut multipliers = Point::zeros();
+        let mut ball = 0.0;
+        let mut towards = Point::new(1.0, 0.0);
         let mut jacobian = DMatrix::zeros(2, n);
         let mut elastic = false;
+        // The rows that bound at the last step: the next QP's warm start.
+        let mut binding = Vec::new();
+        let mut last_step = f64::INFINITY;
         for iterations in 1..=QUICK_ITERATIONS {
             let tip = self
                 .chain
                 .tip_and_jacobian_into(theta.as_slice(), &mut jacobian);
             let r = target - tip;
+            if r.norm() > 1e-9 * self.chain.length_mm() {
+                towards = r / r.norm();
+            }
+            let jtj = jacobian.transpose() * &jacobian;
+            let jtr = jacobian.transpose() * r;
             // The Lagrangian's Hessian: E's, plus the tip condition's
-            // curvature weighted by its multipliers (clipped to ≥ 0, as in
-            // the trust-region SQP, so that the subproblem stays convex).
+            // curvature weighted by its multipliers (its diagonal part
+            // clipped to ≥ 0, as in the trust-region SQP, so that the
+            // subproblem stays convex).
             let mut hessian = self.smoothness.gtg.clone();
             let mut grad = self.smoothness.g.transpose() * self.smoothness.residual(&theta);
             if let Some(p) = &reference {
@@ -523,35 +551,78 @@ impl AngleOpt {
                 }
             }
             for (i, (l, t)) in self.chain.lengths_mm().iter().zip(theta.iter()).enumerate() {
-                let curvature = -l * (multipliers.x * t.cos() + multipliers.y * t.sin());
+                let (sin, cos) = t.sin_cos();
+                let curvature = if tau > 0.0 {
+                    ball * l * (towards.x * cos + towards.y * sin)
+                } else {
+                    -l * (multipliers.x * cos + multipliers.y * sin)
+                };
                 hessian[(i, i)] += curvature.max(0.0);
             }
-            // E's Hessian is singular along the linear-curvature family;
-            // adding w ‖J δ − r‖², zero wherever the equalities hold, makes
-            // the subproblem strictly convex without changing its answer.
-            let jtj = jacobian.transpose() * &jacobian;
-            let w = hessian.trace() / jtj.trace();
             let lhs = &c * &theta;
-            let slack: Vec<f64> = rhs.iter().zip(lhs.iter()).map(|(d, v)| d - v).collect();
-            let exact = if elastic && r.norm() > REACHED_MM {
+            let mut slack: Vec<f64> = (0..m).map(|i| rhs[i] - lhs[i]).collect();
+            // E's Hessian is singular along the linear-curvature family. With
+            // equalities, adding w ‖J δ − r‖² (zero wherever they hold) makes
+            // the subproblem strictly convex without changing its answer;
+            // with the ball, the tip weight ε and the ball's JᵀJ term do.
+            let w = hessian.trace() / jtj.trace();
+            let exact = if elastic && r.norm() > tau + REACHED_MM {
                 Dense::Infeasible
+            } else if tau > 0.0 {
+                // The linearised tip's disc ‖r − J δ‖ ≤ τ, as the polygon of
+                // BALL_SIDES tangents uᵀ(r − J δ) ≤ τ turned so that one
+                // touches it where the tip now lies: exact there, so at the
+                // solution, and no more than 2 % wider anywhere.
+                for k in 0..BALL_SIDES {
+                    let turn = std::f64::consts::TAU * k as f64 / BALL_SIDES as f64;
+                    let (sin, cos) = turn.sin_cos();
+                    let u = Point::new(
+                        towards.x * cos - towards.y * sin,
+                        towards.x * sin + towards.y * cos,
+                    );
+                    for j in 0..n {
+                        c[(m + k, j)] = -(u.x * jacobian[(0, j)] + u.y * jacobian[(1, j)]);
+                    }
+                    slack.push(tau - u.dot(&r));
+                }
+                // The disc's curvature: ν (Jᵀ J − Jᵀ u uᵀ J) / ‖r‖.
+                let mut disc = jtj.clone();
+                if ball > 0.0 && r.norm() > 1e-9 * self.chain.length_mm() {
+                    let ju = jacobian.transpose() * towards;
+                    disc -= &ju * ju.transpose();
+                    disc *= ball / r.norm();
+                } else {
+                    disc.fill(0.0);
+                }
+                active_set::solve(
+                    &(&hessian + &jtj * epsilon + disc),
+                    &(&grad - &jtr * epsilon),
+                    (&DMatrix::zeros(0, n), &[]),
+                    (&c, &slack),
+                    &binding,
+                )
             } else {
                 active_set::solve(
                     &(&hessian + &jtj * w),
-                    &(&grad - jacobian.transpose() * r * w),
-                    &jacobian,
-                    r.as_slice(),
-                    &c,
-                    &slack,
+                    &(&grad - &jtr * w),
+                    (&jacobian, r.as_slice()),
+                    (&c, &slack),
+                    &binding,
                 )
             };
             let delta = match exact {
                 Dense::Solved {
                     x,
                     equality_multipliers,
-                    ..
+                    row_multipliers,
+                    binding: b,
                 } => {
-                    multipliers = Point::new(equality_multipliers[0], equality_multipliers[1]);
+                    binding = b;
+                    if tau > 0.0 {
+                        ball = row_multipliers[m..].iter().sum();
+                    } else {
+                        multipliers = Point::new(equality_multipliers[0], equality_multipliers[1]);
+                    }
                     x
                 }
                 // The linearised tip condition misses every admissible
@@ -560,33 +631,42 @@ impl AngleOpt {
                 // condition instead of imposing it — Gauss-Newton on the
                 // tip distance, with E only breaking ties — which leads to
                 // the admissible shape whose tip is closest, or to where
-                // the equalities become consistent again.
+                // the tip condition becomes consistent again.
                 Dense::Infeasible => {
                     elastic = true;
                     let weight = w * ELASTIC_WEIGHT;
+                    slack.truncate(m);
+                    binding.retain(|&j| j < m);
                     match active_set::solve(
                         &(&hessian + &jtj * weight),
-                        &(&grad - jacobian.transpose() * r * weight),
-                        &DMatrix::zeros(0, n),
-                        &[],
-                        &c,
-                        &slack,
+                        &(&grad - &jtr * weight),
+                        (&DMatrix::zeros(0, n), &[]),
+                        (&c.rows(0, m).into_owned(), &slack),
+                        &binding,
                     ) {
-                        Dense::Solved { x, .. } => x,
+                        Dense::Solved { x, binding: b, .. } => {
+                            binding = b;
+                            x
+                        }
                         _ => return None,
                     }
                 }
                 Dense::Failed => return None,
             };
             theta += &delta;
-            // The elastic steps weight the tip 1e4 times E's scale, which
-            // leaves their last digits noisy: they settle at 1e-9 rad.
-            let tolerance = if elastic {
-                QUICK_ELASTIC_STEP_TOLERANCE
+            // Steps end at the subproblems' precision; where the tip's
+            // weight dwarfs E (elastic steps, a large multiplier of the
+            // disc) their last digits are noise, and they end once they
+            // stop shrinking below 1e-9 rad.
+            let step = delta.amax();
+            let floor = step <= QUICK_FLOOR_STEP && step >= 0.5 * last_step;
+            last_step = step;
+            let tolerance = if elastic || floor {
+                QUICK_FLOOR_STEP
             } else {
                 QUICK_STEP_TOLERANCE
             };
-            if delta.amax() <= tolerance {
+            if step <= tolerance {
                 return Some(self.outcome(theta, target, SqpState::Converged, iterations));
             }
         }

@@ -474,7 +474,8 @@ fn the_noise_aware_setting_respects_its_tolerance() {
 /// unreachable tips); off, the trust-region SQP with Clarabel. Over noisy
 /// tracks — the shipped example, and arcs bending both ways through
 /// neutral with a 2.5 mm tracking glitch — both give the same shapes under
-/// every constraint, frame by frame.
+/// every constraint, frame by frame; with a tip tolerance (a non-convex
+/// problem) both give admissible shapes with the tip in its disc.
 #[test]
 fn on_noisy_tracks_the_quick_sqp_and_the_trust_region_sqp_agree() {
     let chain = Chain::uniform(16, L).unwrap();
@@ -499,10 +500,14 @@ fn on_noisy_tracks_the_quick_sqp_and_the_trust_region_sqp_agree() {
         .collect();
     let sine: Vec<(f64, Point)> = times.into_iter().zip(targets).collect();
     let (mut constrained, mut unreachable) = (0, 0);
-    for (name, track) in [("example", &example), ("sine", &sine)] {
+    let cases = [0.0, 0.05]
+        .into_iter()
+        .flat_map(|tau| [("example", &example, tau), ("sine", &sine, tau)]);
+    for (name, track, tau) in cases {
         let run = |fast_path: bool| {
             let options = AngleOptOptions {
                 fast_path,
+                tip_tolerance_mm: tau,
                 ..AngleOptOptions::default()
             };
             let mut solver = AngleOpt::new(&chain, &options).unwrap();
@@ -516,7 +521,7 @@ fn on_noisy_tracks_the_quick_sqp_and_the_trust_region_sqp_agree() {
         };
         let (quick, reference) = (run(true), run(false));
         for (k, ((q, set), (r, _))) in quick.iter().zip(&reference).enumerate() {
-            let what = format!("{name} frame {k}");
+            let what = format!("{name}, τ = {tau}, frame {k}");
             assert_eq!(q.status, r.status, "{what}");
             assert!(set.violation(&q.angles) <= 1e-9, "{what}");
             assert_physical(&q.angles, &what);
@@ -539,17 +544,31 @@ fn on_noisy_tracks_the_quick_sqp_and_the_trust_region_sqp_agree() {
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0, f64::max);
             if q.status == FrameStatus::Ok {
-                assert!(q.residual_mm <= 1e-9, "{what}: residual {}", q.residual_mm);
-                assert!(worst < 1e-6, "{what}: paths differ by {worst} rad");
+                assert!(
+                    q.residual_mm <= tau + 1e-9,
+                    "{what}: residual {}",
+                    q.residual_mm
+                );
+                // With a tolerance the problem is not convex (the tip may
+                // sit anywhere in its disc), and the two SQPs, one with full
+                // steps and one with a trust region, may settle in different
+                // admissible minima: only the exact-tip answers must agree.
+                // (Against independent truth the quick SQP's are as accurate
+                // or better: tests/numerics/shape_truth.rs.)
+                assert!(
+                    worst < 1e-6 || tau > 0.0,
+                    "{what}: paths differ by {worst} rad"
+                );
             } else {
                 // Unreachable: both find the admissible shape whose tip is
                 // closest; each weighs E against the tip by a large finite
-                // factor, so they agree to the tests' beyond-reach margins.
+                // factor, so they agree to the tests' beyond-reach margins,
+                // and the quick SQP's tip comes no farther.
                 unreachable += 1;
                 assert_eq!(q.status, FrameStatus::Unreachable, "{what}");
                 assert!(worst < 1e-3, "{what}: paths differ by {worst} rad");
                 assert!(
-                    (q.residual_mm - r.residual_mm).abs() < 1e-5,
+                    q.residual_mm <= r.residual_mm + 1e-5,
                     "{what}: residual {} vs {}",
                     q.residual_mm,
                     r.residual_mm
