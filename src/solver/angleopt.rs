@@ -39,8 +39,8 @@
 //! the previous frames put it, while a small tip weight ε still pulls the
 //! tip towards the measurement inside the tolerance. Measured on the test
 //! suite's noisy tracks (σ = 0.05 mm, τ = 0.05 mm) this cuts the backbone
-//! error by 17-55 % on arcs, a tip-loaded elastica and the shipped
-//! simulation; on a fast-moving, non-linearly curved elastica it costs 12 %
+//! error by 20-55 % on arcs, a tip-loaded elastica and the shipped
+//! simulation; on a fast-moving, non-linearly curved elastica it costs 4 %
 //! (the temporal prior lags).
 //!
 //! # Two paths, one answer

@@ -16,8 +16,6 @@ pub(crate) enum Cone {
     Inequalities(usize),
     /// `‖(s_1..s_{k-1})‖ ≤ s_0` with `s = rhs − rows · x`, over `k` rows.
     SecondOrder(usize),
-    /// `rows · x = rhs` for this many rows.
-    Equalities(usize),
 }
 
 /// What came of a subproblem.
@@ -66,8 +64,6 @@ pub(crate) fn solve(
             Cone::Inequalities(0) => None,
             Cone::Inequalities(m) => Some(SupportedConeT::NonnegativeConeT(m)),
             Cone::SecondOrder(k) => Some(SupportedConeT::SecondOrderConeT(k)),
-            Cone::Equalities(0) => None,
-            Cone::Equalities(m) => Some(SupportedConeT::ZeroConeT(m)),
         })
         .collect();
     let settings = DefaultSettings {

@@ -77,13 +77,13 @@
 
 use std::ops::ControlFlow;
 
-use nalgebra::DMatrix;
+use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::active_set::{self, Dense};
 use super::banded::{Factor, SymBanded};
 use super::constraints::{self, BendDirection, FrameConstraints};
-use super::qp::{self, Cone, Outcome};
 use super::smoothing::{self, TipSmoothing};
 use super::{
     Checkpoint, FrameFit, FrameSolution, FrameStatus, Method, SolveOptions, TrackSolution,
@@ -314,8 +314,9 @@ pub(crate) fn solve(
 
 /// The admissible shape nearest `angles` whose tip is `target`: SQP, each
 /// step the QP `min ½‖θ − angles‖²` under the constraints and the tip
-/// condition linearised at the current shape. `None` when no admissible
-/// shape reaches the tip (or the steps do not converge).
+/// condition linearised at the current shape (dual active-set QPs, as in
+/// AngleOPT's quick SQP). `None` when no admissible shape reaches the tip
+/// (or the steps do not converge).
 fn nearest_admissible_at(
     chain: &Chain,
     angles: &[f64],
@@ -323,12 +324,13 @@ fn nearest_admissible_at(
     target: Point,
 ) -> Option<Vec<f64>> {
     let n = angles.len();
-    let p = DMatrix::identity(n, n);
-    let q: Vec<f64> = angles.iter().map(|a| -a).collect();
-    let (rows, rhs) = set.as_rows();
+    let identity = DMatrix::identity(n, n);
+    let q = -DVector::from_column_slice(angles);
+    let (c, d) = admissible_rows(set);
     let tolerance = 1e-12 * chain.length_mm();
     let mut theta = angles.to_vec();
     let mut jac = DMatrix::zeros(2, n);
+    let mut binding = Vec::new();
     for _ in 0..20 {
         let tip = chain.tip_and_jacobian_into(&theta, &mut jac);
         let r = target - tip;
@@ -337,13 +339,12 @@ fn nearest_admissible_at(
         }
         // dᵀ J θ_new = dᵀ (J θ + r) along each direction d the tip can move
         // in to first order (at the straight chain only sideways).
-        let mut all_rows = rows.clone();
-        let mut all_rhs = rhs.clone();
         let jjt = nalgebra::Matrix2::from_fn(|a, b| jac.row(a).dot(&jac.row(b)));
         let eigen = jjt.symmetric_eigen();
         let largest = eigen.eigenvalues.max();
-        let mut equalities = 0;
-        for (value, d) in eigen
+        let mut eq_rows = Vec::new();
+        let mut eq_rhs = Vec::new();
+        for (value, dir) in eigen
             .eigenvalues
             .iter()
             .zip(eigen.eigenvectors.column_iter())
@@ -352,16 +353,18 @@ fn nearest_admissible_at(
                 continue;
             }
             let row: Vec<f64> = (0..n)
-                .map(|i| d[0] * jac[(0, i)] + d[1] * jac[(1, i)])
+                .map(|i| dir[0] * jac[(0, i)] + dir[1] * jac[(1, i)])
                 .collect();
             let lhs: f64 = row.iter().zip(&theta).map(|(a, b)| a * b).sum();
-            all_rows.push(row);
-            all_rhs.push(lhs + d[0] * r.x + d[1] * r.y);
-            equalities += 1;
+            eq_rows.extend(row);
+            eq_rhs.push(lhs + dir[0] * r.x + dir[1] * r.y);
         }
-        let cones = [Cone::Inequalities(rows.len()), Cone::Equalities(equalities)];
-        match qp::solve(&p, &q, &all_rows, &all_rhs, &cones) {
-            Outcome::Solved { x, .. } => theta = x,
+        let eq = DMatrix::from_row_slice(eq_rhs.len(), n, &eq_rows);
+        match active_set::solve(&identity, &q, (&eq, &eq_rhs), (&c, &d), &binding) {
+            Dense::Solved { x, binding: b, .. } => {
+                theta = x.as_slice().to_vec();
+                binding = b;
+            }
             _ => return None,
         }
     }
@@ -372,13 +375,20 @@ fn nearest_admissible_at(
 /// QP. `None` if the solver fails (the fitted shape is kept then).
 fn nearest_admissible(angles: &[f64], set: &FrameConstraints) -> Option<Vec<f64>> {
     let n = angles.len();
-    let p = DMatrix::identity(n, n);
-    let q: Vec<f64> = angles.iter().map(|a| -a).collect();
-    let (rows, rhs) = set.as_rows();
-    match qp::solve(&p, &q, &rows, &rhs, &[Cone::Inequalities(rows.len())]) {
-        Outcome::Solved { x, .. } => Some(x),
+    let (c, d) = admissible_rows(set);
+    let q = -DVector::from_column_slice(angles);
+    let none = DMatrix::zeros(0, n);
+    match active_set::solve(&DMatrix::identity(n, n), &q, (&none, &[]), (&c, &d), &[]) {
+        Dense::Solved { x, .. } => Some(x.as_slice().to_vec()),
         _ => None,
     }
+}
+
+/// A frame's constraints as the matrix rows `C θ ≤ d` the QPs take.
+fn admissible_rows(set: &FrameConstraints) -> (DMatrix<f64>, Vec<f64>) {
+    let (rows, rhs) = set.as_rows();
+    let n = set.lower.len();
+    (DMatrix::from_fn(rows.len(), n, |i, j| rows[i][j]), rhs)
 }
 
 /// Largest number of frames the prior's strength is chosen on; longer
