@@ -126,6 +126,8 @@ const QUICK_ITERATIONS: u32 = 30;
 /// Its steps (rad) below this end the iteration: the subproblems' own
 /// precision, well inside the trust-region SQP's agreement tests.
 const QUICK_STEP_TOLERANCE: f64 = 1e-11;
+/// Largest constraint violation (rad) a quick SQP step may leave.
+const QUICK_SLACK: f64 = 1e-10;
 /// Sides of the polygon that stands for the tip's disc of radius τ in the
 /// quick SQP's subproblems (at most 2 % wider than the disc).
 const BALL_SIDES: usize = 16;
@@ -528,6 +530,8 @@ impl AngleOpt {
         // The rows that bound at the last step: the next QP's warm start.
         let mut binding = Vec::new();
         let mut last_step = f64::INFINITY;
+        // Whether θ satisfies the linear constraints: after any step it does.
+        let mut admissible = set.violation(start) <= 1e-9;
         for iterations in 1..=QUICK_ITERATIONS {
             let tip = self
                 .chain
@@ -550,6 +554,8 @@ impl AngleOpt {
                     hessian[(i, i)] += mu;
                 }
             }
+            // E's alone: the elastic steps are Gauss-Newton steps.
+            let base = hessian.clone();
             for (i, (l, t)) in self.chain.lengths_mm().iter().zip(theta.iter()).enumerate() {
                 let (sin, cos) = t.sin_cos();
                 let curvature = if tau > 0.0 {
@@ -637,8 +643,17 @@ impl AngleOpt {
                     let weight = w * ELASTIC_WEIGHT;
                     slack.truncate(m);
                     binding.retain(|&j| j < m);
-                    match active_set::solve(
-                        &(&hessian + &jtj * weight),
+                    // The weighted distance's Hessian: W (JᵀJ + diag(l_i rᵀ
+                    // (cos θ_i, sin θ_i))), its second part (large where the
+                    // tip stays away from the target) clipped to ≥ 0.
+                    let mut model = &base + &jtj * weight;
+                    for (i, (l, t)) in self.chain.lengths_mm().iter().zip(theta.iter()).enumerate()
+                    {
+                        let (sin, cos) = t.sin_cos();
+                        model[(i, i)] += (weight * l * (r.x * cos + r.y * sin)).max(0.0);
+                    }
+                    let step = match active_set::solve(
+                        &model,
                         &(&grad - &jtr * weight),
                         (&DMatrix::zeros(0, n), &[]),
                         (&c.rows(0, m).into_owned(), &slack),
@@ -649,11 +664,41 @@ impl AngleOpt {
                             x
                         }
                         _ => return None,
+                    };
+                    // Gauss-Newton can cycle where the tip's path curves:
+                    // halve the step until the weighted distance plus E
+                    // falls (any fraction keeps the linear constraints).
+                    let elastic_objective = |theta: &DVector<f64>| {
+                        let mut e = 0.5 * self.smoothness.residual(theta).norm_squared();
+                        if let Some(p) = &reference {
+                            e += 0.5 * mu * (theta - p).norm_squared();
+                        }
+                        let miss = (target - self.chain.tip(theta.as_slice())).norm();
+                        e + 0.5 * weight * miss * miss
+                    };
+                    // From a start that breaks them, the full step is the
+                    // one that restores them, whatever the objective says.
+                    let mut fraction = 1.0;
+                    if admissible {
+                        let now = elastic_objective(&theta);
+                        while fraction > 1e-3
+                            && elastic_objective(&(&theta + &step * fraction)) > now
+                        {
+                            fraction *= 0.5;
+                        }
                     }
+                    step * fraction
                 }
                 Dense::Failed => return None,
             };
             theta += &delta;
+            // The subproblems keep every row to ~1e-12; where the tip's
+            // weight makes one ill-conditioned, the trust-region SQP
+            // takes the frame instead.
+            if set.violation(theta.as_slice()) > QUICK_SLACK {
+                return None;
+            }
+            admissible = true;
             // Steps end at the subproblems' precision; where the tip's
             // weight dwarfs E (elastic steps, a large multiplier of the
             // disc) their last digits are noise, and they end once they

@@ -213,7 +213,11 @@ fn a_tracking_glitch_is_held_by_the_adaptive_bounds() {
     let glitch = solver.solve_frame(1.0 / 30.0, arc(-0.06));
     assert_eq!(glitch.status, FrameStatus::Unreachable);
     assert!(glitch.residual_mm > 1.0);
-    assert!(set.violation(&glitch.angles) <= 1e-9);
+    assert!(
+        set.violation(&glitch.angles) <= 1e-9,
+        "violation {} {glitch:?}",
+        set.violation(&glitch.angles)
+    );
     let reach = FrameConstraints::adaptive_reach(&chain, &Default::default(), 1.0 / 30.0);
     for i in 0..16 {
         assert!((glitch.angles[i] - first.angles[i]).abs() <= reach[i] + 1e-9);
