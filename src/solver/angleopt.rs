@@ -126,6 +126,9 @@ const QUICK_ITERATIONS: u32 = 30;
 /// Its steps (rad) below this end the iteration: the subproblems' own
 /// precision, well inside the trust-region SQP's agreement tests.
 const QUICK_STEP_TOLERANCE: f64 = 1e-11;
+/// Elastic steps this small (rad) with the tip distance no longer changing
+/// have found the closest tip (see [`AngleOpt::quick_sqp`]).
+const ELASTIC_SETTLED_STEP: f64 = 1e-7;
 /// Largest constraint violation (rad) a quick SQP step may leave.
 const QUICK_SLACK: f64 = 1e-10;
 /// Sides of the polygon that stands for the tip's disc of radius τ in the
@@ -530,7 +533,9 @@ impl AngleOpt {
         // The rows that bound at the last step: the next QP's warm start.
         let mut binding = Vec::new();
         let mut last_step = f64::INFINITY;
-        // Whether θ satisfies the linear constraints: after any step it does.
+        let mut last_miss = f64::INFINITY;
+        let mut retried = false;
+        // Whether θ satisfies the linear constraints (to QUICK_SLACK).
         let mut admissible = set.violation(start) <= 1e-9;
         for iterations in 1..=QUICK_ITERATIONS {
             let tip = self
@@ -692,13 +697,11 @@ impl AngleOpt {
                 Dense::Failed => return None,
             };
             theta += &delta;
-            // The subproblems keep every row to ~1e-12; where the tip's
-            // weight makes one ill-conditioned, the trust-region SQP
-            // takes the frame instead.
-            if set.violation(theta.as_slice()) > QUICK_SLACK {
-                return None;
-            }
-            admissible = true;
+            // The subproblems keep every row to ~1e-12, but where the tip's
+            // weight makes one ill-conditioned a row can be left broken by
+            // more; the next step (whose rows start from the breach)
+            // repairs it, and only an admissible iterate is an answer.
+            admissible = set.violation(theta.as_slice()) <= QUICK_SLACK;
             // Steps end at the subproblems' precision; where the tip's
             // weight dwarfs E (elastic steps, a large multiplier of the
             // disc) their last digits are noise, and they end once they
@@ -711,8 +714,30 @@ impl AngleOpt {
             } else {
                 QUICK_STEP_TOLERANCE
             };
-            if step <= tolerance {
+            if step <= tolerance && admissible {
                 return Some(self.outcome(theta, target, SqpState::Converged, iterations));
+            }
+            // Elastic steps against an unreachable tip settle at the
+            // closest tip long before their last digits do (E, weighted
+            // 1e-4 against the tip, only chooses among near-ties): once the
+            // tip distance stops changing, the shape is polished onto the
+            // rows by a well-conditioned projection, which moves it by
+            // the breach (≤ 1e-7 rad) and is the answer.
+            let miss = r.norm();
+            let settled = elastic
+                && step <= ELASTIC_SETTLED_STEP
+                && (miss - last_miss).abs() <= 1e-12 * self.chain.length_mm();
+            last_miss = miss;
+            if settled && !retried {
+                // The elastic weight leaves the tip ~λ/W short of a target
+                // just in reach: try the equalities once more from here.
+                elastic = false;
+                retried = true;
+                continue;
+            }
+            if settled {
+                let polished = project(theta.as_slice(), set)?;
+                return Some(self.outcome(polished, target, SqpState::Converged, iterations));
             }
         }
         None
@@ -854,6 +879,33 @@ impl AngleOpt {
             state,
             iterations,
         }
+    }
+}
+
+/// The admissible shape nearest `theta` (least squares in θ, one
+/// well-conditioned QP), when it breaks a row by at most 1e-7 rad; `None`
+/// otherwise.
+fn project(theta: &[f64], set: &FrameConstraints) -> Option<DVector<f64>> {
+    let breach = set.violation(theta);
+    if breach <= QUICK_SLACK {
+        return Some(DVector::from_column_slice(theta));
+    }
+    if breach > ELASTIC_SETTLED_STEP {
+        return None;
+    }
+    let n = theta.len();
+    let (rows, rhs) = set.as_rows();
+    let c = DMatrix::from_fn(rows.len(), n, |i, j| rows[i][j]);
+    let q = -DVector::from_column_slice(theta);
+    match active_set::solve(
+        &DMatrix::identity(n, n),
+        &q,
+        (&DMatrix::zeros(0, n), &[]),
+        (&c, &rhs),
+        &[],
+    ) {
+        Dense::Solved { x, .. } if set.violation(x.as_slice()) <= QUICK_SLACK => Some(x),
+        _ => None,
     }
 }
 

@@ -526,7 +526,11 @@ fn on_noisy_tracks_the_quick_sqp_and_the_trust_region_sqp_agree() {
         let (quick, reference) = (run(true), run(false));
         for (k, ((q, set), (r, _))) in quick.iter().zip(&reference).enumerate() {
             let what = format!("{name}, τ = {tau}, frame {k}");
-            assert_eq!(q.status, r.status, "{what}");
+            assert_eq!(
+                q.status, r.status,
+                "{what}: residual {} vs {}",
+                q.residual_mm, r.residual_mm
+            );
             assert!(set.violation(&q.angles) <= 1e-9, "{what}");
             assert_physical(&q.angles, &what);
             // A frame some constraint holds off the family: a joint angle
@@ -583,4 +587,63 @@ fn on_noisy_tracks_the_quick_sqp_and_the_trust_region_sqp_agree() {
     // The tracks exercise the constrained path, reachable and not.
     assert!(constrained >= 10, "only {constrained} constrained frames");
     assert!(unreachable >= 1, "no unreachable frame");
+}
+
+/// At 30 fps the adaptive bounds allow little per frame, and noisy tips
+/// fall out of the admissible shapes' reach (12 of these 150), where the
+/// quick SQP ends in elastic steps. A frame barely in or out of reach is ill-conditioned (the shapes
+/// that reach it are nearly one), the two SQPs part there by ~1e-6 rad and
+/// the adaptive bounds carry that into later frames: so here each is held
+/// to the truth, the arcs the tips came from, and the quick SQP must be as
+/// accurate as the trust-region SQP, on admissible shapes.
+#[test]
+fn at_30_fps_the_quick_sqp_is_as_accurate_as_the_trust_region_sqp() {
+    use common::Backbone;
+    let chain = Chain::uniform(16, L).unwrap();
+    let mut noise = Noise::new(29);
+    let arcs: Vec<(f64, common::Arc)> = (0..150)
+        .map(|k| {
+            let t = k as f64 / 30.0;
+            let kappa = -0.05 * (1.0 - (-t / 1.5).exp());
+            (t, common::Arc { kappa })
+        })
+        .collect();
+    let tips: Vec<Point> = arcs
+        .iter()
+        .map(|(_, arc)| arc.at(L) + Point::new(noise.normal(0.05), noise.normal(0.05)))
+        .collect();
+    let run = |fast_path: bool| {
+        let options = AngleOptOptions {
+            fast_path,
+            ..AngleOptOptions::default()
+        };
+        let mut solver = AngleOpt::new(&chain, &options).unwrap();
+        let (mut squared, mut unreachable) = (0.0, 0);
+        for (k, ((t, arc), &tip)) in arcs.iter().zip(&tips).enumerate() {
+            let set = solver.constraints_for(*t, tip);
+            let sol = solver.solve_frame(*t, tip);
+            let what = format!("fast_path {fast_path}, frame {k}");
+            assert!(set.violation(&sol.angles) <= 1e-9, "{what}");
+            assert_physical(&sol.angles, &what);
+            match sol.status {
+                FrameStatus::Ok => assert!(sol.residual_mm <= 1e-6, "{what}"),
+                FrameStatus::Unreachable => unreachable += 1,
+                other => panic!("{what}: {other:?}"),
+            }
+            squared += common::backbone_rms(&chain, &sol.angles, arc, 41).powi(2);
+        }
+        ((squared / arcs.len() as f64).sqrt(), unreachable)
+    };
+    let ((quick, out_of_reach), (reference, _)) = (run(true), run(false));
+    eprintln!(
+        "30 fps: quick {quick:.5} mm, reference {reference:.5} mm, {out_of_reach} out of reach"
+    );
+    assert!(
+        out_of_reach >= 10,
+        "only {out_of_reach} frames out of reach"
+    );
+    assert!(
+        quick <= 1.02 * reference,
+        "quick SQP {quick} mm against trust-region SQP {reference} mm"
+    );
 }
