@@ -497,8 +497,9 @@ impl AngleOpt {
     /// microseconds each.
     ///
     /// `None`, and the caller runs the trust-region SQP, when the fast path
-    /// is off, a subproblem is not strictly convex, or the steps do not
-    /// settle within [`QUICK_ITERATIONS`].
+    /// is off, a subproblem is not strictly convex, the steps do not settle
+    /// on an admissible shape within [`QUICK_ITERATIONS`], or an elastic
+    /// answer breaks a row by more than a projection should mend.
     fn quick_sqp(
         &self,
         target: Point,
@@ -536,7 +537,7 @@ impl AngleOpt {
         let mut last_miss = f64::INFINITY;
         let mut retried = false;
         // Whether θ satisfies the linear constraints (to QUICK_SLACK).
-        let mut admissible = set.violation(start) <= 1e-9;
+        let mut admissible = set.violation(start) <= QUICK_SLACK;
         for iterations in 1..=QUICK_ITERATIONS {
             let tip = self
                 .chain
