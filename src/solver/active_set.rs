@@ -16,11 +16,14 @@
 //! which the SQP's first step (from a candidate that breaks a constraint)
 //! could not give, and it detects an inconsistent set exactly.
 //!
-//! Each change of the active set recomputes the projected directions from
-//! a Cholesky factor of `G` and of the active rows' Gram matrix
-//! `M = Nᵀ G⁻¹ N` (at most 16 × 16 here) instead of updating a
+//! The projected directions come from a Cholesky factor of `G` and one of
+//! the active rows' Gram matrix `M = Nᵀ G⁻¹ N` (at most 16 × 16 here),
+//! which grows by a row when a constraint is added and is refactorised
+//! when one is dropped — instead of Goldfarb and Idnani's updates of a QR
 //! factorisation by rotations: slower by a constant, but short and easy to
-//! check, and the sizes keep it cheap.
+//! check, and the sizes keep it cheap. A warm start (the rows that bound
+//! in the SQP's previous, similar subproblem) starts active; those whose
+//! multipliers come out negative are dropped before the method goes on.
 //!
 //! Reference: D. Goldfarb and A. Idnani, "A numerically stable dual method
 //! for solving strictly convex quadratic programs", Math. Programming 27
