@@ -512,12 +512,7 @@ impl AngleOpt {
         let n = self.chain.links();
         let tau = self.options.tip_tolerance_mm;
         let epsilon = self.options.tip_weight;
-        let mu = self.options.effective_temporal_weight();
-        let reference: Option<DVector<f64>> = self
-            .previous
-            .as_ref()
-            .filter(|_| mu > 0.0)
-            .map(|p| DVector::from_column_slice(&p.theta));
+        let (mu, reference) = self.temporal_reference();
         let (rows, rhs) = set.as_rows();
         let m = rows.len();
         // With a tolerance, the tip's disc is rows m.. (see below).
@@ -744,15 +739,22 @@ impl AngleOpt {
         None
     }
 
-    /// The general path: SQP with a trust region and an exact SOC penalty.
-    fn sqp(&self, target: Point, start: Vec<f64>, set: &FrameConstraints) -> SqpOutcome {
-        let n = self.chain.links();
+    /// The temporal weight μ in force and the shape it pulls towards (the
+    /// previous frame's), when it pulls at all.
+    fn temporal_reference(&self) -> (f64, Option<DVector<f64>>) {
         let mu = self.options.effective_temporal_weight();
-        let reference: Option<DVector<f64>> = self
+        let reference = self
             .previous
             .as_ref()
             .filter(|_| mu > 0.0)
             .map(|p| DVector::from_column_slice(&p.theta));
+        (mu, reference)
+    }
+
+    /// The general path: SQP with a trust region and an exact SOC penalty.
+    fn sqp(&self, target: Point, start: Vec<f64>, set: &FrameConstraints) -> SqpOutcome {
+        let n = self.chain.links();
+        let (mu, reference) = self.temporal_reference();
         let mut hessian = self.smoothness.gtg.clone();
         if reference.is_some() {
             for i in 0..n {
