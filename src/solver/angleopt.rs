@@ -513,11 +513,11 @@ impl AngleOpt {
         let tau = self.options.tip_tolerance_mm;
         let epsilon = self.options.tip_weight;
         let (mu, reference) = self.temporal_reference();
-        let (rows, rhs) = set.as_rows();
-        let m = rows.len();
-        // With a tolerance, the tip's disc is rows m.. (see below).
-        let extra = if tau > 0.0 { BALL_SIDES } else { 0 };
-        let mut c = DMatrix::from_fn(m + extra, n, |i, j| if i < m { rows[i][j] } else { 0.0 });
+        let (c, rhs) = set.as_matrix();
+        let m = c.nrows();
+        // With a tolerance, the tip's disc is rows m.. of a second matrix
+        // (see below).
+        let mut with_disc = (tau > 0.0).then(|| c.clone().resize_vertically(m + BALL_SIDES, 0.0));
         let mut theta = DVector::from_column_slice(start);
         // The tip condition's multipliers: λ of the equalities (τ = 0), or
         // ν of `‖X − tip‖ ≤ τ` (τ > 0, in `ball`, along `towards`).
@@ -575,7 +575,7 @@ impl AngleOpt {
             let w = hessian.trace() / jtj.trace();
             let exact = if elastic && r.norm() > tau + REACHED_MM {
                 Dense::Infeasible
-            } else if tau > 0.0 {
+            } else if let Some(with_disc) = with_disc.as_mut() {
                 // The linearised tip's disc ‖r − J δ‖ ≤ τ, as the polygon of
                 // BALL_SIDES tangents uᵀ(r − J δ) ≤ τ turned so that one
                 // touches it where the tip now lies: exact there, so at the
@@ -588,7 +588,7 @@ impl AngleOpt {
                         towards.x * sin + towards.y * cos,
                     );
                     for j in 0..n {
-                        c[(m + k, j)] = -(u.x * jacobian[(0, j)] + u.y * jacobian[(1, j)]);
+                        with_disc[(m + k, j)] = -(u.x * jacobian[(0, j)] + u.y * jacobian[(1, j)]);
                     }
                     slack.push(tau - u.dot(&r));
                 }
@@ -605,7 +605,7 @@ impl AngleOpt {
                     &(&hessian + &jtj * epsilon + disc),
                     &(&grad - &jtr * epsilon),
                     (&DMatrix::zeros(0, n), &[]),
-                    (&c, &slack),
+                    (&*with_disc, &slack),
                     &binding,
                 )
             } else {
@@ -657,7 +657,7 @@ impl AngleOpt {
                         &model,
                         &(&grad - &jtr * weight),
                         (&DMatrix::zeros(0, n), &[]),
-                        (&c.rows(0, m).into_owned(), &slack),
+                        (&c, &slack),
                         &binding,
                     ) {
                         Dense::Solved { x, binding: b, .. } => {
@@ -896,20 +896,8 @@ fn project(theta: &[f64], set: &FrameConstraints) -> Option<DVector<f64>> {
     if breach > ELASTIC_SETTLED_STEP {
         return None;
     }
-    let n = theta.len();
-    let (rows, rhs) = set.as_rows();
-    let c = DMatrix::from_fn(rows.len(), n, |i, j| rows[i][j]);
-    let q = -DVector::from_column_slice(theta);
-    match active_set::solve(
-        &DMatrix::identity(n, n),
-        &q,
-        (&DMatrix::zeros(0, n), &[]),
-        (&c, &rhs),
-        &[],
-    ) {
-        Dense::Solved { x, .. } if set.violation(x.as_slice()) <= QUICK_SLACK => Some(x),
-        _ => None,
-    }
+    set.nearest(theta)
+        .filter(|x| set.violation(x.as_slice()) <= QUICK_SLACK)
 }
 
 /// The tip condition linearised at an iterate.

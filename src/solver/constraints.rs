@@ -28,10 +28,11 @@
 
 use std::f64::consts::PI;
 
-use nalgebra::DMatrix;
+use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::active_set::{self, Dense};
 use crate::error::InputError;
 use crate::kinematics::{Chain, NEUTRAL_ANGLE};
 
@@ -432,6 +433,29 @@ impl FrameConstraints {
             }
         }
         (rows, rhs)
+    }
+}
+
+impl FrameConstraints {
+    /// [`Self::as_rows`] as one matrix `C` and its right-hand sides `d`,
+    /// the form the dual active-set QPs take.
+    pub(crate) fn as_matrix(&self) -> (DMatrix<f64>, Vec<f64>) {
+        let (rows, rhs) = self.as_rows();
+        let n = self.lower.len();
+        (DMatrix::from_fn(rows.len(), n, |i, j| rows[i][j]), rhs)
+    }
+
+    /// The admissible shape nearest `theta` (least squares in θ): one
+    /// convex, well-conditioned QP. `None` if it fails.
+    pub(crate) fn nearest(&self, theta: &[f64]) -> Option<DVector<f64>> {
+        let n = theta.len();
+        let (c, d) = self.as_matrix();
+        let q = -DVector::from_column_slice(theta);
+        let none = DMatrix::zeros(0, n);
+        match active_set::solve(&DMatrix::identity(n, n), &q, (&none, &[]), (&c, &d), &[]) {
+            Dense::Solved { x, .. } => Some(x),
+            _ => None,
+        }
     }
 }
 

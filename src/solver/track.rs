@@ -262,7 +262,8 @@ pub(crate) fn solve(
             } else {
                 None
             };
-            if let Some(a) = onto.or_else(|| nearest_admissible(&angles, &set)) {
+            let nearest = || set.nearest(&angles).map(|x| x.as_slice().to_vec());
+            if let Some(a) = onto.or_else(nearest) {
                 angles = a;
                 projected += 1;
             }
@@ -326,7 +327,7 @@ fn nearest_admissible_at(
     let n = angles.len();
     let identity = DMatrix::identity(n, n);
     let q = -DVector::from_column_slice(angles);
-    let (c, d) = admissible_rows(set);
+    let (c, d) = set.as_matrix();
     let tolerance = 1e-12 * chain.length_mm();
     let mut theta = angles.to_vec();
     let mut jac = DMatrix::zeros(2, n);
@@ -369,26 +370,6 @@ fn nearest_admissible_at(
         }
     }
     None
-}
-
-/// The admissible shape nearest `angles` (least squares in θ): one convex
-/// QP. `None` if the solver fails (the fitted shape is kept then).
-fn nearest_admissible(angles: &[f64], set: &FrameConstraints) -> Option<Vec<f64>> {
-    let n = angles.len();
-    let (c, d) = admissible_rows(set);
-    let q = -DVector::from_column_slice(angles);
-    let none = DMatrix::zeros(0, n);
-    match active_set::solve(&DMatrix::identity(n, n), &q, (&none, &[]), (&c, &d), &[]) {
-        Dense::Solved { x, .. } => Some(x.as_slice().to_vec()),
-        _ => None,
-    }
-}
-
-/// A frame's constraints as the matrix rows `C θ ≤ d` the QPs take.
-fn admissible_rows(set: &FrameConstraints) -> (DMatrix<f64>, Vec<f64>) {
-    let (rows, rhs) = set.as_rows();
-    let n = set.lower.len();
-    (DMatrix::from_fn(rows.len(), n, |i, j| rows[i][j]), rhs)
 }
 
 /// Largest number of frames the prior's strength is chosen on; longer
