@@ -1,6 +1,7 @@
 //! What every picture shares: sizes, fonts, colours, the error mapping,
 //! and ranges that hold the data with a margin.
 
+use plotters::coord::CoordTranslate;
 use plotters::prelude::*;
 use plotters::style::RGBColor;
 
@@ -78,4 +79,21 @@ pub fn equal_scale(
 /// The text style of captions and labels.
 pub fn text(size: u32) -> TextStyle<'static> {
     (FONT, size).into_font().color(&BLACK)
+}
+
+/// The legend of a chart, drawn alike in every picture: its labels in
+/// `size` px on a light, thinly bordered box at `position`.
+pub fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    position: SeriesLabelPosition,
+    size: u32,
+) -> Result<(), PlotError> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .label_font(text(size))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.3))
+        .draw()
+        .map_err(failed)
 }

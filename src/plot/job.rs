@@ -4,7 +4,9 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::RGBColor;
 
-use super::draw::{equal_scale, failed, link_colour, span, text, viridis, PANEL_HEIGHT, WIDTH};
+use super::draw::{
+    equal_scale, failed, legend, link_colour, span, text, viridis, PANEL_HEIGHT, WIDTH,
+};
 use super::{JobPlot, PlotError};
 use crate::report::FrameReport;
 use crate::solver::FrameStatus;
@@ -157,14 +159,7 @@ pub fn shapes(plot: &JobPlot) -> Result<String, PlotError> {
             .label("model tip")
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], MODEL.stroke_width(2)));
         mark_flagged(plot, &mut chart)?;
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .label_font(text(13))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK.mix(0.3))
-            .draw()
-            .map_err(failed)?;
+        legend(&mut chart, SeriesLabelPosition::UpperLeft, 13)?;
         colour_bar(&bar, t0, t1)
     })
 }
@@ -316,14 +311,7 @@ impl Panel<'_> {
             }
         }
         if self.legend {
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperLeft)
-                .label_font(text(12))
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK.mix(0.3))
-                .draw()
-                .map_err(failed)?;
+            legend(&mut chart, SeriesLabelPosition::UpperLeft, 12)?;
         }
         Ok(())
     }

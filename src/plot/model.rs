@@ -5,7 +5,7 @@
 use plotters::prelude::*;
 use plotters::style::RGBColor;
 
-use super::draw::{failed, span, text, viridis, PANEL_HEIGHT, WIDTH};
+use super::draw::{failed, legend, span, text, viridis, PANEL_HEIGHT, WIDTH};
 use super::PlotError;
 use crate::model::{Calibration, VoltageModel};
 
@@ -127,18 +127,12 @@ pub fn render_model(model: &VoltageModel, tracks: &[Calibration]) -> Result<Stri
             }
             // x(t) rises from the clamp, y(t) falls: the legend goes
             // where the curves are not.
-            chart
-                .configure_series_labels()
-                .position(if axis == 0 {
-                    SeriesLabelPosition::UpperLeft
-                } else {
-                    SeriesLabelPosition::UpperRight
-                })
-                .label_font(text(12))
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK.mix(0.3))
-                .draw()
-                .map_err(failed)?;
+            let position = if axis == 0 {
+                SeriesLabelPosition::UpperLeft
+            } else {
+                SeriesLabelPosition::UpperRight
+            };
+            legend(&mut chart, position, 12)?;
         }
         root.present().map_err(failed)?;
     }
