@@ -11,7 +11,7 @@
 use crate::support;
 
 use serde_json::{json, Map, Value};
-use support::{client, Scratch, Server};
+use support::{client, get_json, Scratch, Server};
 
 /// Where a bounded value goes in a request.
 #[derive(Debug, Clone)]
@@ -214,14 +214,7 @@ async fn every_documented_bound_is_the_servers_bound() {
     let scratch = Scratch::new("contract");
     let server = Server::start(&scratch, &[]);
     let http = client();
-    let doc: Value = http
-        .get(server.url("/openapi.json"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let doc = get_json(&http, &server, "/openapi.json").await;
 
     // Every reference resolves (a client generator stops at the first
     // that does not).

@@ -13,7 +13,9 @@ use std::process::Command;
 use std::time::Instant;
 
 use serde_json::{json, Value};
-use support::{client, long_track, slow_job, submit_json, wait_final, wait_until, Scratch, Server};
+use support::{
+    client, long_track, post_json, slow_job, submit_json, wait_final, wait_until, Scratch, Server,
+};
 
 /// An SVG document, parsed (so malformed XML fails here).
 struct Svg {
@@ -200,12 +202,9 @@ async fn every_picture_is_valid_svg_with_its_series_and_axes() {
 
     // model: a calibrated actuator's quintic per voltage and axis, over the
     // calibration tracks (a dot per sample); 404 before calibration.
-    let actuator: Value = http
-        .post(server.url("/v1/actuators"))
-        .json(&json!({"name": "PPy #7", "length_mm": 20, "width_mm": 3, "thickness_mm": 0.17}))
-        .send()
+    let spec = json!({"name": "PPy #7", "length_mm": 20, "width_mm": 3, "thickness_mm": 0.17});
+    let actuator: Value = post_json(&http, &server, "/v1/actuators", &spec)
         .await
-        .unwrap()
         .json()
         .await
         .unwrap();
@@ -225,12 +224,13 @@ async fn every_picture_is_valid_svg_with_its_series_and_axes() {
             json!({"voltage": v, "track": {"t": t.times(), "x": t.xs(), "y": t.ys()}})
         })
         .collect();
-    let r = http
-        .post(server.url(&format!("/v1/actuators/{aid}/calibrations")))
-        .json(&json!({"calibrations": calibrations}))
-        .send()
-        .await
-        .unwrap();
+    let r = post_json(
+        &http,
+        &server,
+        &format!("/v1/actuators/{aid}/calibrations"),
+        &json!({"calibrations": calibrations}),
+    )
+    .await;
     assert_eq!(r.status(), 201, "{}", r.text().await.unwrap());
     let model = picture(
         &http,
