@@ -39,6 +39,90 @@ pub type Point = Vector2<f64>;
 /// The neutral (straight) angle of every link: along +y.
 pub const NEUTRAL_ANGLE: f64 = FRAC_PI_2;
 
+/// The direction of each link in turn along a chain: `(sin θ, cos θ)`
+/// of one angle after another.
+///
+/// A chain's neighbouring links differ by little, so each direction is
+/// the previous one turned by the difference, with sine and cosine of that
+/// small turn from their Taylor series (exact to rounding for turns up to
+/// [`Heading::SMALL_TURN`]); only a larger turn calls libm's `sin_cos`.
+/// The walks of the solvers' inner loops ([`Chain::tip`],
+/// [`Chain::tip_and_jacobian_into`], the track method's family) spent
+/// most of their time in `sin_cos`; this is several times cheaper and
+/// agrees with it to about 1e-15 per link. Every walk along a chain uses
+/// it ([`Chain::joints`] and [`Chain::backbone_at`] too), so the last
+/// joint is the tip to the last bit.
+#[derive(Debug, Clone, Copy)]
+pub struct Heading {
+    angle: f64,
+    sin: f64,
+    cos: f64,
+}
+
+impl Heading {
+    /// Largest turn (rad) taken by the series: its first omitted terms,
+    /// `x¹⁵/15!` and `x¹⁴/14!`, are below 1e-19 there.
+    pub const SMALL_TURN: f64 = 0.25;
+
+    /// The neutral direction, along +y.
+    pub fn neutral() -> Self {
+        Self {
+            angle: NEUTRAL_ANGLE,
+            sin: 1.0,
+            cos: 0.0,
+        }
+    }
+
+    /// Turns to `angle` and returns its `(sin, cos)`.
+    #[inline]
+    pub fn to(&mut self, angle: f64) -> (f64, f64) {
+        let turn = angle - self.angle;
+        let (s, c) = if turn.abs() <= Self::SMALL_TURN {
+            let (st, ct) = small_sin_cos(turn);
+            (self.sin * ct + self.cos * st, self.cos * ct - self.sin * st)
+        } else {
+            angle.sin_cos()
+        };
+        *self = Self {
+            angle,
+            sin: s,
+            cos: c,
+        };
+        (s, c)
+    }
+}
+
+/// `(sin x, cos x)` for `|x| ≤ Heading::SMALL_TURN` by their Taylor
+/// series to `x¹³` and `x¹²`, nested:
+/// `sin x = x (1 − x²/(2·3) (1 − x²/(4·5) (1 − …)))`,
+/// `cos x = 1 − x²/(1·2) (1 − x²/(3·4) (1 − …))`.
+#[inline]
+fn small_sin_cos(x: f64) -> (f64, f64) {
+    const SIN: [f64; 6] = [
+        1.0 / 6.0,
+        1.0 / 20.0,
+        1.0 / 42.0,
+        1.0 / 72.0,
+        1.0 / 110.0,
+        1.0 / 156.0,
+    ];
+    const COS: [f64; 6] = [
+        1.0 / 2.0,
+        1.0 / 12.0,
+        1.0 / 30.0,
+        1.0 / 56.0,
+        1.0 / 90.0,
+        1.0 / 132.0,
+    ];
+    let x2 = x * x;
+    let (mut s, mut c) = (1.0, 1.0);
+    for (a, b) in SIN.iter().zip(&COS).rev() {
+        s = 1.0 - x2 * a * s;
+        c = 1.0 - x2 * b * c;
+    }
+    (x * s, c)
+}
+
 /// A planar chain of rigid links clamped at the origin.
 ///
 /// Link lengths are validated once at construction so every kinematic
@@ -141,8 +225,9 @@ impl Chain {
     pub fn tip(&self, theta: &[f64]) -> Point {
         debug_assert_eq!(theta.len(), self.links());
         let (mut x, mut y) = (0.0, 0.0);
+        let mut heading = Heading::neutral();
         for (l, t) in self.lengths_mm.iter().zip(theta) {
-            let (s, c) = t.sin_cos();
+            let (s, c) = heading.to(*t);
             x += l * c;
             y += l * s;
         }
@@ -154,8 +239,10 @@ impl Chain {
         let mut points = Vec::with_capacity(self.links() + 1);
         let mut p = Point::zeros();
         points.push(p);
+        let mut heading = Heading::neutral();
         for (l, t) in self.lengths_mm.iter().zip(theta) {
-            p += *l * Point::new(t.cos(), t.sin());
+            let (s, c) = heading.to(*t);
+            p += *l * Point::new(c, s);
             points.push(p);
         }
         points
@@ -169,8 +256,9 @@ impl Chain {
     pub fn tip_and_jacobian_into(&self, theta: &[f64], jac: &mut DMatrix<f64>) -> Point {
         debug_assert_eq!(jac.shape(), (2, self.links()));
         let (mut x, mut y) = (0.0, 0.0);
+        let mut heading = Heading::neutral();
         for (i, (l, t)) in self.lengths_mm.iter().zip(theta).enumerate() {
-            let (s, c) = t.sin_cos();
+            let (s, c) = heading.to(*t);
             x += l * c;
             y += l * s;
             jac[(0, i)] = -l * s;
@@ -192,9 +280,11 @@ impl Chain {
         let s = s_mm.clamp(0.0, self.length_mm());
         let mut p = Point::zeros();
         let mut start = 0.0;
+        let mut heading = Heading::neutral();
         for (l, t) in self.lengths_mm.iter().zip(theta) {
             let along = (s - start).min(*l);
-            p += along * Point::new(t.cos(), t.sin());
+            let (sin, cos) = heading.to(*t);
+            p += along * Point::new(cos, sin);
             if s <= start + l {
                 break;
             }
@@ -300,6 +390,45 @@ fn check_link_count(links: usize) -> Result<(), InputError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_heading_turned_link_by_link_agrees_with_libm() {
+        // 256 links turning by small, exactly threshold-sized, large and
+        // wrapping steps, both ways: the rotations' rounding stays tiny.
+        let turns = [
+            0.0,
+            1e-9,
+            -0.01,
+            0.2,
+            Heading::SMALL_TURN,
+            -0.25,
+            0.2500001,
+            3.0,
+            -7.0,
+        ];
+        let mut heading = Heading::neutral();
+        let mut angle = NEUTRAL_ANGLE;
+        let mut worst: f64 = 0.0;
+        for k in 0..256 {
+            angle += turns[k % turns.len()] * if k % 3 == 0 { -1.0 } else { 1.0 };
+            let (s, c) = heading.to(angle);
+            let (ls, lc) = angle.sin_cos();
+            worst = worst.max((s - ls).abs()).max((c - lc).abs());
+        }
+        assert!(worst < 1e-13, "worst {worst:e}");
+        // The tip by headings matches the tip summed with libm.
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let theta: Vec<f64> = (0..16).map(|i| NEUTRAL_ANGLE - 0.1 * i as f64).collect();
+        let by_libm: Point = chain
+            .lengths_mm()
+            .iter()
+            .zip(&theta)
+            .map(|(l, t)| *l * Point::new(t.cos(), t.sin()))
+            .sum();
+        assert!((chain.tip(&theta) - by_libm).norm() < 1e-12);
+        // Every walk turns the same way: the last joint is the tip exactly.
+        assert_eq!(*chain.joints(&theta).last().unwrap(), chain.tip(&theta));
+    }
 
     #[test]
     fn neutral_chain_points_up() {

@@ -69,7 +69,12 @@
 //! admissible shape (an unreachable tip, or a start where the tip's
 //! curvature matters) it takes elastic steps, Gauss-Newton on the tip
 //! distance with E breaking ties, which lead to the closest admissible
-//! tip. If the steps do not settle, the frame goes to the general path.
+//! tip; with a tolerance the disc is still tried at every step, since an
+//! elastic step aims at its centre and only the disc's own step lands a
+//! tip on the rim. Steps that stall at rounding level (elastic ones, or
+//! disc steps under a multiplier that dwarfs E) are polished onto the
+//! constraints by a projection. If the steps do not settle, the frame goes
+//! to the general path.
 //! With τ = 0 both paths give the same shapes (to 1e-11 rad on noisy
 //! tracks); with τ > 0 the problem is not convex and they may settle in
 //! different admissible minima, the quick SQP's as accurate or better
@@ -127,7 +132,8 @@ const QUICK_ITERATIONS: u32 = 30;
 /// precision, well inside the trust-region SQP's agreement tests.
 const QUICK_STEP_TOLERANCE: f64 = 1e-11;
 /// Elastic steps this small (rad) with the tip distance no longer changing
-/// have found the closest tip (see [`AngleOpt::quick_sqp`]).
+/// have found the closest tip, and disc steps this small that no longer
+/// shrink have found the rim (see [`AngleOpt::quick_sqp`]).
 const ELASTIC_SETTLED_STEP: f64 = 1e-7;
 /// Largest constraint violation (rad) a quick SQP step may leave.
 const QUICK_SLACK: f64 = 1e-10;
@@ -423,9 +429,11 @@ impl AngleOpt {
             theta = start;
         }
 
-        let outcome = self
-            .quick_sqp(target, &theta, &set)
-            .unwrap_or_else(|| self.sqp(target, theta, &set));
+        let outcome = self.quick_sqp(target, &theta, &set).unwrap_or_else(|| {
+            #[cfg(test)]
+            tests::FALLBACKS.with(|n| n.set(n.get() + 1));
+            self.sqp(target, theta, &set)
+        });
         let status = match outcome.state {
             SqpState::Converged
                 if outcome.residual <= self.options.tip_tolerance_mm + REACHED_MM =>
@@ -573,7 +581,12 @@ impl AngleOpt {
             // the subproblem strictly convex without changing its answer;
             // with the ball, the tip weight ε and the ball's JᵀJ term do.
             let w = hessian.trace() / jtj.trace();
-            let exact = if elastic && r.norm() > tau + REACHED_MM {
+            // Once elastic, equalities are not tried again while the tip
+            // is off the target (they would pull it back and forth); the
+            // disc always is: an elastic step aims at the disc's centre,
+            // and from just outside the rim (where linearisation leaves
+            // the tip) only the disc's own step lands on the rim.
+            let exact = if elastic && tau == 0.0 && r.norm() > REACHED_MM {
                 Dense::Infeasible
             } else if let Some(with_disc) = with_disc.as_mut() {
                 // The linearised tip's disc ‖r − J δ‖ ≤ τ, as the polygon of
@@ -703,7 +716,8 @@ impl AngleOpt {
             // disc) their last digits are noise, and they end once they
             // stop shrinking below 1e-9 rad.
             let step = delta.amax();
-            let floor = step <= QUICK_FLOOR_STEP && step >= 0.5 * last_step;
+            let shrinking = step < 0.5 * last_step;
+            let floor = step <= QUICK_FLOOR_STEP && !shrinking;
             last_step = step;
             let tolerance = if elastic || floor {
                 QUICK_FLOOR_STEP
@@ -718,15 +732,19 @@ impl AngleOpt {
             // 1e-4 against the tip, only chooses among near-ties): once the
             // tip distance stops changing, the shape is polished onto the
             // rows by a well-conditioned projection, which moves it by
-            // the breach (≤ 1e-7 rad) and is the answer.
+            // the breach (≤ 1e-7 rad) and is the answer. So are disc steps
+            // that stop shrinking at that size: a multiplier that dwarfs E
+            // (a tip the constraints barely let onto the rim) leaves their
+            // last digits, and the tip's last nanometres, to rounding.
             let miss = r.norm();
-            let settled = elastic
-                && step <= ELASTIC_SETTLED_STEP
-                && (miss - last_miss).abs() <= 1e-12 * self.chain.length_mm();
+            let small = step <= ELASTIC_SETTLED_STEP;
+            let steady = (miss - last_miss).abs() <= 1e-12 * self.chain.length_mm();
+            let settled = small && ((elastic && steady) || (tau > 0.0 && !shrinking));
             last_miss = miss;
-            if settled && !retried {
+            if settled && !retried && tau == 0.0 {
                 // The elastic weight leaves the tip ~λ/W short of a target
-                // just in reach: try the equalities once more from here.
+                // just in reach: try the equalities once more from here
+                // (the disc is tried at every step anyway).
                 elastic = false;
                 retried = true;
                 continue;
@@ -1056,4 +1074,61 @@ struct SqpOutcome {
     residual: f64,
     state: SqpState,
     iterations: u32,
+}
+
+#[cfg(test)]
+mod tests {
+    use std::cell::Cell;
+
+    use super::*;
+    use crate::solver::smoothing::tests::noise;
+
+    thread_local! {
+        /// Frames this thread's solvers left to the trust-region SQP.
+        pub(super) static FALLBACKS: Cell<usize> = const { Cell::new(0) };
+    }
+
+    /// With a tip tolerance every noisy frame is an SQP, and the quick SQP
+    /// answers each itself: the trust-region SQP is for the frames it
+    /// cannot settle, and costs a hundred times more. Frames whose tip
+    /// an elastic step leaves just outside the disc's rim used to cycle
+    /// between elastic and disc steps until the iterations ran out.
+    #[test]
+    fn with_a_tip_tolerance_the_quick_sqp_settles_every_noisy_frame() {
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let options = AngleOptOptions {
+            tip_tolerance_mm: 0.05,
+            ..AngleOptOptions::default()
+        };
+        let mut seed = 1u64;
+        let mut frames = 0;
+        FALLBACKS.with(|n| n.set(0));
+        // Arcs bending both ways through neutral at 4 Hz, 0.05 mm noise,
+        // a glitch every 40 frames; two amplitudes.
+        for amplitude in [0.04, 0.06] {
+            let mut solver = AngleOpt::new(&chain, &options).unwrap();
+            for k in 0..160 {
+                let t = k as f64 / 4.0;
+                let kappa = amplitude * (std::f64::consts::TAU * t / 16.0).sin();
+                let arc = if kappa.abs() < 1e-12 {
+                    Point::new(0.0, 20.0)
+                } else {
+                    Point::new((kappa * 20.0).cos() - 1.0, (kappa * 20.0).sin()) / kappa
+                };
+                let glitch = if k % 40 == 17 {
+                    Point::new(2.0, -1.0)
+                } else {
+                    Point::zeros()
+                };
+                let target =
+                    arc + glitch + Point::new(0.05 * noise(&mut seed), 0.05 * noise(&mut seed));
+                let set = solver.constraints_for(t, target);
+                let sol = solver.solve_frame(t, target);
+                assert!(set.violation(&sol.angles) <= 1e-9, "frame {k}");
+                frames += 1;
+            }
+        }
+        let fallbacks = FALLBACKS.with(Cell::get);
+        assert_eq!(fallbacks, 0, "{fallbacks} of {frames} frames fell back");
+    }
 }

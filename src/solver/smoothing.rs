@@ -16,6 +16,8 @@
 //! generalised cross-validation (GCV, Craven & Wahba 1979): the `λ` that
 //! minimises `RSS / (1 − tr H / K')²`, with `H` the influence matrix
 //! (its diagonal is read off the band of the inverse, never a dense matrix).
+//! On a long track the scan over every decade runs on a decimated copy
+//! ([`SCAN_FRAMES`]) and the whole track refines its λ.
 //!
 //! # Noise and outliers
 //!
@@ -175,9 +177,10 @@ fn fit(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], lambda: f64) -> Opt
 }
 
 /// GCV's λ: a scan over decades from 10⁻⁶ to 10¹⁰, then golden-section
-/// refinement in log λ around the best of them; with `near`, the last
-/// pass's λ, only the two decades around it are searched (the robust
-/// passes change a few weights, not the motion).
+/// refinement in log λ around the best of them; with `near` (the last
+/// pass's λ, or a long track's decimated copy's) only the two decades
+/// around it are searched: the robust passes change a few weights, not the
+/// motion, and the copy sees the same motion.
 fn best_lambda(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], near: Option<f64>) -> f64 {
     let score =
         |log_l: f64| fit(penalty, w, x, y, 10f64.powf(log_l)).map_or(f64::INFINITY, |f| f.gcv());
@@ -189,6 +192,33 @@ fn best_lambda(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], near: Optio
         }
     };
     10f64.powf(best)
+}
+
+/// Longest track whose first GCV scan runs on every frame. A longer one
+/// is scanned on an evenly decimated copy of at most this many frames
+/// (the weight is per unit of time, so the copy's λ is the whole track's
+/// up to the little the sampling changes it), and only the two decades
+/// around that λ are searched on the whole track.
+pub const SCAN_FRAMES: usize = 600;
+
+/// The first pass's starting point for λ: `None` (scan every decade) on a
+/// track of at most [`SCAN_FRAMES`] frames, else the λ of its decimated
+/// copy, with time in the same `unit`.
+fn decimated_lambda(t: &[f64], x: &[f64], y: &[f64], unit: f64) -> Option<f64> {
+    if t.len() <= SCAN_FRAMES {
+        return None;
+    }
+    let stride = t.len().div_ceil(SCAN_FRAMES);
+    let pick = |v: &[f64]| -> Vec<f64> { v.iter().step_by(stride).copied().collect() };
+    let (ts, xs, ys) = (pick(t), pick(x), pick(y));
+    let w = vec![1.0; ts.len()];
+    Some(best_lambda(
+        &curvature_penalty(&ts, unit),
+        &w,
+        &xs,
+        &ys,
+        None,
+    ))
 }
 
 /// Whether frame `k` is farther than `threshold` (scaled by the prediction's
@@ -257,14 +287,20 @@ pub fn smooth_tips(
 ) -> Option<TipSmoothing> {
     let n = t.len();
     let floor = NOISE_FLOOR_PER_LENGTH * length_mm;
-    let penalty = curvature_penalty(t, median_step(t));
+    let unit = median_step(t);
+    let penalty = curvature_penalty(t, unit);
     let radius = outlier_radius();
     let mut w = vec![1.0; n];
     let mut outlier = vec![false; n];
     let mut lambda = 1.0;
     let mut robust_sigma = floor;
     for pass in 0..6 {
-        lambda = best_lambda(&penalty, &w, x, y, (pass > 0).then_some(lambda));
+        let near = if pass == 0 {
+            decimated_lambda(t, x, y, unit)
+        } else {
+            Some(lambda)
+        };
+        lambda = best_lambda(&penalty, &w, x, y, near);
         let Some(f) = fit(&penalty, &w, x, y, lambda) else {
             break;
         };
@@ -330,11 +366,12 @@ pub fn smooth_tips(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    /// A seeded normal source (SplitMix64 + Box-Muller).
-    fn noise(seed: &mut u64) -> f64 {
+    /// A seeded standard normal source (SplitMix64 + Box-Muller), for the
+    /// solvers' unit tests.
+    pub(crate) fn noise(seed: &mut u64) -> f64 {
         let mut u = || {
             *seed = seed.wrapping_add(0x9E37_79B9_7F4A_7C15);
             let mut z = *seed;
@@ -344,6 +381,35 @@ mod tests {
         };
         let (a, b) = (u().max(1e-300), u());
         (-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()
+    }
+
+    #[test]
+    fn a_long_tracks_decimated_scan_finds_the_whole_tracks_gcv_optimum() {
+        // 3,000 frames at 30 fps of a slow periodic motion with 0.05 mm
+        // noise: the two-decade search around the decimated copy's λ ends
+        // where the scan of every decade over all frames ends.
+        let mut seed = 5;
+        let t: Vec<f64> = (0..3000).map(|k| k as f64 / 30.0).collect();
+        let x: Vec<f64> = t
+            .iter()
+            .map(|t| 4.0 * (t / 3.0).sin() + 0.05 * noise(&mut seed))
+            .collect();
+        let y: Vec<f64> = t
+            .iter()
+            .map(|t| 19.5 - 0.4 * (t / 3.0).sin().powi(2) + 0.05 * noise(&mut seed))
+            .collect();
+        let unit = median_step(&t);
+        let penalty = curvature_penalty(&t, unit);
+        let w = vec![1.0; t.len()];
+        let everywhere = best_lambda(&penalty, &w, &x, &y, None);
+        let near = decimated_lambda(&t, &x, &y, unit).expect("a long track");
+        let refined = best_lambda(&penalty, &w, &x, &y, Some(near));
+        let gcv = |l: f64| fit(&penalty, &w, &x, &y, l).unwrap().gcv();
+        assert!(
+            gcv(refined) <= gcv(everywhere) * 1.001,
+            "λ {refined} (from the copy's {near}) against {everywhere}"
+        );
+        assert!((refined / everywhere).log10().abs() < 0.2);
     }
 
     #[test]

@@ -90,7 +90,7 @@ use super::{
     REACHED_MM,
 };
 use crate::error::InputError;
-use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
+use crate::kinematics::{Chain, Heading, Point, NEUTRAL_ANGLE};
 use crate::track::TipTrack;
 
 /// The `track` method's options.
@@ -464,8 +464,9 @@ impl ProfileFamily {
     /// The tip of parameters `q`.
     pub fn tip(&self, q: &[f64]) -> Point {
         let mut p = Point::zeros();
+        let mut heading = Heading::neutral();
         for (l, g) in self.lengths.iter().zip(&self.integrals) {
-            let (s, c) = (NEUTRAL_ANGLE + q[0] * self.shape_factor(g, q)).sin_cos();
+            let (s, c) = heading.to(NEUTRAL_ANGLE + q[0] * self.shape_factor(g, q));
             p += *l * Point::new(c, s);
         }
         p
@@ -506,9 +507,10 @@ impl ProfileFamily {
         let m = self.parameters();
         jac[..2 * m].iter_mut().for_each(|v| *v = 0.0);
         let mut p = Point::zeros();
+        let mut heading = Heading::neutral();
         for (l, g) in self.lengths.iter().zip(&self.integrals) {
             let f = self.shape_factor(g, q);
-            let (s, c) = (NEUTRAL_ANGLE + q[0] * f).sin_cos();
+            let (s, c) = heading.to(NEUTRAL_ANGLE + q[0] * f);
             p += *l * Point::new(c, s);
             let (dx, dy) = (-l * s, l * c);
             jac[0] += dx * f;
@@ -661,17 +663,6 @@ impl<'a> Problem<'a> {
         Linear { data, grad, misfit }
     }
 
-    fn misfit(&self, u: &[f64]) -> f64 {
-        let m = self.m();
-        (0..self.frames())
-            .filter(|&k| self.w[k] > 0.0)
-            .map(|k| {
-                let tip = self.family.tip(&u[k * m..(k + 1) * m]);
-                0.5 * self.w[k] * (self.z[k] - tip).norm_squared()
-            })
-            .sum()
-    }
-
     /// Component `c`'s prior precision over the frames.
     fn component_prior(&self, c: usize, s: Smoothing) -> SymBanded {
         let n = self.frames();
@@ -709,10 +700,6 @@ impl<'a> Problem<'a> {
         p
     }
 
-    fn objective(&self, u: &[f64], prior: &SymBanded) -> f64 {
-        self.misfit(u) + 0.5 * dot(u, &prior.mul(u))
-    }
-
     /// Gauss-Newton (Levenberg-Marquardt damped) to convergence at fixed
     /// hyperparameters, at most `max_iterations` steps; `Err` when `stop`
     /// says so.
@@ -726,12 +713,12 @@ impl<'a> Problem<'a> {
         let prior = self.prior(s);
         let mut damping = 1e-9;
         let negligible = NEGLIGIBLE_GAIN * s.sigma_mm * s.sigma_mm;
+        let mut lin = self.linearise(u);
         for it in 0..max_iterations {
             if stop().is_break() {
                 return Err(());
             }
-            let lin = self.linearise(u);
-            match self.step(u, &lin, &prior, &mut damping) {
+            match self.step(u, &mut lin, &prior, &mut damping, negligible) {
                 Some(predicted) if predicted > negligible => {}
                 _ => return Ok(it + 1),
             }
@@ -742,12 +729,22 @@ impl<'a> Problem<'a> {
     /// One damped Gauss-Newton step from `u`, linearised there as `lin`:
     /// the damping grows until the objective falls. Returns the decrease
     /// the model predicted, or `None` when no step lowers the objective.
+    /// A step taken leaves `lin` linearised at the new `u` (the trial's
+    /// objective is read off that linearisation, so the next step needs no
+    /// walk of its own).
+    ///
+    /// A step whose predicted gain is at most `negligible` ends the
+    /// search at once (taken if it does not raise the objective): at the
+    /// optimum the objective's rounding, not the model, decides whether it
+    /// falls, and raising the damping step by step to its limit would cost
+    /// twenty factorisations for nothing.
     fn step(
         &self,
         u: &mut [f64],
-        lin: &Linear,
+        lin: &mut Linear,
         prior: &SymBanded,
         damping: &mut f64,
+        negligible: f64,
     ) -> Option<f64> {
         let pu = prior.mul(u);
         let phi = lin.misfit + 0.5 * dot(u, &pu);
@@ -763,11 +760,17 @@ impl<'a> Problem<'a> {
             if let Some(f) = damped.into_factor() {
                 let step: Vec<f64> = f.solve(&grad).iter().map(|v| -v).collect();
                 let trial: Vec<f64> = u.iter().zip(&step).map(|(a, b)| a + b).collect();
-                if self.objective(&trial, prior) <= phi {
+                let small = step.iter().fold(0.0_f64, |a, b| a.max(b.abs())) < 1e-12;
+                let predicted = if small { 0.0 } else { -0.5 * dot(&grad, &step) };
+                let at_trial = self.linearise(&trial);
+                let falls = at_trial.misfit + 0.5 * dot(&trial, &prior.mul(&trial)) <= phi;
+                if falls {
                     u.copy_from_slice(&trial);
+                    *lin = at_trial;
                     *damping = (*damping * 0.1).max(1e-12);
-                    let small = step.iter().fold(0.0_f64, |a, b| a.max(b.abs())) < 1e-12;
-                    return Some(if small { 0.0 } else { -0.5 * dot(&grad, &step) });
+                }
+                if falls || predicted <= negligible {
+                    return Some(if falls { predicted } else { 0.0 });
                 }
             }
             *damping *= 10.0;
@@ -939,11 +942,10 @@ impl<'a> Problem<'a> {
         // limit of their geometric series when two in a row shrink the
         // same way (Aitken's Δ²).
         let mut previous: Option<[f64; 4]> = None;
+        // One linearisation a round serves the weights' update and then
+        // one Gauss-Newton step: shapes and weights converge together.
+        let mut lin = self.linearise(u);
         for round in 0..rounds {
-            // One linearisation a round serves the weights' update and
-            // then one Gauss-Newton step: shapes and weights converge
-            // together.
-            let lin = self.linearise(u);
             let Some(mut next) = self.evidence_step(&lin, u, s, sigma_floor) else {
                 return (s, iterations);
             };
@@ -975,9 +977,9 @@ impl<'a> Problem<'a> {
                 previous = Some(steps);
             }
             s = next;
-            let moved = self.step(u, &lin, &self.prior(s), &mut damping);
-            iterations += 1;
             let negligible = NEGLIGIBLE_GAIN * s.sigma_mm * s.sigma_mm;
+            let moved = self.step(u, &mut lin, &self.prior(s), &mut damping, negligible);
+            iterations += 1;
             if round > 0 && settled && moved.is_none_or(|p| p <= negligible) {
                 break;
             }
@@ -1095,11 +1097,11 @@ pub fn fit_track(
             } else {
                 (times[k] - sub_times[i]) / (sub_times[j] - sub_times[i])
             };
-            for c in 1..m {
+            for c in 0..m {
                 u[k * m + c] = us[i * m + c] * (1.0 - f) + us[j * m + c] * f;
             }
-            // The amplitude for that profile, by a few Gauss-Newton steps
-            // on the frame's smoothed tip alone.
+            // The amplitude refined for that profile by a few Gauss-Newton
+            // steps on the frame's smoothed tip alone.
             let q = &mut u[k * m..(k + 1) * m];
             let mut jac = vec![0.0; 2 * m];
             for _ in 0..4 {
@@ -1109,15 +1111,21 @@ pub fn fit_track(
                 if norm <= 1e-300 {
                     break;
                 }
-                q[0] += (gx * r.x + gy * r.y) / norm;
+                let step = (gx * r.x + gy * r.y) / norm;
+                q[0] += step;
+                // A start, not the answer: a microradian is close enough.
+                if step.abs() < 1e-6 {
+                    break;
+                }
             }
         }
         problem = Problem::new(&family, &times, z.to_vec(), weights);
         &problem
     };
-    iterations += problem
+    let its = problem
         .converge(&mut u, s, MAX_ITERATIONS, || progress(pass))
         .ok()?;
+    iterations += its;
     pass += 1;
     if progress(pass).is_break() {
         return None;
@@ -1239,17 +1247,7 @@ mod tests {
         let chain = Chain::uniform(16, 20.0).unwrap();
         let family = ProfileFamily::new(&chain, 2);
         let mut seed = 3u64;
-        let mut normal = move || {
-            let mut u = || {
-                seed = seed.wrapping_add(0x9E37_79B9_7F4A_7C15);
-                let mut z = seed;
-                z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-                z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-                ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-            };
-            let (a, b) = (u().max(1e-300), u());
-            0.05 * (-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()
-        };
+        let mut normal = move || 0.05 * smoothing::tests::noise(&mut seed);
         let t: Vec<f64> = (0..60).map(|k| k as f64 * 0.5).collect();
         let z: Vec<Point> = t
             .iter()

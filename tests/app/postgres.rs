@@ -4,6 +4,8 @@
 use crate::common;
 use crate::support;
 
+use std::time::{Duration, Instant};
+
 use serde_json::{json, Value};
 use support::{
     client, get_json, get_text, post_json, slow_job, submit_json, wait_final, wait_until,
@@ -30,6 +32,12 @@ async fn two_replicas_share_the_queue_and_survive_each_other() {
         assert_eq!(job["status"], "succeeded", "{id}");
     }
     let solved_by = |s: &Server| s.log().matches("job succeeded").count();
+    // A job is final in the store a moment before its worker logs it, and the
+    // spawned replica's log reaches its file later still: wait for the lines.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while solved_by(&a) + solved_by(&b) < 6 && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
     assert_eq!(solved_by(&a) + solved_by(&b), 6, "every job completed once");
     assert!(
         solved_by(&a) > 0 && solved_by(&b) > 0,
