@@ -47,7 +47,8 @@ pub const NEUTRAL_ANGLE: f64 = FRAC_PI_2;
 /// small turn from their Taylor series (exact to rounding for turns up to
 /// [`Heading::SMALL_TURN`]); only a larger turn calls libm's `sin_cos`.
 /// The walks of the solvers' inner loops ([`Chain::tip`],
-/// [`Chain::tip_and_jacobian_into`], the track method's family) spent
+/// [`Chain::tip_and_jacobian_into`], AngleOPT's linear-curvature family,
+/// the track method's family) spent
 /// most of their time in `sin_cos`; this is several times cheaper and
 /// agrees with it to about 1e-15 per link. Every walk along a chain uses
 /// it ([`Chain::joints`] and [`Chain::backbone_at`] too), so the last

@@ -112,7 +112,7 @@ use super::family::CurvatureFamily;
 use super::qp::{self, Cone, Outcome};
 use super::{FrameSolution, FrameStatus, REACHED_MM};
 use crate::error::InputError;
-use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
+use crate::kinematics::{Chain, Heading, Point, NEUTRAL_ANGLE};
 
 /// Exact-penalty weight ρ of the tip condition (per mm). Far above any
 /// multiplier the smoothness term produces (a rigidly rotated straight
@@ -565,8 +565,9 @@ impl AngleOpt {
             }
             // E's alone: the elastic steps are Gauss-Newton steps.
             let base = hessian.clone();
+            let mut heading = Heading::neutral();
             for (i, (l, t)) in self.chain.lengths_mm().iter().zip(theta.iter()).enumerate() {
-                let (sin, cos) = t.sin_cos();
+                let (sin, cos) = heading.to(*t);
                 let curvature = if tau > 0.0 {
                     ball * l * (towards.x * cos + towards.y * sin)
                 } else {
@@ -661,9 +662,10 @@ impl AngleOpt {
                     // (cos θ_i, sin θ_i))), its second part (large where the
                     // tip stays away from the target) clipped to ≥ 0.
                     let mut model = &base + &jtj * weight;
+                    let mut heading = Heading::neutral();
                     for (i, (l, t)) in self.chain.lengths_mm().iter().zip(theta.iter()).enumerate()
                     {
-                        let (sin, cos) = t.sin_cos();
+                        let (sin, cos) = heading.to(*t);
                         model[(i, i)] += (weight * l * (r.x * cos + r.y * sin)).max(0.0);
                     }
                     let step = match active_set::solve(

@@ -8,7 +8,7 @@ use std::f64::consts::FRAC_PI_2;
 
 use nalgebra::{Matrix2, Vector2};
 
-use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
+use crate::kinematics::{Chain, Heading, Point, NEUTRAL_ANGLE};
 
 /// The linear-curvature family `κ(s) = a + b s / L`, written as
 /// `θ_i = π/2 + a·A_i + b·B_i`.
@@ -44,9 +44,10 @@ impl CurvatureFamily {
     pub(crate) fn tip_and_jacobian(&self, chain: &Chain, p: Vector2<f64>) -> (Point, Matrix2<f64>) {
         let (mut x, mut y) = (0.0, 0.0);
         let mut m = Matrix2::zeros();
+        let mut heading = Heading::neutral();
         for (i, l) in chain.lengths_mm().iter().enumerate() {
             let t = NEUTRAL_ANGLE + p.x * self.along_a[i] + p.y * self.along_b[i];
-            let (s, c) = t.sin_cos();
+            let (s, c) = heading.to(t);
             x += l * c;
             y += l * s;
             let (ja, jb) = (self.along_a[i], self.along_b[i]);
