@@ -112,7 +112,7 @@ use super::family::CurvatureFamily;
 use super::qp::{self, Cone, Outcome};
 use super::{FrameSolution, FrameStatus, REACHED_MM};
 use crate::error::InputError;
-use crate::kinematics::{Chain, Heading, Point, NEUTRAL_ANGLE};
+use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
 
 /// Exact-penalty weight ρ of the tip condition (per mm). Far above any
 /// multiplier the smoothness term produces (a rigidly rotated straight
@@ -565,13 +565,11 @@ impl AngleOpt {
             }
             // E's alone: the elastic steps are Gauss-Newton steps.
             let base = hessian.clone();
-            let mut heading = Heading::neutral();
-            for (i, (l, t)) in self.chain.lengths_mm().iter().zip(theta.iter()).enumerate() {
-                let (sin, cos) = heading.to(*t);
+            for i in 0..n {
                 let curvature = if tau > 0.0 {
-                    ball * l * (towards.x * cos + towards.y * sin)
+                    ball * along_link(&jacobian, i, towards)
                 } else {
-                    -l * (multipliers.x * cos + multipliers.y * sin)
+                    -along_link(&jacobian, i, multipliers)
                 };
                 hessian[(i, i)] += curvature.max(0.0);
             }
@@ -662,11 +660,8 @@ impl AngleOpt {
                     // (cos θ_i, sin θ_i))), its second part (large where the
                     // tip stays away from the target) clipped to ≥ 0.
                     let mut model = &base + &jtj * weight;
-                    let mut heading = Heading::neutral();
-                    for (i, (l, t)) in self.chain.lengths_mm().iter().zip(theta.iter()).enumerate()
-                    {
-                        let (sin, cos) = heading.to(*t);
-                        model[(i, i)] += (weight * l * (r.x * cos + r.y * sin)).max(0.0);
+                    for i in 0..n {
+                        model[(i, i)] += (weight * along_link(&jacobian, i, r)).max(0.0);
                     }
                     let step = match active_set::solve(
                         &model,
@@ -918,6 +913,14 @@ fn project(theta: &[f64], set: &FrameConstraints) -> Option<DVector<f64>> {
     }
     set.nearest(theta)
         .filter(|x| set.violation(x.as_slice()) <= QUICK_SLACK)
+}
+
+/// `l_i (cos θ_i, sin θ_i) · v`, link `i`'s length times its direction
+/// against `v`: the tip condition's curvature along `θ_i`. Read off the
+/// tip Jacobian's column `l_i (−sin θ_i, cos θ_i)`, which the quick SQP
+/// has already computed at the same shape.
+fn along_link(jacobian: &DMatrix<f64>, i: usize, v: Point) -> f64 {
+    v.x * jacobian[(1, i)] - v.y * jacobian[(0, i)]
 }
 
 /// The tip condition linearised at an iterate.

@@ -1122,10 +1122,9 @@ pub fn fit_track(
         problem = Problem::new(&family, &times, z.to_vec(), weights);
         &problem
     };
-    let its = problem
+    iterations += problem
         .converge(&mut u, s, MAX_ITERATIONS, || progress(pass))
         .ok()?;
-    iterations += its;
     pass += 1;
     if progress(pass).is_break() {
         return None;
