@@ -27,6 +27,23 @@ pub(crate) struct Factor {
     band: Vec<f64>,
 }
 
+/// Calls `kernel(w)` with `w` a literal for the half-bandwidths the fits
+/// use (2 for one series over time, `2 m` for `m` parameters per frame), so
+/// that each inlined copy of the kernel runs loops of known length: the
+/// bands are so narrow that loop bookkeeping, not arithmetic, would
+/// otherwise dominate.
+#[inline(always)]
+fn with_width<R>(w: usize, kernel: impl FnOnce(usize) -> R) -> R {
+    match w {
+        2 => kernel(2),
+        4 => kernel(4),
+        6 => kernel(6),
+        8 => kernel(8),
+        10 => kernel(10),
+        _ => kernel(w),
+    }
+}
+
 impl SymBanded {
     /// The zero matrix.
     pub(crate) fn zeros(n: usize, w: usize) -> Self {
@@ -76,17 +93,9 @@ impl SymBanded {
 
     /// `y = A x`.
     pub(crate) fn mul(&self, x: &[f64]) -> Vec<f64> {
+        assert_eq!(x.len(), self.n);
         let mut y = vec![0.0; self.n];
-        for i in 0..self.n {
-            let lo = i.saturating_sub(self.w);
-            for j in lo..=i {
-                let a = self.band[self.at(i, j)];
-                y[i] += a * x[j];
-                if j != i {
-                    y[j] += a * x[i];
-                }
-            }
-        }
+        with_width(self.w, |w| mul_kernel(&self.band, x, &mut y, w));
         y
     }
 
@@ -99,62 +108,17 @@ impl SymBanded {
     /// [`Self::factor`], in the matrix's own storage.
     pub(crate) fn into_factor(self) -> Option<Factor> {
         let (n, w) = (self.n, self.w);
-        let mut f = self.band;
-        let at = |i: usize, j: usize| i * (w + 1) + (i - j);
-        let scale = (0..n)
-            .map(|i| f[at(i, i)].abs())
-            .fold(0.0_f64, f64::max)
-            .max(f64::MIN_POSITIVE);
-        for j in 0..n {
-            // d_j = a_jj − Σ_k L_jk² d_k
-            let lo = j.saturating_sub(w);
-            let mut d = f[at(j, j)];
-            for k in lo..j {
-                let l = f[at(j, k)];
-                d -= l * l * f[at(k, k)];
-            }
-            if d.is_nan() || d <= 1e-300 * scale || !d.is_finite() {
-                return None;
-            }
-            f[at(j, j)] = d;
-            // L_ij = (a_ij − Σ_k L_ik L_jk d_k) / d_j for i in (j, j + w]
-            for i in j + 1..(j + w + 1).min(n) {
-                let lo = i.saturating_sub(w);
-                let mut s = f[at(i, j)];
-                for k in lo..j {
-                    s -= f[at(i, k)] * f[at(j, k)] * f[at(k, k)];
-                }
-                f[at(i, j)] = s / d;
-            }
-        }
-        Some(Factor { n, w, band: f })
+        let mut band = self.band;
+        with_width(w, |w| factor_kernel(&mut band, n, w)).then_some(Factor { n, w, band })
     }
 }
 
 impl Factor {
-    #[inline]
-    fn at(&self, i: usize, j: usize) -> usize {
-        i * (self.w + 1) + (i - j)
-    }
-
     /// Solves `A x = b`.
     pub(crate) fn solve(&self, b: &[f64]) -> Vec<f64> {
-        let (n, w) = (self.n, self.w);
+        assert_eq!(b.len(), self.n);
         let mut x = b.to_vec();
-        for i in 0..n {
-            let lo = i.saturating_sub(w);
-            for k in lo..i {
-                x[i] -= self.band[self.at(i, k)] * x[k];
-            }
-        }
-        for i in 0..n {
-            x[i] /= self.band[self.at(i, i)];
-        }
-        for i in (0..n).rev() {
-            for k in i + 1..(i + w + 1).min(n) {
-                x[i] -= self.band[self.at(k, i)] * x[k];
-            }
-        }
+        with_width(self.w, |w| solve_kernel(&self.band, &mut x, w));
         x
     }
 
@@ -162,32 +126,123 @@ impl Factor {
     /// the fits against).
     #[cfg(test)]
     pub(crate) fn log_det(&self) -> f64 {
-        (0..self.n).map(|i| self.band[self.at(i, i)].ln()).sum()
+        self.band.iter().step_by(self.w + 1).map(|d| d.ln()).sum()
     }
 
     /// The band of `A⁻¹` (same half-bandwidth), by Takahashi's recurrence
     /// `Σ_ij = δ_ij / d_i − Σ_{k>i} L_ki Σ_kj`, run from the last row up:
     /// every entry it reads lies inside the band.
     pub(crate) fn inverse_band(&self) -> SymBanded {
-        let (n, w) = (self.n, self.w);
-        let mut s = SymBanded::zeros(n, w);
-        for i in (0..n).rev() {
-            let hi = (i + w).min(n - 1);
-            // Off-diagonal entries (j > i) first, then the diagonal.
-            for j in (i..=hi).rev() {
-                let mut v = if i == j {
-                    1.0 / self.band[self.at(i, i)]
-                } else {
-                    0.0
-                };
-                for k in i + 1..=hi {
-                    v -= self.band[self.at(k, i)] * s.get(k, j);
-                }
-                let idx = s.at(j, i);
-                s.band[idx] = v;
-            }
-        }
+        let mut s = SymBanded::zeros(self.n, self.w);
+        with_width(self.w, |w| {
+            inverse_kernel(&self.band, &mut s.band, self.n, w)
+        });
         s
+    }
+}
+
+// The kernels. Row `i` of a band holds `(i, j)`, `j ∈ [i − w, i]`, at
+// `i (w + 1) + (i − j)`: the diagonal first, then leftwards.
+
+#[inline(always)]
+fn mul_kernel(band: &[f64], x: &[f64], y: &mut [f64], w: usize) {
+    let stride = w + 1;
+    for i in 0..x.len() {
+        let row = &band[i * stride..(i + 1) * stride];
+        let mut yi = row[0] * x[i];
+        for t in 1..=w.min(i) {
+            yi += row[t] * x[i - t];
+            y[i - t] += row[t] * x[i];
+        }
+        y[i] += yi;
+    }
+}
+
+/// `L D Lᵀ` in place; `false` at a pivot that is not positive.
+#[inline(always)]
+fn factor_kernel(f: &mut [f64], n: usize, w: usize) -> bool {
+    let stride = w + 1;
+    let scale = (0..n)
+        .map(|i| f[i * stride].abs())
+        .fold(0.0_f64, f64::max)
+        .max(f64::MIN_POSITIVE);
+    // Row j's `L_jk d_k` at t = j − k, computed once for the w rows below.
+    let mut ld = vec![0.0; stride];
+    for j in 0..n {
+        // d_j = a_jj − Σ_k L_jk² d_k
+        let mut d = f[j * stride];
+        for t in 1..=w.min(j) {
+            let l = f[j * stride + t];
+            let v = l * f[(j - t) * stride];
+            ld[t] = v;
+            d -= l * v;
+        }
+        if d.is_nan() || d <= 1e-300 * scale || !d.is_finite() {
+            return false;
+        }
+        f[j * stride] = d;
+        // L_ij = (a_ij − Σ_k L_ik L_jk d_k) / d_j for i ∈ (j, j + w]: k runs
+        // over [i − w, j), at offset i − k in row i and j − k in `ld`.
+        for a in 1..=w.min(n - 1 - j) {
+            let i = j + a;
+            let row = &mut f[i * stride..(i + 1) * stride];
+            let mut s = row[a];
+            for t in 1..=(w - a).min(j) {
+                s -= row[a + t] * ld[t];
+            }
+            row[a] = s / d;
+        }
+    }
+    true
+}
+
+#[inline(always)]
+fn solve_kernel(band: &[f64], x: &mut [f64], w: usize) {
+    let stride = w + 1;
+    let n = x.len();
+    // L y = b, then D, then Lᵀ x = y.
+    for i in 0..n {
+        let row = &band[i * stride..(i + 1) * stride];
+        let mut v = x[i];
+        for t in 1..=w.min(i) {
+            v -= row[t] * x[i - t];
+        }
+        x[i] = v;
+    }
+    for i in 0..n {
+        x[i] /= band[i * stride];
+    }
+    for i in (0..n).rev() {
+        let mut v = x[i];
+        for t in 1..=w.min(n - 1 - i) {
+            v -= band[(i + t) * stride + t] * x[i + t];
+        }
+        x[i] = v;
+    }
+}
+
+#[inline(always)]
+fn inverse_kernel(l: &[f64], s: &mut [f64], n: usize, w: usize) {
+    let stride = w + 1;
+    // Σ_kj for i < k, j ≤ i + w: both in the band, k ≥ j or not.
+    let sigma = |s: &[f64], k: usize, j: usize| {
+        if k >= j {
+            s[k * stride + (k - j)]
+        } else {
+            s[j * stride + (j - k)]
+        }
+    };
+    for i in (0..n).rev() {
+        let below = w.min(n - 1 - i);
+        // Off-diagonal entries (j > i) first, then the diagonal.
+        for a in (0..=below).rev() {
+            let j = i + a;
+            let mut v = if a == 0 { 1.0 / l[i * stride] } else { 0.0 };
+            for t in 1..=below {
+                v -= l[(i + t) * stride + t] * sigma(s, i + t, j);
+            }
+            s[j * stride + a] = v;
+        }
     }
 }
 
@@ -216,22 +271,29 @@ mod tests {
 
     #[test]
     fn factor_solve_log_det_and_inverse_band_match_dense_algebra() {
-        let (a, dense) = sample(23, 4);
-        let f = a.factor().expect("positive definite");
-        let b: Vec<f64> = (0..23).map(|i| (i as f64).sin()).collect();
-        let x = f.solve(&b);
-        let y = a.mul(&x);
-        for i in 0..23 {
-            assert!((y[i] - b[i]).abs() < 1e-12);
-        }
-        let chol = dense.clone().cholesky().unwrap();
-        let ld: f64 = chol.l().diagonal().iter().map(|d| 2.0 * d.ln()).sum();
-        assert!((f.log_det() - ld).abs() < 1e-10);
-        let inv = dense.try_inverse().unwrap();
-        let band = f.inverse_band();
-        for i in 0..23_usize {
-            for j in i.saturating_sub(4)..=i {
-                assert!((band.get(i, j) - inv[(i, j)]).abs() < 1e-12, "({i},{j})");
+        // Widths with a specialised kernel (2, 4, 6) and without (3, 12),
+        // and a band wider than the matrix.
+        for (n, w) in [(23, 4), (40, 2), (31, 6), (23, 3), (30, 12), (5, 6)] {
+            let (a, dense) = sample(n, w);
+            let f = a.factor().expect("positive definite");
+            let b: Vec<f64> = (0..n).map(|i| (i as f64).sin()).collect();
+            let x = f.solve(&b);
+            let y = a.mul(&x);
+            let dense_y = &dense * nalgebra::DVector::from_column_slice(&x);
+            for i in 0..n {
+                assert!((y[i] - b[i]).abs() < 1e-12, "w = {w}: (A x)_{i}");
+                assert!((y[i] - dense_y[i]).abs() < 1e-12, "w = {w}: mul at {i}");
+            }
+            let chol = dense.clone().cholesky().unwrap();
+            let ld: f64 = chol.l().diagonal().iter().map(|d| 2.0 * d.ln()).sum();
+            assert!((f.log_det() - ld).abs() < 1e-10, "w = {w}");
+            let inv = dense.try_inverse().unwrap();
+            let band = f.inverse_band();
+            for i in 0..n {
+                for j in i.saturating_sub(w)..=i {
+                    let e = (band.get(i, j) - inv[(i, j)]).abs();
+                    assert!(e < 1e-12, "w = {w}: ({i},{j})");
+                }
             }
         }
     }

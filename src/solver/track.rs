@@ -404,7 +404,7 @@ const START_ITERATIONS: u32 = 8;
 /// per standard deviation, so 10⁻⁴ moves the shapes by about 1 % of their
 /// uncertainty. (The objective at σ = 1 is σ² times the negative log
 /// posterior, hence the σ² where it is used.)
-const NEGLIGIBLE_GAIN: f64 = 1e-4;
+const NEGLIGIBLE_GAIN: f64 = 1e-3;
 
 /// Gauss-Newton iterations at most per fit.
 const MAX_ITERATIONS: u32 = 60;
@@ -413,9 +413,9 @@ const MAX_ITERATIONS: u32 = 60;
 #[derive(Debug, Clone)]
 pub struct ProfileFamily {
     lengths: Vec<f64>,
-    /// Per link: `[U_i, Φ_i1, .., Φ_ip]`, the integrals of the basis from
-    /// the clamp to the link's midpoint.
-    integrals: Vec<Vec<f64>>,
+    /// Per link, `parameters()` values: `[U_i, Φ_i1, .., Φ_ip]`, the
+    /// integrals of the basis from the clamp to the link's midpoint.
+    integrals: Vec<f64>,
     terms: usize,
 }
 
@@ -427,9 +427,9 @@ impl ProfileFamily {
             .lengths_mm()
             .iter()
             .zip(chain.cumulative_mm())
-            .map(|(l, s)| {
+            .flat_map(|(l, s)| {
                 let u = (s - 0.5 * l) / length;
-                (0..=terms).map(|j| legendre_integral(j, u)).collect()
+                (0..=terms).map(move |j| legendre_integral(j, u))
             })
             .collect();
         Self {
@@ -447,25 +447,27 @@ impl ProfileFamily {
     /// Link angles of parameters `q = [α, b_1, .., b_p]`.
     pub fn angles(&self, q: &[f64]) -> Vec<f64> {
         self.integrals
-            .iter()
+            .chunks_exact(self.parameters())
             .map(|g| NEUTRAL_ANGLE + q[0] * self.shape_factor(g, q))
             .collect()
     }
 
+    /// `U_i + Σ_j b_j Φ_ij` of link `i`'s integrals `g` (`q[0]` is the
+    /// amplitude, so its term is `g[0]` alone).
     #[inline]
     fn shape_factor(&self, g: &[f64], q: &[f64]) -> f64 {
-        let mut f = g[0];
-        for j in 1..=self.terms {
-            f += q[j] * g[j];
-        }
-        f
+        g[1..]
+            .iter()
+            .zip(&q[1..])
+            .fold(g[0], |f, (gj, bj)| f + bj * gj)
     }
 
     /// The tip of parameters `q`.
     pub fn tip(&self, q: &[f64]) -> Point {
         let mut p = Point::zeros();
         let mut heading = Heading::neutral();
-        for (l, g) in self.lengths.iter().zip(&self.integrals) {
+        let m = self.parameters();
+        for (l, g) in self.lengths.iter().zip(self.integrals.chunks_exact(m)) {
             let (s, c) = heading.to(NEUTRAL_ANGLE + q[0] * self.shape_factor(g, q));
             p += *l * Point::new(c, s);
         }
@@ -475,7 +477,31 @@ impl ProfileFamily {
     /// The tip and `∂tip/∂q` (2 rows, `parameters()` columns, row-major
     /// into `jac`).
     pub fn tip_and_jacobian(&self, q: &[f64], jac: &mut [f64]) -> Point {
-        self.walk(q, jac, |_, _| {})
+        // As `walk`, with the profile columns' common factor α applied
+        // once at the end: ∂tip/∂b_j = α Σ_i l_i (−sin θ_i, cos θ_i) Φ_ij.
+        let m = self.parameters();
+        let (jx, rest) = jac.split_at_mut(m);
+        let jy = &mut rest[..m];
+        jx.fill(0.0);
+        jy.fill(0.0);
+        let mut p = Point::zeros();
+        let mut heading = Heading::neutral();
+        for (l, g) in self.lengths.iter().zip(self.integrals.chunks_exact(m)) {
+            let f = self.shape_factor(g, q);
+            let (s, c) = heading.to(NEUTRAL_ANGLE + q[0] * f);
+            p += *l * Point::new(c, s);
+            let (dx, dy) = (-l * s, l * c);
+            jx[0] += dx * f;
+            jy[0] += dy * f;
+            for ((x, y), gj) in jx[1..].iter_mut().zip(&mut jy[1..]).zip(&g[1..]) {
+                *x += dx * gj;
+                *y += dy * gj;
+            }
+        }
+        for v in jx[1..].iter_mut().chain(&mut jy[1..]) {
+            *v *= q[0];
+        }
+        p
     }
 
     /// The standard deviation of each joint's x and y (n + 1 joints) when
@@ -508,7 +534,7 @@ impl ProfileFamily {
         jac[..2 * m].iter_mut().for_each(|v| *v = 0.0);
         let mut p = Point::zeros();
         let mut heading = Heading::neutral();
-        for (l, g) in self.lengths.iter().zip(&self.integrals) {
+        for (l, g) in self.lengths.iter().zip(self.integrals.chunks_exact(m)) {
             let f = self.shape_factor(g, q);
             let (s, c) = heading.to(NEUTRAL_ANGLE + q[0] * f);
             p += *l * Point::new(c, s);
@@ -701,15 +727,16 @@ impl<'a> Problem<'a> {
     }
 
     /// Gauss-Newton (Levenberg-Marquardt damped) to convergence at fixed
-    /// hyperparameters, at most `max_iterations` steps; `Err` when `stop`
-    /// says so.
+    /// hyperparameters, at most `max_iterations` steps: the steps taken
+    /// and the data term linearised at the final `u` (what the weights'
+    /// update and the covariance start from); `Err` when `stop` says so.
     fn converge(
         &self,
         u: &mut [f64],
         s: Smoothing,
         max_iterations: u32,
         mut stop: impl FnMut() -> ControlFlow<()>,
-    ) -> Result<u32, ()> {
+    ) -> Result<(u32, Linear), ()> {
         let prior = self.prior(s);
         let mut damping = 1e-9;
         let negligible = NEGLIGIBLE_GAIN * s.sigma_mm * s.sigma_mm;
@@ -720,10 +747,10 @@ impl<'a> Problem<'a> {
             }
             match self.step(u, &mut lin, &prior, &mut damping, negligible) {
                 Some(predicted) if predicted > negligible => {}
-                _ => return Ok(it + 1),
+                _ => return Ok((it + 1, lin)),
             }
         }
-        Ok(max_iterations)
+        Ok((max_iterations, lin))
     }
 
     /// One damped Gauss-Newton step from `u`, linearised there as `lin`:
@@ -734,10 +761,11 @@ impl<'a> Problem<'a> {
     /// walk of its own).
     ///
     /// A step whose predicted gain is at most `negligible` ends the
-    /// search at once (taken if it does not raise the objective): at the
-    /// optimum the objective's rounding, not the model, decides whether it
-    /// falls, and raising the damping step by step to its limit would cost
-    /// twenty factorisations for nothing.
+    /// search at once, not taken (it would move the shapes by about 1 % of
+    /// their uncertainty): at the optimum the objective's rounding, not the
+    /// model, decides whether it falls, so neither its trial's walk nor
+    /// raising the damping step by step to its limit (twenty
+    /// factorisations) would buy anything.
     fn step(
         &self,
         u: &mut [f64],
@@ -762,15 +790,15 @@ impl<'a> Problem<'a> {
                 let trial: Vec<f64> = u.iter().zip(&step).map(|(a, b)| a + b).collect();
                 let small = step.iter().fold(0.0_f64, |a, b| a.max(b.abs())) < 1e-12;
                 let predicted = if small { 0.0 } else { -0.5 * dot(&grad, &step) };
+                if predicted <= negligible {
+                    return Some(0.0);
+                }
                 let at_trial = self.linearise(&trial);
-                let falls = at_trial.misfit + 0.5 * dot(&trial, &prior.mul(&trial)) <= phi;
-                if falls {
+                if at_trial.misfit + 0.5 * dot(&trial, &prior.mul(&trial)) <= phi {
                     u.copy_from_slice(&trial);
                     *lin = at_trial;
                     *damping = (*damping * 0.1).max(1e-12);
-                }
-                if falls || predicted <= negligible {
-                    return Some(if falls { predicted } else { 0.0 });
+                    return Some(predicted);
                 }
             }
             *damping *= 10.0;
@@ -922,20 +950,23 @@ impl<'a> Problem<'a> {
     }
 
     /// Alternates Gauss-Newton and [`Self::evidence_step`] until the
-    /// weights settle (to 5 % in each, or `rounds` steps).
+    /// weights settle (to 5 % in each, or `rounds` steps): the weights, the
+    /// Gauss-Newton steps taken and whether they settled.
     fn fit_hyper(
         &self,
         u: &mut [f64],
         mut s: Smoothing,
         sigma_floor: f64,
         rounds: usize,
-    ) -> (Smoothing, u32) {
+    ) -> (Smoothing, u32, bool) {
         // From the MAP of the starting weights: the weights' first update
         // must see shapes fitted to the data, not the start's straight
         // profile (which every profile prior would explain perfectly).
-        let mut iterations = self
-            .converge(u, s, START_ITERATIONS, || ControlFlow::Continue(()))
-            .unwrap_or(0);
+        let Ok((mut iterations, mut lin)) =
+            self.converge(u, s, START_ITERATIONS, || ControlFlow::Continue(()))
+        else {
+            return (s, 0, false); // never: nothing here stops it
+        };
         let mut damping = 1e-9;
         // The fixed point converges geometrically, slowly where a weight is
         // large; each weight's steps in log space are extrapolated to the
@@ -944,10 +975,9 @@ impl<'a> Problem<'a> {
         let mut previous: Option<[f64; 4]> = None;
         // One linearisation a round serves the weights' update and then
         // one Gauss-Newton step: shapes and weights converge together.
-        let mut lin = self.linearise(u);
         for round in 0..rounds {
             let Some(mut next) = self.evidence_step(&lin, u, s, sigma_floor) else {
-                return (s, iterations);
+                return (s, iterations, false);
             };
             let steps = [
                 (next.amplitude / s.amplitude).ln(),
@@ -981,15 +1011,15 @@ impl<'a> Problem<'a> {
             let moved = self.step(u, &mut lin, &self.prior(s), &mut damping, negligible);
             iterations += 1;
             if round > 0 && settled && moved.is_none_or(|p| p <= negligible) {
-                break;
+                return (s, iterations, true);
             }
         }
-        (s, iterations)
+        (s, iterations, false)
     }
 
-    /// The Gauss-Newton matrix at `u` (for `σ`), factored.
-    fn hessian_factor(&self, u: &[f64], s: Smoothing) -> Option<Factor> {
-        let mut h = self.linearise(u).data;
+    /// The Gauss-Newton matrix of the data term `lin` (for `σ`), factored.
+    fn hessian_factor(&self, lin: Linear, s: Smoothing) -> Option<Factor> {
+        let mut h = lin.data;
         h.add_scaled(&self.prior(s), 1.0);
         let var = s.sigma_mm * s.sigma_mm;
         let mut scaled = SymBanded::zeros(h.dim(), 2 * self.m());
@@ -1074,15 +1104,21 @@ pub fn fit_track(
         .iter()
         .flat_map(|&k| u[k * m..(k + 1) * m].to_vec())
         .collect();
+    // A second run of the fixed point, from where the first stopped, when
+    // that one did not settle within its rounds.
     for _ in 0..2 {
-        let (next, used) = sub.fit_hyper(&mut us, s, sigma0, 50);
+        let (next, used, settled) = sub.fit_hyper(&mut us, s, sigma0, 50);
         s = next;
         iterations += used;
         pass += 1;
         if progress(pass).is_break() {
             return None;
         }
+        if settled {
+            break;
+        }
     }
+    pass = 2; // the choice is two of the four passes, run twice or once
     let problem;
     let problem = if stride == 1 {
         u = us;
@@ -1122,15 +1158,16 @@ pub fn fit_track(
         problem = Problem::new(&family, &times, z.to_vec(), weights);
         &problem
     };
-    iterations += problem
+    let (used, lin) = problem
         .converge(&mut u, s, MAX_ITERATIONS, || progress(pass))
         .ok()?;
+    iterations += used;
     pass += 1;
     if progress(pass).is_break() {
         return None;
     }
 
-    let inverse = problem.hessian_factor(&u, s).map(|f| f.inverse_band());
+    let inverse = problem.hessian_factor(lin, s).map(|f| f.inverse_band());
     // Posterior covariance blocks.
     let covariance = |k: usize| -> Vec<f64> {
         (0..m * m)
@@ -1267,11 +1304,11 @@ mod tests {
             shape: 1.0,
             sigma_mm: 0.05,
         };
-        let (s, _) = problem.fit_hyper(&mut u, start, 1e-3, 500);
-        problem
+        let (s, _, settled) = problem.fit_hyper(&mut u, start, 1e-3, 500);
+        assert!(settled, "{s:?}");
+        let (_, lin) = problem
             .converge(&mut u, s, MAX_ITERATIONS, || ControlFlow::Continue(()))
             .unwrap();
-        let lin = problem.linearise(&u);
         let best = problem.log_evidence(&lin, &u, s);
         let fields: [fn(&mut Smoothing) -> &mut f64; 4] = [
             |s| &mut s.amplitude,
