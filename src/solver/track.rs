@@ -395,14 +395,18 @@ const PROFILE_RIDGE: f64 = 1.0;
 const MAX_WEIGHT: f64 = 1e10;
 
 /// Gauss-Newton iterations towards the MAP of the starting weights before
-/// the weights are first updated (enough for the profile to leave the
-/// straight start; the rounds after converge shapes and weights together).
-const START_ITERATIONS: u32 = 8;
+/// the weights are first updated: enough for the profile to leave the
+/// straight start, since the rounds after converge shapes and weights
+/// together. (Eight gave the same fits on every test track and cost up to
+/// 8 % of a whole solve.)
+const START_ITERATIONS: u32 = 2;
 
 /// A Gauss-Newton step whose predicted gain in the negative log posterior
 /// is below this has converged: the posterior's own spread is a gain of ½
-/// per standard deviation, so 10⁻⁴ moves the shapes by about 1 % of their
-/// uncertainty. (The objective at σ = 1 is σ² times the negative log
+/// per standard deviation, so 10⁻³ moves the shapes by about 4.5 % of their
+/// uncertainty, over the whole track. (10⁻⁴ cost one more Gauss-Newton
+/// step of the whole track and changed no truth test's backbone RMS by
+/// more than 0.5 µm. The objective at σ = 1 is σ² times the negative log
 /// posterior, hence the σ² where it is used.)
 const NEGLIGIBLE_GAIN: f64 = 1e-3;
 
@@ -761,8 +765,8 @@ impl<'a> Problem<'a> {
     /// walk of its own).
     ///
     /// A step whose predicted gain is at most `negligible` ends the
-    /// search at once, not taken (it would move the shapes by about 1 % of
-    /// their uncertainty): at the optimum the objective's rounding, not the
+    /// search at once, not taken (it would move the shapes by a few per
+    /// cent of their uncertainty): at the optimum the objective's rounding, not the
     /// model, decides whether it falls, so neither its trial's walk nor
     /// raising the damping step by step to its limit (twenty
     /// factorisations) would buy anything.
@@ -959,7 +963,7 @@ impl<'a> Problem<'a> {
         sigma_floor: f64,
         rounds: usize,
     ) -> (Smoothing, u32, bool) {
-        // From the MAP of the starting weights: the weights' first update
+        // Towards the MAP of the starting weights: the weights' first update
         // must see shapes fitted to the data, not the start's straight
         // profile (which every profile prior would explain perfectly).
         let Ok((mut iterations, mut lin)) =
