@@ -481,31 +481,13 @@ impl ProfileFamily {
     /// The tip and `∂tip/∂q` (2 rows, `parameters()` columns, row-major
     /// into `jac`).
     pub fn tip_and_jacobian(&self, q: &[f64], jac: &mut [f64]) -> Point {
-        // As `walk`, with the profile columns' common factor α applied
-        // once at the end: ∂tip/∂b_j = α Σ_i l_i (−sin θ_i, cos θ_i) Φ_ij.
         let m = self.parameters();
-        let (jx, rest) = jac.split_at_mut(m);
-        let jy = &mut rest[..m];
-        jx.fill(0.0);
-        jy.fill(0.0);
-        let mut p = Point::zeros();
-        let mut heading = Heading::neutral();
-        for (l, g) in self.lengths.iter().zip(self.integrals.chunks_exact(m)) {
-            let f = self.shape_factor(g, q);
-            let (s, c) = heading.to(NEUTRAL_ANGLE + q[0] * f);
-            p += *l * Point::new(c, s);
-            let (dx, dy) = (-l * s, l * c);
-            jx[0] += dx * f;
-            jy[0] += dy * f;
-            for ((x, y), gj) in jx[1..].iter_mut().zip(&mut jy[1..]).zip(&g[1..]) {
-                *x += dx * gj;
-                *y += dy * gj;
-            }
-        }
+        let tip = self.walk(q, jac, |_, _| {});
+        let (jx, jy) = jac[..2 * m].split_at_mut(m);
         for v in jx[1..].iter_mut().chain(&mut jy[1..]) {
             *v *= q[0];
         }
-        p
+        tip
     }
 
     /// The standard deviation of each joint's x and y (n + 1 joints) when
@@ -515,11 +497,17 @@ impl ProfileFamily {
         let mut jac = vec![0.0; 2 * m];
         let mut out = Vec::with_capacity(self.lengths.len() + 1);
         out.push(Point::zeros());
+        // `row` as `walk` leaves it: the profile columns still without α.
         let variance = |row: &[f64]| {
+            let mut d = [0.0; MAX_PROFILE_TERMS + 1];
+            d[0] = row[0];
+            for (da, ra) in d[1..m].iter_mut().zip(&row[1..]) {
+                *da = q[0] * ra;
+            }
             let mut v = 0.0;
             for a in 0..m {
                 for b in 0..m {
-                    v += row[a] * cov[a * m + b] * row[b];
+                    v += d[a] * cov[a * m + b] * d[b];
                 }
             }
             v.max(0.0).sqrt()
@@ -530,12 +518,16 @@ impl ProfileFamily {
         out
     }
 
-    /// Walks the chain from the clamp, calling `each(joint, ∂joint/∂q)`
-    /// after every link; returns the tip, whose Jacobian is left in `jac`.
+    /// Walks the chain from the clamp, calling `each(joint, J)` after every
+    /// link; returns the tip, whose `J` is left in `jac`. `J` is
+    /// `∂joint/∂q` with the profile columns' common factor α left out
+    /// (`∂joint/∂b_j = α Σ_i l_i (−sin θ_i, cos θ_i) Φ_ij`), so that the
+    /// tip's Jacobian, which most walks are for, pays for it once.
     #[inline]
     fn walk(&self, q: &[f64], jac: &mut [f64], mut each: impl FnMut(Point, &[f64])) -> Point {
         let m = self.parameters();
-        jac[..2 * m].iter_mut().for_each(|v| *v = 0.0);
+        let jac = &mut jac[..2 * m];
+        jac.fill(0.0);
         let mut p = Point::zeros();
         let mut heading = Heading::neutral();
         for (l, g) in self.lengths.iter().zip(self.integrals.chunks_exact(m)) {
@@ -543,13 +535,14 @@ impl ProfileFamily {
             let (s, c) = heading.to(NEUTRAL_ANGLE + q[0] * f);
             p += *l * Point::new(c, s);
             let (dx, dy) = (-l * s, l * c);
-            jac[0] += dx * f;
-            jac[m] += dy * f;
-            for j in 1..m {
-                jac[j] += dx * q[0] * g[j];
-                jac[m + j] += dy * q[0] * g[j];
+            let (jx, jy) = jac.split_at_mut(m);
+            jx[0] += dx * f;
+            jy[0] += dy * f;
+            for ((x, y), gj) in jx[1..].iter_mut().zip(&mut jy[1..]).zip(&g[1..]) {
+                *x += dx * gj;
+                *y += dy * gj;
             }
-            each(p, &jac[..2 * m]);
+            each(p, jac);
         }
         p
     }
