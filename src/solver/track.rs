@@ -759,9 +759,9 @@ impl<'a> Problem<'a> {
     ///
     /// A step whose predicted gain is at most `negligible` ends the
     /// search at once, not taken (it would move the shapes by a few per
-    /// cent of their uncertainty): at the optimum the objective's rounding, not the
-    /// model, decides whether it falls, so neither its trial's walk nor
-    /// raising the damping step by step to its limit (twenty
+    /// cent of their uncertainty): at the optimum the objective's rounding,
+    /// not the model, decides whether it falls, so neither its trial's walk
+    /// nor raising the damping step by step to its limit (twenty
     /// factorisations) would buy anything.
     fn step(
         &self,
@@ -784,12 +784,12 @@ impl<'a> Problem<'a> {
             }
             if let Some(f) = damped.into_factor() {
                 let step: Vec<f64> = f.solve(&grad).iter().map(|v| -v).collect();
-                let trial: Vec<f64> = u.iter().zip(&step).map(|(a, b)| a + b).collect();
                 let small = step.iter().fold(0.0_f64, |a, b| a.max(b.abs())) < 1e-12;
                 let predicted = if small { 0.0 } else { -0.5 * dot(&grad, &step) };
                 if predicted <= negligible {
                     return Some(0.0);
                 }
+                let trial: Vec<f64> = u.iter().zip(&step).map(|(a, b)| a + b).collect();
                 let at_trial = self.linearise(&trial);
                 if at_trial.misfit + 0.5 * dot(&trial, &prior.mul(&trial)) <= phi {
                     u.copy_from_slice(&trial);
@@ -1102,20 +1102,20 @@ pub fn fit_track(
         .flat_map(|&k| u[k * m..(k + 1) * m].to_vec())
         .collect();
     // A second run of the fixed point, from where the first stopped, when
-    // that one did not settle within its rounds.
-    for _ in 0..2 {
+    // that one did not settle within its rounds. The choice is passes 1
+    // and 2 of the four either way.
+    for run in 1..=2 {
         let (next, used, settled) = sub.fit_hyper(&mut us, s, sigma0, 50);
         s = next;
         iterations += used;
-        pass += 1;
-        if progress(pass).is_break() {
+        if progress(run).is_break() {
             return None;
         }
         if settled {
             break;
         }
     }
-    pass = 2; // the choice is two of the four passes, run twice or once
+    pass = 2;
     let problem;
     let problem = if stride == 1 {
         u = us;
