@@ -27,21 +27,38 @@ pub(crate) struct Factor {
     band: Vec<f64>,
 }
 
-/// Calls `kernel(w)` with `w` a literal for the half-bandwidths the fits
-/// use (2 for one series over time, `2 m` for `m` parameters per frame), so
-/// that each inlined copy of the kernel runs loops of known length: the
-/// bands are so narrow that loop bookkeeping, not arithmetic, would
-/// otherwise dominate.
-#[inline(always)]
-fn with_width<R>(w: usize, kernel: impl FnOnce(usize) -> R) -> R {
-    match w {
-        2 => kernel(2),
-        4 => kernel(4),
-        6 => kernel(6),
-        8 => kernel(8),
-        10 => kernel(10),
-        _ => kernel(w),
-    }
+/// Runs `kernel` with `w` bound to a literal for the half-bandwidths the
+/// fits use (2 for one series over time, `2 m` for `m` parameters per
+/// frame), so that each inlined copy of the kernel runs loops of known
+/// length: the bands are so narrow that loop bookkeeping, not arithmetic,
+/// would otherwise dominate. A macro, not a function taking a closure: the
+/// closure would be compiled once, with `w` a runtime argument.
+macro_rules! with_width {
+    ($width:expr, |$w:ident| $kernel:expr) => {
+        match $width {
+            2 => {
+                let $w = 2;
+                $kernel
+            }
+            4 => {
+                let $w = 4;
+                $kernel
+            }
+            6 => {
+                let $w = 6;
+                $kernel
+            }
+            8 => {
+                let $w = 8;
+                $kernel
+            }
+            10 => {
+                let $w = 10;
+                $kernel
+            }
+            $w => $kernel,
+        }
+    };
 }
 
 impl SymBanded {
@@ -73,6 +90,19 @@ impl SymBanded {
         self.band[k] += v;
     }
 
+    /// Sets `self` to `other` (of the same size), in place.
+    pub(crate) fn assign(&mut self, other: &SymBanded) {
+        debug_assert_eq!((self.n, self.w), (other.n, other.w));
+        self.band.copy_from_slice(&other.band);
+    }
+
+    /// Multiplies every entry by `factor`.
+    pub(crate) fn scale(&mut self, factor: f64) {
+        for a in &mut self.band {
+            *a *= factor;
+        }
+    }
+
     /// Entry `(i, j)`; zero outside the band.
     pub(crate) fn get(&self, i: usize, j: usize) -> f64 {
         let (i, j) = if i >= j { (i, j) } else { (j, i) };
@@ -93,10 +123,17 @@ impl SymBanded {
 
     /// `y = A x`.
     pub(crate) fn mul(&self, x: &[f64]) -> Vec<f64> {
-        assert_eq!(x.len(), self.n);
-        let mut y = vec![0.0; self.n];
-        with_width(self.w, |w| mul_kernel(&self.band, x, &mut y, w));
+        let mut y = Vec::new();
+        self.mul_into(x, &mut y);
         y
+    }
+
+    /// [`Self::mul`] into `y`'s storage.
+    pub(crate) fn mul_into(&self, x: &[f64], y: &mut Vec<f64>) {
+        assert_eq!(x.len(), self.n);
+        y.clear();
+        y.resize(self.n, 0.0);
+        with_width!(self.w, |w| mul_kernel(&self.band, x, y, w));
     }
 
     /// `L D Lᵀ`; `None` when a pivot is not positive (not positive
@@ -109,17 +146,34 @@ impl SymBanded {
     pub(crate) fn into_factor(self) -> Option<Factor> {
         let (n, w) = (self.n, self.w);
         let mut band = self.band;
-        with_width(w, |w| factor_kernel(&mut band, n, w)).then_some(Factor { n, w, band })
+        with_width!(w, |w| factor_kernel(&mut band, n, w)).then_some(Factor { n, w, band })
     }
 }
 
 impl Factor {
+    /// The factor's storage, as a matrix to overwrite: a caller that
+    /// factors one matrix after another reuses it instead of allocating.
+    pub(crate) fn into_storage(self) -> SymBanded {
+        SymBanded {
+            n: self.n,
+            w: self.w,
+            band: self.band,
+        }
+    }
+
     /// Solves `A x = b`.
     pub(crate) fn solve(&self, b: &[f64]) -> Vec<f64> {
-        assert_eq!(b.len(), self.n);
-        let mut x = b.to_vec();
-        with_width(self.w, |w| solve_kernel(&self.band, &mut x, w));
+        let mut x = Vec::new();
+        self.solve_into(b, &mut x);
         x
+    }
+
+    /// [`Self::solve`] into `x`'s storage.
+    pub(crate) fn solve_into(&self, b: &[f64], x: &mut Vec<f64>) {
+        assert_eq!(b.len(), self.n);
+        x.clear();
+        x.extend_from_slice(b);
+        with_width!(self.w, |w| solve_kernel(&self.band, x, w));
     }
 
     /// `log det A = Σ log d_i` (for the Laplace evidence the tests check
@@ -134,7 +188,7 @@ impl Factor {
     /// every entry it reads lies inside the band.
     pub(crate) fn inverse_band(&self) -> SymBanded {
         let mut s = SymBanded::zeros(self.n, self.w);
-        with_width(self.w, |w| {
+        with_width!(self.w, |w| {
             inverse_kernel(&self.band, &mut s.band, self.n, w)
         });
         s
@@ -144,18 +198,64 @@ impl Factor {
 // The kernels. Row `i` of a band holds `(i, j)`, `j ∈ [i − w, i]`, at
 // `i (w + 1) + (i − j)`: the diagonal first, then leftwards.
 
+/// Runs `body` for every row `i` of an `n`-row band of half-bandwidth `w`
+/// (`rev`: from the last), with `up = min(w, i)` and
+/// `down = min(w, n − 1 − i)` the rows it reaches above and below. The
+/// rows whose band is whole (all but the first and last `w`) run in a loop
+/// of their own with `up = down = w`, so that with a literal `w` (see
+/// `with_width!`) the body's inner loops there have a constant trip
+/// count and are unrolled; the arithmetic, and its order, is the same in
+/// every row. A macro, not a closure: a closure called from three loops
+/// is not inlined, and its loops would keep their runtime bounds.
+macro_rules! rows {
+    ($n:expr, $w:expr, |$i:ident, $up:ident, $down:ident| $body:block) => {{
+        let (n, w): (usize, usize) = ($n, $w);
+        let head = w.min(n);
+        let tail = n.saturating_sub(w).max(head);
+        for $i in 0..head {
+            let ($up, $down) = (w.min($i), w.min(n - 1 - $i));
+            $body
+        }
+        for $i in head..tail {
+            let ($up, $down) = (w, w);
+            $body
+        }
+        for $i in tail..n {
+            let ($up, $down) = (w.min($i), w.min(n - 1 - $i));
+            $body
+        }
+    }};
+    (rev $n:expr, $w:expr, |$i:ident, $up:ident, $down:ident| $body:block) => {{
+        let (n, w): (usize, usize) = ($n, $w);
+        let head = w.min(n);
+        let tail = n.saturating_sub(w).max(head);
+        for $i in (tail..n).rev() {
+            let ($up, $down) = (w.min($i), w.min(n - 1 - $i));
+            $body
+        }
+        for $i in (head..tail).rev() {
+            let ($up, $down) = (w, w);
+            $body
+        }
+        for $i in (0..head).rev() {
+            let ($up, $down) = (w.min($i), w.min(n - 1 - $i));
+            $body
+        }
+    }};
+}
+
 #[inline(always)]
 fn mul_kernel(band: &[f64], x: &[f64], y: &mut [f64], w: usize) {
     let stride = w + 1;
-    for i in 0..x.len() {
+    rows!(x.len(), w, |i, up, _down| {
         let row = &band[i * stride..(i + 1) * stride];
         let mut yi = row[0] * x[i];
-        for t in 1..=w.min(i) {
+        for t in 1..=up {
             yi += row[t] * x[i - t];
             y[i - t] += row[t] * x[i];
         }
         y[i] += yi;
-    }
+    });
 }
 
 /// `L D Lᵀ` in place; `false` at a pivot that is not positive.
@@ -168,10 +268,11 @@ fn factor_kernel(f: &mut [f64], n: usize, w: usize) -> bool {
         .max(f64::MIN_POSITIVE);
     // Row j's `L_jk d_k` at t = j − k, computed once for the w rows below.
     let mut ld = vec![0.0; stride];
-    for j in 0..n {
+    let ld = &mut ld[..stride];
+    rows!(n, w, |j, up, down| {
         // d_j = a_jj − Σ_k L_jk² d_k
         let mut d = f[j * stride];
-        for t in 1..=w.min(j) {
+        for t in 1..=up {
             let l = f[j * stride + t];
             let v = l * f[(j - t) * stride];
             ld[t] = v;
@@ -183,16 +284,16 @@ fn factor_kernel(f: &mut [f64], n: usize, w: usize) -> bool {
         f[j * stride] = d;
         // L_ij = (a_ij − Σ_k L_ik L_jk d_k) / d_j for i ∈ (j, j + w]: k runs
         // over [i − w, j), at offset i − k in row i and j − k in `ld`.
-        for a in 1..=w.min(n - 1 - j) {
+        for a in 1..=down {
             let i = j + a;
             let row = &mut f[i * stride..(i + 1) * stride];
             let mut s = row[a];
-            for t in 1..=(w - a).min(j) {
+            for t in 1..=(w - a).min(up) {
                 s -= row[a + t] * ld[t];
             }
             row[a] = s / d;
         }
-    }
+    });
     true
 }
 
@@ -201,24 +302,24 @@ fn solve_kernel(band: &[f64], x: &mut [f64], w: usize) {
     let stride = w + 1;
     let n = x.len();
     // L y = b, then D, then Lᵀ x = y.
-    for i in 0..n {
+    rows!(n, w, |i, up, _down| {
         let row = &band[i * stride..(i + 1) * stride];
         let mut v = x[i];
-        for t in 1..=w.min(i) {
+        for t in 1..=up {
             v -= row[t] * x[i - t];
         }
         x[i] = v;
-    }
+    });
     for i in 0..n {
         x[i] /= band[i * stride];
     }
-    for i in (0..n).rev() {
+    rows!(rev n, w, |i, _up, down| {
         let mut v = x[i];
-        for t in 1..=w.min(n - 1 - i) {
+        for t in 1..=down {
             v -= band[(i + t) * stride + t] * x[i + t];
         }
         x[i] = v;
-    }
+    });
 }
 
 #[inline(always)]
@@ -232,8 +333,7 @@ fn inverse_kernel(l: &[f64], s: &mut [f64], n: usize, w: usize) {
             s[j * stride + (j - k)]
         }
     };
-    for i in (0..n).rev() {
-        let below = w.min(n - 1 - i);
+    rows!(rev n, w, |i, _up, below| {
         // Off-diagonal entries (j > i) first, then the diagonal.
         for a in (0..=below).rev() {
             let j = i + a;
@@ -243,7 +343,7 @@ fn inverse_kernel(l: &[f64], s: &mut [f64], n: usize, w: usize) {
             }
             s[j * stride + a] = v;
         }
-    }
+    });
 }
 
 #[cfg(test)]

@@ -47,6 +47,42 @@ pub(crate) fn maximise(
     }
 }
 
+/// The maximiser of a smooth `f` known to lie near `start`, to a small
+/// fraction of `step`: `f` at `start` and `start ± step`; the three points
+/// moved by `step` towards the better end while an end is the best of them
+/// (at most `reach` moves); then the vertex of the parabola through them.
+/// Returns the better of the vertex and the best point evaluated. Where
+/// `start` is within a step of the top that is four evaluations, against a
+/// dozen for [`maximise`]'s scan and golden sections to the same tolerance:
+/// the refinement of a hyperparameter on a long track, where every
+/// evaluation is a fit of all its frames.
+pub(crate) fn refine(start: f64, step: f64, reach: usize, mut f: impl FnMut(f64) -> f64) -> f64 {
+    let mut x = [start - step, start, start + step];
+    let mut v = [f(x[0]), f(x[1]), f(x[2])];
+    for _ in 0..reach {
+        if v[0] > v[1] && v[0] >= v[2] {
+            x = [x[0] - step, x[0], x[1]];
+            v = [f(x[0]), v[0], v[1]];
+        } else if v[2] > v[1] {
+            x = [x[1], x[2], x[2] + step];
+            v = [v[1], v[2], f(x[2])];
+        } else {
+            break;
+        }
+    }
+    let best = (0..3).max_by(|&a, &b| v[a].total_cmp(&v[b])).unwrap_or(1);
+    // Through (−h, v0), (0, v1), (h, v2): the top at h (v0 − v2) / (2 c),
+    // c = v0 − 2 v1 + v2 < 0, inside the three points when v1 is the best.
+    let curvature = v[0] - 2.0 * v[1] + v[2];
+    if best == 1 && curvature < 0.0 {
+        let vertex = x[1] + 0.5 * step * (v[0] - v[2]) / curvature;
+        if vertex.is_finite() && f(vertex) > v[1] {
+            return vertex;
+        }
+    }
+    x[best]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -59,5 +95,29 @@ mod tests {
         assert!((x - 2.3).abs() < 2e-3, "{x}");
         // Increasing everywhere: the scan's best point, the upper end.
         assert_eq!(maximise(0.0, 1.0, 4, 1e-3, |x| x), 1.0);
+    }
+
+    #[test]
+    fn refine_walks_to_a_nearby_top_in_few_evaluations() {
+        let peak = |x: f64| -(x - 2.3_f64).powi(2) * (1.0 + 0.1 * x.abs());
+        for start in [2.2, 2.5, 1.4, 3.3] {
+            let mut calls = 0;
+            let x = refine(start, 0.25, 8, |x| {
+                calls += 1;
+                peak(x)
+            });
+            assert!((x - 2.3).abs() < 5e-3, "from {start}: {x}");
+            assert!(calls <= 4 + 4, "from {start}: {calls} evaluations");
+        }
+        // Out of reach: the farthest point it got to, never past it.
+        assert_eq!(refine(0.0, 0.25, 2, |x| x), 0.75);
+        // A failed evaluation (−∞) is never chosen.
+        let x = refine(
+            1.0,
+            0.5,
+            4,
+            |x| if x < 1.0 { f64::NEG_INFINITY } else { -x },
+        );
+        assert_eq!(x, 1.0);
     }
 }

@@ -156,7 +156,7 @@ fn fit(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], lambda: f64) -> Opt
     for (k, wk) in w.iter().enumerate() {
         a.add(k, k, *wk);
     }
-    let factor = a.factor()?;
+    let factor = a.into_factor()?;
     let wx: Vec<f64> = (0..n).map(|k| w[k] * x[k]).collect();
     let wy: Vec<f64> = (0..n).map(|k| w[k] * y[k]).collect();
     let fx = factor.solve(&wx);
@@ -178,27 +178,43 @@ fn fit(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], lambda: f64) -> Opt
 
 /// GCV's λ: a scan over decades from 10⁻⁶ to 10¹⁰, then golden-section
 /// refinement in log λ around the best of them; with `near` (the last
-/// pass's λ, or a long track's decimated copy's) only the two decades
-/// around it are searched: the robust passes change a few weights, not the
-/// motion, and the copy sees the same motion.
-fn best_lambda(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], near: Option<f64>) -> f64 {
-    let score =
-        |log_l: f64| fit(penalty, w, x, y, 10f64.powf(log_l)).map_or(f64::INFINITY, |f| f.gcv());
+/// pass's λ, or a long track's decimated copy's) a parabolic refinement
+/// from there, in quarter decades ([`search::refine`]): the robust passes
+/// change a few weights, not the motion, and the copy sees the same
+/// motion, so the top is close and four fits usually find it.
+fn best_lambda(
+    penalty: &SymBanded,
+    w: &[f64],
+    x: &[f64],
+    y: &[f64],
+    near: Option<f64>,
+) -> (f64, Option<Fit>) {
+    // The best fit seen, kept: the search ends on it more often than not,
+    // and a long track's fit is worth not making twice.
+    let mut kept: Option<(f64, f64, Fit)> = None;
+    let mut score = |log_l: f64| {
+        let Some(f) = fit(penalty, w, x, y, 10f64.powf(log_l)) else {
+            return f64::INFINITY;
+        };
+        let gcv = f.gcv();
+        if kept.as_ref().is_none_or(|(_, best, _)| gcv < *best) {
+            kept = Some((log_l, gcv, f));
+        }
+        gcv
+    };
     let best = match near {
         None => search::maximise(-6.0, 10.0, 16, 0.05, |x| -score(x)),
-        Some(l) => {
-            let c = l.log10();
-            search::maximise(c - 1.0, c + 1.0, 4, 0.05, |x| -score(x))
-        }
+        Some(l) => search::refine(l.log10(), 0.25, 8, |x| -score(x)),
     };
-    10f64.powf(best)
+    let fit = kept.filter(|(at, _, _)| *at == best).map(|(_, _, f)| f);
+    (10f64.powf(best), fit)
 }
 
 /// Longest track whose first GCV scan runs on every frame. A longer one
 /// is scanned on an evenly decimated copy of at most this many frames
 /// (the weight is per unit of time, so the copy's λ is the whole track's
-/// up to the little the sampling changes it), and only the two decades
-/// around that λ are searched on the whole track.
+/// up to the little the sampling changes it), and the whole track refines
+/// that λ by a parabolic search from it.
 pub const SCAN_FRAMES: usize = 600;
 
 /// The first pass's starting point for λ: `None` (scan every decade) on a
@@ -212,13 +228,7 @@ fn decimated_lambda(t: &[f64], x: &[f64], y: &[f64], unit: f64) -> Option<f64> {
     let pick = |v: &[f64]| -> Vec<f64> { v.iter().step_by(stride).copied().collect() };
     let (ts, xs, ys) = (pick(t), pick(x), pick(y));
     let w = vec![1.0; ts.len()];
-    Some(best_lambda(
-        &curvature_penalty(&ts, unit),
-        &w,
-        &xs,
-        &ys,
-        None,
-    ))
+    Some(best_lambda(&curvature_penalty(&ts, unit), &w, &xs, &ys, None).0)
 }
 
 /// Whether frame `k` is farther than `threshold` (scaled by the prediction's
@@ -294,14 +304,17 @@ pub fn smooth_tips(
     let mut outlier = vec![false; n];
     let mut lambda = 1.0;
     let mut robust_sigma = floor;
+    // The last fit, while the weights are still the ones it was made with.
+    let mut current: Option<Fit> = None;
     for pass in 0..6 {
         let near = if pass == 0 {
             decimated_lambda(t, x, y, unit)
         } else {
             Some(lambda)
         };
-        lambda = best_lambda(&penalty, &w, x, y, near);
-        let Some(f) = fit(&penalty, &w, x, y, lambda) else {
+        let (best, made) = best_lambda(&penalty, &w, x, y, near);
+        lambda = best;
+        let Some(f) = made.or_else(|| fit(&penalty, &w, x, y, lambda)) else {
             break;
         };
         // Standardised residual components of the frames in use.
@@ -325,6 +338,7 @@ pub fn smooth_tips(
             .collect();
         // Never drop so many frames that the rest cannot be smoothed.
         if flags.iter().filter(|o| !**o).count() < 4 || flags == outlier {
+            current = Some(f);
             break;
         }
         outlier = flags;
@@ -344,9 +358,13 @@ pub fn smooth_tips(
         if outlier[k] && !local_outlier(t, x, y, &kept, k, radius * sigma) {
             outlier[k] = false;
             w[k] = 1.0;
+            current = None;
         }
     }
-    let f = fit(&penalty, &w, x, y, lambda)?;
+    let f = match current {
+        Some(f) => f,
+        None => fit(&penalty, &w, x, y, lambda)?,
+    };
     let free = (f.used - f.trace).max(1.0);
     let classical = (f.rss / (2.0 * free)).sqrt();
     // The classical estimate is the efficient one; the robust one guards
@@ -401,9 +419,9 @@ pub(crate) mod tests {
         let unit = median_step(&t);
         let penalty = curvature_penalty(&t, unit);
         let w = vec![1.0; t.len()];
-        let everywhere = best_lambda(&penalty, &w, &x, &y, None);
+        let everywhere = best_lambda(&penalty, &w, &x, &y, None).0;
         let near = decimated_lambda(&t, &x, &y, unit).expect("a long track");
-        let refined = best_lambda(&penalty, &w, &x, &y, Some(near));
+        let refined = best_lambda(&penalty, &w, &x, &y, Some(near)).0;
         let gcv = |l: f64| fit(&penalty, &w, &x, &y, l).unwrap().gcv();
         assert!(
             gcv(refined) <= gcv(everywhere) * 1.001,

@@ -410,6 +410,14 @@ const START_ITERATIONS: u32 = 2;
 /// posterior, hence the σ² where it is used.)
 const NEGLIGIBLE_GAIN: f64 = 1e-3;
 
+/// Levenberg-Marquardt's first relative damping of the diagonal: next to
+/// none, so that a step from close to the MAP is the full Gauss-Newton
+/// step. (The customary `τ = 10⁻³` for a start far from it, Madsen,
+/// Nielsen & Tingleff 2004, §3.2, saved a few rejected steps from the
+/// straight profile but left the evidence's fixed point short of its
+/// maximum on the unit test's track, settled in the evidence's flat tail.)
+const START_DAMPING: f64 = 1e-9;
+
 /// Gauss-Newton iterations at most per fit.
 const MAX_ITERATIONS: u32 = 60;
 
@@ -482,7 +490,7 @@ impl ProfileFamily {
     /// into `jac`).
     pub fn tip_and_jacobian(&self, q: &[f64], jac: &mut [f64]) -> Point {
         let m = self.parameters();
-        let tip = self.walk(q, jac, |_, _| {});
+        let tip = self.walk(q, jac, |_, _, _| {});
         let (jx, jy) = jac[..2 * m].split_at_mut(m);
         for v in jx[1..].iter_mut().chain(&mut jy[1..]) {
             *v *= q[0];
@@ -493,57 +501,94 @@ impl ProfileFamily {
     /// The standard deviation of each joint's x and y (n + 1 joints) when
     /// `q` has covariance `cov` (m × m, row-major), to first order.
     fn joint_sds(&self, q: &[f64], cov: &[f64]) -> Vec<Point> {
-        let m = self.parameters();
-        let mut jac = vec![0.0; 2 * m];
+        match self.parameters() {
+            2 => self.joint_sds_with::<2>(q, cov),
+            3 => self.joint_sds_with::<3>(q, cov),
+            4 => self.joint_sds_with::<4>(q, cov),
+            5 => self.joint_sds_with::<5>(q, cov),
+            m => unreachable!("{m} parameters: at most {MAX_PROFILE_TERMS} profile terms"),
+        }
+    }
+
+    /// [`Self::joint_sds`] for `M` parameters known to the compiler (see
+    /// [`Self::walk_with`]).
+    fn joint_sds_with<const M: usize>(&self, q: &[f64], cov: &[f64]) -> Vec<Point> {
+        let mut c = [[0.0; M]; M];
+        for (a, row) in c.iter_mut().enumerate() {
+            row.copy_from_slice(&cov[a * M..(a + 1) * M]);
+        }
+        let mut jac = [0.0; 2 * (MAX_PROFILE_TERMS + 1)];
         let mut out = Vec::with_capacity(self.lengths.len() + 1);
         out.push(Point::zeros());
         // `row` as `walk` leaves it: the profile columns still without α.
         let variance = |row: &[f64]| {
-            let mut d = [0.0; MAX_PROFILE_TERMS + 1];
-            d[0] = row[0];
-            for (da, ra) in d[1..m].iter_mut().zip(&row[1..]) {
-                *da = q[0] * ra;
+            let mut d = [row[0]; M];
+            for a in 1..M {
+                d[a] = q[0] * row[a];
             }
             let mut v = 0.0;
-            for a in 0..m {
-                for b in 0..m {
-                    v += d[a] * cov[a * m + b] * d[b];
+            for a in 0..M {
+                for b in 0..M {
+                    v += d[a] * c[a][b] * d[b];
                 }
             }
             v.max(0.0).sqrt()
         };
-        self.walk(q, &mut jac, |_, j| {
-            out.push(Point::new(variance(&j[..m]), variance(&j[m..])));
+        self.walk_with::<M>(q, &mut jac, |_, jx, jy| {
+            out.push(Point::new(variance(jx), variance(jy)));
         });
         out
     }
 
-    /// Walks the chain from the clamp, calling `each(joint, J)` after every
-    /// link; returns the tip, whose `J` is left in `jac`. `J` is
-    /// `∂joint/∂q` with the profile columns' common factor α left out
+    /// Walks the chain from the clamp, calling `each(joint, Jx, Jy)` after
+    /// every link (`J` the joint's Jacobian, x and y rows); returns the tip,
+    /// whose `J` is left in `jac` (row-major). `J` is `∂joint/∂q` with the
+    /// profile columns' common factor α left out
     /// (`∂joint/∂b_j = α Σ_i l_i (−sin θ_i, cos θ_i) Φ_ij`), so that the
     /// tip's Jacobian, which most walks are for, pays for it once.
     #[inline]
-    fn walk(&self, q: &[f64], jac: &mut [f64], mut each: impl FnMut(Point, &[f64])) -> Point {
-        let m = self.parameters();
-        let jac = &mut jac[..2 * m];
-        jac.fill(0.0);
+    fn walk(&self, q: &[f64], jac: &mut [f64], each: impl FnMut(Point, &[f64], &[f64])) -> Point {
+        match self.parameters() {
+            2 => self.walk_with::<2>(q, jac, each),
+            3 => self.walk_with::<3>(q, jac, each),
+            4 => self.walk_with::<4>(q, jac, each),
+            5 => self.walk_with::<5>(q, jac, each),
+            m => unreachable!("{m} parameters: at most {MAX_PROFILE_TERMS} profile terms"),
+        }
+    }
+
+    /// [`Self::walk`] with the number of parameters `M` known to the
+    /// compiler: the loops over the parameters unrolled and the Jacobian in
+    /// registers, which halves the instructions of a walk (most of the
+    /// fit's time is walks). The sums are taken in the same order as
+    /// [`Self::shape_factor`]'s.
+    #[inline(always)]
+    fn walk_with<const M: usize>(
+        &self,
+        q: &[f64],
+        jac: &mut [f64],
+        mut each: impl FnMut(Point, &[f64], &[f64]),
+    ) -> Point {
+        let q: &[f64; M] = q[..M].try_into().expect("M parameters");
+        let (mut jx, mut jy) = ([0.0; M], [0.0; M]);
         let mut p = Point::zeros();
         let mut heading = Heading::neutral();
-        for (l, g) in self.lengths.iter().zip(self.integrals.chunks_exact(m)) {
-            let f = self.shape_factor(g, q);
+        for (l, g) in self.lengths.iter().zip(self.integrals.chunks_exact(M)) {
+            let g: &[f64; M] = g.try_into().expect("M integrals per link");
+            let f = (1..M).fold(g[0], |f, j| f + q[j] * g[j]);
             let (s, c) = heading.to(NEUTRAL_ANGLE + q[0] * f);
             p += *l * Point::new(c, s);
             let (dx, dy) = (-l * s, l * c);
-            let (jx, jy) = jac.split_at_mut(m);
             jx[0] += dx * f;
             jy[0] += dy * f;
-            for ((x, y), gj) in jx[1..].iter_mut().zip(&mut jy[1..]).zip(&g[1..]) {
-                *x += dx * gj;
-                *y += dy * gj;
+            for j in 1..M {
+                jx[j] += dx * g[j];
+                jy[j] += dy * g[j];
             }
-            each(p, jac);
+            each(p, &jx, &jy);
         }
+        jac[..M].copy_from_slice(&jx);
+        jac[M..2 * M].copy_from_slice(&jy);
         p
     }
 }
@@ -625,12 +670,58 @@ struct Problem<'a> {
 
 /// The data term linearised at an iterate, for `σ = 1`.
 struct Linear {
-    /// `JᵀWJ`, banded over all parameters.
-    data: SymBanded,
+    /// `JᵀWJ`: frames share no data, so it is one `m × m` block per frame,
+    /// each block's lower triangle row by row (under a third of the band
+    /// it is added into: on a long track, hundreds of kilobytes per
+    /// linearisation instead of megabytes).
+    blocks: Vec<f64>,
     /// Gradient of the data term.
     grad: Vec<f64>,
     /// Data term value `½ Σ w ‖r‖²`.
     misfit: f64,
+}
+
+/// Where [`Problem::converge`] ended.
+struct Converged {
+    /// Gauss-Newton steps taken.
+    iterations: u32,
+    /// The data term linearised at the final iterate.
+    lin: Linear,
+    /// The prior precision it converged under.
+    prior: SymBanded,
+    /// The damping it ended with, and its buffers, for steps that follow.
+    descent: Descent,
+}
+
+/// What a run of Gauss-Newton steps carries from one step to the next:
+/// the Levenberg-Marquardt damping, and the buffers a step works in. On a
+/// long track the buffers are hundreds of kilobytes to megabytes each, and
+/// fresh ones cost more in page faults than the arithmetic done in them.
+#[derive(Default)]
+struct Descent {
+    /// Relative damping of the normal matrix's diagonal.
+    damping: f64,
+    /// Storage for the damped normal matrix and its factor.
+    normal: Option<SymBanded>,
+    /// Storage for the data term at a trial point.
+    trial: Option<Linear>,
+    /// The objective's gradient at the current point.
+    grad: Vec<f64>,
+    /// The step.
+    step: Vec<f64>,
+    /// The trial point.
+    point: Vec<f64>,
+    /// The prior precision times the trial point.
+    product: Vec<f64>,
+}
+
+impl Descent {
+    fn new(damping: f64) -> Self {
+        Self {
+            damping,
+            ..Self::default()
+        }
+    }
 }
 
 impl<'a> Problem<'a> {
@@ -656,13 +747,65 @@ impl<'a> Problem<'a> {
         self.w.iter().sum()
     }
 
+    /// A zero data term of this problem's size.
+    fn linear(&self) -> Linear {
+        let m = self.m();
+        Linear {
+            blocks: vec![0.0; self.frames() * m * (m + 1) / 2],
+            grad: vec![0.0; self.frames() * m],
+            misfit: 0.0,
+        }
+    }
+
+    /// The normal matrix `JᵀWJ + P` of the data term `lin` and the prior
+    /// precision `prior`, into `out` (of the prior's size).
+    fn normal_into(&self, lin: &Linear, prior: &SymBanded, out: &mut SymBanded) {
+        out.assign(prior);
+        self.add_data(lin, out);
+    }
+
+    /// [`Self::normal_into`], into a new matrix.
+    fn normal(&self, lin: &Linear, prior: &SymBanded) -> SymBanded {
+        let mut out = prior.clone();
+        self.add_data(lin, &mut out);
+        out
+    }
+
+    /// Adds the data term's blocks to `h`.
+    fn add_data(&self, lin: &Linear, h: &mut SymBanded) {
+        let m = self.m();
+        let mut entries = lin.blocks.iter();
+        for k in 0..self.frames() {
+            for a in 0..m {
+                for b in 0..=a {
+                    if let Some(v) = entries.next() {
+                        h.add(k * m + a, k * m + b, *v);
+                    }
+                }
+            }
+        }
+    }
+
     fn linearise(&self, u: &[f64]) -> Linear {
+        let mut lin = self.linear();
+        self.linearise_into(u, &mut lin);
+        lin
+    }
+
+    /// The data term at `u`, into `lin`'s storage.
+    fn linearise_into(&self, u: &[f64], lin: &mut Linear) {
         let m = self.m();
         let n = self.frames();
-        let mut data = SymBanded::zeros(n * m, 2 * m);
-        let mut grad = vec![0.0; n * m];
-        let mut misfit = 0.0;
-        let mut jac = vec![0.0; 2 * m];
+        let Linear {
+            blocks,
+            grad,
+            misfit,
+        } = lin;
+        blocks.fill(0.0);
+        grad.fill(0.0);
+        *misfit = 0.0;
+        let per_frame = m * (m + 1) / 2;
+        let mut jac = [0.0; 2 * (MAX_PROFILE_TERMS + 1)];
         for k in 0..n {
             let wk = self.w[k];
             if wk == 0.0 {
@@ -671,19 +814,17 @@ impl<'a> Problem<'a> {
             let q = &u[k * m..(k + 1) * m];
             let tip = self.family.tip_and_jacobian(q, &mut jac);
             let r = self.z[k] - tip;
-            misfit += 0.5 * wk * r.norm_squared();
+            *misfit += 0.5 * wk * r.norm_squared();
+            let mut block = blocks[k * per_frame..(k + 1) * per_frame].iter_mut();
             for a in 0..m {
                 grad[k * m + a] -= wk * (jac[a] * r.x + jac[m + a] * r.y);
                 for b in 0..=a {
-                    data.add(
-                        k * m + a,
-                        k * m + b,
-                        wk * (jac[a] * jac[b] + jac[m + a] * jac[m + b]),
-                    );
+                    if let Some(e) = block.next() {
+                        *e = wk * (jac[a] * jac[b] + jac[m + a] * jac[m + b]);
+                    }
                 }
             }
         }
-        Linear { data, grad, misfit }
     }
 
     /// Component `c`'s prior precision over the frames.
@@ -724,30 +865,39 @@ impl<'a> Problem<'a> {
     }
 
     /// Gauss-Newton (Levenberg-Marquardt damped) to convergence at fixed
-    /// hyperparameters, at most `max_iterations` steps: the steps taken
-    /// and the data term linearised at the final `u` (what the weights'
-    /// update and the covariance start from); `Err` when `stop` says so.
+    /// hyperparameters, at most `max_iterations` steps: where it ended
+    /// (what the weights' update and the covariance start from); `Err`
+    /// when `stop` says so.
     fn converge(
         &self,
         u: &mut [f64],
         s: Smoothing,
         max_iterations: u32,
         mut stop: impl FnMut() -> ControlFlow<()>,
-    ) -> Result<(u32, Linear), ()> {
+    ) -> Result<Converged, ()> {
         let prior = self.prior(s);
-        let mut damping = 1e-9;
+        let mut descent = Descent::new(START_DAMPING);
         let negligible = NEGLIGIBLE_GAIN * s.sigma_mm * s.sigma_mm;
         let mut lin = self.linearise(u);
+        let mut iterations = max_iterations;
         for it in 0..max_iterations {
             if stop().is_break() {
                 return Err(());
             }
-            match self.step(u, &mut lin, &prior, &mut damping, negligible) {
+            match self.step(u, &mut lin, &prior, &mut descent, negligible) {
                 Some(predicted) if predicted > negligible => {}
-                _ => return Ok((it + 1, lin)),
+                _ => {
+                    iterations = it + 1;
+                    break;
+                }
             }
         }
-        Ok((max_iterations, lin))
+        Ok(Converged {
+            iterations,
+            lin,
+            prior,
+            descent,
+        })
     }
 
     /// One damped Gauss-Newton step from `u`, linearised there as `lin`:
@@ -768,38 +918,56 @@ impl<'a> Problem<'a> {
         u: &mut [f64],
         lin: &mut Linear,
         prior: &SymBanded,
-        damping: &mut f64,
+        descent: &mut Descent,
         negligible: f64,
     ) -> Option<f64> {
-        let pu = prior.mul(u);
-        let phi = lin.misfit + 0.5 * dot(u, &pu);
-        let grad: Vec<f64> = lin.grad.iter().zip(&pu).map(|(a, b)| a + b).collect();
-        let mut h = lin.data.clone();
-        h.add_scaled(prior, 1.0);
+        let d = descent;
+        // The objective and its gradient at `u`: `P u` first, in `grad`.
+        prior.mul_into(u, &mut d.grad);
+        let phi = lin.misfit + 0.5 * dot(u, &d.grad);
+        for (g, l) in d.grad.iter_mut().zip(&lin.grad) {
+            *g += l;
+        }
         loop {
-            let mut damped = h.clone();
+            let mut damped = d
+                .normal
+                .take()
+                .unwrap_or_else(|| SymBanded::zeros(prior.dim(), 2 * self.m()));
+            self.normal_into(lin, prior, &mut damped);
             for i in 0..damped.dim() {
-                let d = damped.get(i, i);
-                damped.add(i, i, *damping * d.max(1e-300));
+                let v = damped.get(i, i);
+                damped.add(i, i, d.damping * v.max(1e-300));
             }
             if let Some(f) = damped.into_factor() {
-                let step: Vec<f64> = f.solve(&grad).iter().map(|v| -v).collect();
-                let small = step.iter().fold(0.0_f64, |a, b| a.max(b.abs())) < 1e-12;
-                let predicted = if small { 0.0 } else { -0.5 * dot(&grad, &step) };
+                f.solve_into(&d.grad, &mut d.step);
+                for v in &mut d.step {
+                    *v = -*v;
+                }
+                d.normal = Some(f.into_storage());
+                let small = d.step.iter().fold(0.0_f64, |a, b| a.max(b.abs())) < 1e-12;
+                let predicted = if small {
+                    0.0
+                } else {
+                    -0.5 * dot(&d.grad, &d.step)
+                };
                 if predicted <= negligible {
                     return Some(0.0);
                 }
-                let trial: Vec<f64> = u.iter().zip(&step).map(|(a, b)| a + b).collect();
-                let at_trial = self.linearise(&trial);
-                if at_trial.misfit + 0.5 * dot(&trial, &prior.mul(&trial)) <= phi {
-                    u.copy_from_slice(&trial);
-                    *lin = at_trial;
-                    *damping = (*damping * 0.1).max(1e-12);
+                d.point.clear();
+                d.point.extend(u.iter().zip(&d.step).map(|(a, b)| a + b));
+                let mut at_trial = d.trial.take().unwrap_or_else(|| self.linear());
+                self.linearise_into(&d.point, &mut at_trial);
+                prior.mul_into(&d.point, &mut d.product);
+                if at_trial.misfit + 0.5 * dot(&d.point, &d.product) <= phi {
+                    u.copy_from_slice(&d.point);
+                    d.trial = Some(std::mem::replace(lin, at_trial));
+                    d.damping = (d.damping * 0.1).max(1e-12);
                     return Some(predicted);
                 }
+                d.trial = Some(at_trial);
             }
-            *damping *= 10.0;
-            if *damping > 1e12 {
+            d.damping *= 10.0;
+            if d.damping > 1e12 {
                 return None;
             }
         }
@@ -812,9 +980,7 @@ impl<'a> Problem<'a> {
         let prior = self.prior(s);
         let pu = prior.mul(u);
         let grad: Vec<f64> = lin.grad.iter().zip(&pu).map(|(a, b)| a + b).collect();
-        let mut h = lin.data.clone();
-        h.add_scaled(&prior, 1.0);
-        let Some(f) = h.factor() else {
+        let Some(f) = self.normal(lin, &prior).into_factor() else {
             return f64::NEG_INFINITY;
         };
         let step = f.solve(&grad);
@@ -855,10 +1021,8 @@ impl<'a> Problem<'a> {
         let m = self.m();
         let n = self.frames();
         let prior = self.prior(s);
-        let mut h = lin.data.clone();
-        h.add_scaled(&prior, 1.0);
         // H (at σ = 1 scaling) and its inverse band: H_true⁻¹ = σ² H⁻¹.
-        let inverse = h.into_factor()?.inverse_band();
+        let inverse = self.normal(lin, &prior).into_factor()?.inverse_band();
         let var = s.sigma_mm * s.sigma_mm;
         // tr(H_true⁻¹ λ Q) for structure `q` on component `c`.
         let trace_h = |c: usize, q: &SymBanded, lambda: f64| {
@@ -959,12 +1123,18 @@ impl<'a> Problem<'a> {
         // Towards the MAP of the starting weights: the weights' first update
         // must see shapes fitted to the data, not the start's straight
         // profile (which every profile prior would explain perfectly).
-        let Ok((mut iterations, mut lin)) =
-            self.converge(u, s, START_ITERATIONS, || ControlFlow::Continue(()))
+        // The rounds' steps go on from the damping these steps ended with: a
+        // start far from the MAP has raised it, and starting again from the
+        // least damping would walk the track once per factor of ten back up.
+        let Ok(Converged {
+            mut iterations,
+            mut lin,
+            mut descent,
+            ..
+        }) = self.converge(u, s, START_ITERATIONS, || ControlFlow::Continue(()))
         else {
             return (s, 0, false); // never: nothing here stops it
         };
-        let mut damping = 1e-9;
         // The fixed point converges geometrically, slowly where a weight is
         // large; each weight's steps in log space are extrapolated to the
         // limit of their geometric series when two in a row shrink the
@@ -1005,7 +1175,7 @@ impl<'a> Problem<'a> {
             }
             s = next;
             let negligible = NEGLIGIBLE_GAIN * s.sigma_mm * s.sigma_mm;
-            let moved = self.step(u, &mut lin, &self.prior(s), &mut damping, negligible);
+            let moved = self.step(u, &mut lin, &self.prior(s), &mut descent, negligible);
             iterations += 1;
             if round > 0 && settled && moved.is_none_or(|p| p <= negligible) {
                 return (s, iterations, true);
@@ -1014,14 +1184,13 @@ impl<'a> Problem<'a> {
         (s, iterations, false)
     }
 
-    /// The Gauss-Newton matrix of the data term `lin` (for `σ`), factored.
-    fn hessian_factor(&self, lin: Linear, s: Smoothing) -> Option<Factor> {
-        let mut h = lin.data;
-        h.add_scaled(&self.prior(s), 1.0);
-        let var = s.sigma_mm * s.sigma_mm;
-        let mut scaled = SymBanded::zeros(h.dim(), 2 * self.m());
-        scaled.add_scaled(&h, 1.0 / var);
-        scaled.factor()
+    /// The Gauss-Newton matrix (for `σ`) where `at` ended, factored in the
+    /// prior's storage.
+    fn hessian_factor(&self, at: Converged, s: Smoothing) -> Option<Factor> {
+        let mut h = at.prior;
+        self.add_data(&at.lin, &mut h);
+        h.scale(1.0 / (s.sigma_mm * s.sigma_mm));
+        h.into_factor()
     }
 }
 
@@ -1122,6 +1291,7 @@ pub fn fit_track(
         &sub
     } else {
         // The decimated solution, interpolated, starts the full fit.
+        let mut jac = vec![0.0; 2 * m];
         for k in 0..n {
             let i = (k / stride).min(pick.len() - 1);
             let j = (i + 1).min(pick.len() - 1);
@@ -1133,38 +1303,35 @@ pub fn fit_track(
             for c in 0..m {
                 u[k * m + c] = us[i * m + c] * (1.0 - f) + us[j * m + c] * f;
             }
-            // The amplitude refined for that profile by a few Gauss-Newton
-            // steps on the frame's smoothed tip alone.
+            // The amplitude moved onto the frame's smoothed tip by one
+            // Gauss-Newton step for that profile: the tip is so nearly linear
+            // in it that more steps change nothing the full fit would not
+            // (on 9,000 frames, four steps instead of one moved no angle by
+            // more than 1e-10 rad and saved no full-track step, at three
+            // walks a frame).
             let q = &mut u[k * m..(k + 1) * m];
-            let mut jac = vec![0.0; 2 * m];
-            for _ in 0..4 {
-                let r = tips.smoothed[k] - family.tip_and_jacobian(q, &mut jac);
-                let (gx, gy) = (jac[0], jac[m]);
-                let norm = gx * gx + gy * gy;
-                if norm <= 1e-300 {
-                    break;
-                }
-                let step = (gx * r.x + gy * r.y) / norm;
-                q[0] += step;
-                // A start, not the answer: a microradian is close enough.
-                if step.abs() < 1e-6 {
-                    break;
-                }
+            let r = tips.smoothed[k] - family.tip_and_jacobian(q, &mut jac);
+            let (gx, gy) = (jac[0], jac[m]);
+            let norm = gx * gx + gy * gy;
+            if norm > 1e-300 {
+                q[0] += (gx * r.x + gy * r.y) / norm;
             }
         }
         problem = Problem::new(&family, &times, z.to_vec(), weights);
         &problem
     };
-    let (used, lin) = problem
+    let converged = problem
         .converge(&mut u, s, MAX_ITERATIONS, || progress(pass))
         .ok()?;
-    iterations += used;
+    iterations += converged.iterations;
     pass += 1;
     if progress(pass).is_break() {
         return None;
     }
 
-    let inverse = problem.hessian_factor(lin, s).map(|f| f.inverse_band());
+    let inverse = problem
+        .hessian_factor(converged, s)
+        .map(|f| f.inverse_band());
     // Posterior covariance blocks.
     let covariance = |k: usize| -> Vec<f64> {
         (0..m * m)
@@ -1303,9 +1470,10 @@ mod tests {
         };
         let (s, _, settled) = problem.fit_hyper(&mut u, start, 1e-3, 500);
         assert!(settled, "{s:?}");
-        let (_, lin) = problem
+        let lin = problem
             .converge(&mut u, s, MAX_ITERATIONS, || ControlFlow::Continue(()))
-            .unwrap();
+            .unwrap()
+            .lin;
         let best = problem.log_evidence(&lin, &u, s);
         let fields: [fn(&mut Smoothing) -> &mut f64; 4] = [
             |s| &mut s.amplitude,
