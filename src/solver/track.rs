@@ -1010,19 +1010,20 @@ impl<'a> Problem<'a> {
     /// `sigma_floor²`. Its fixed point is where the Laplace evidence is
     /// stationary in every weight (the derivative of `log_evidence` is
     /// zero), so no grid over λ is needed: one banded factorisation and the
-    /// band of its inverse per step.
+    /// band of its inverse per step. `prior` is `s`'s prior precision (the
+    /// caller has it from the step before).
     fn evidence_step(
         &self,
         lin: &Linear,
         u: &[f64],
         s: Smoothing,
+        prior: &SymBanded,
         sigma_floor: f64,
     ) -> Option<Smoothing> {
         let m = self.m();
         let n = self.frames();
-        let prior = self.prior(s);
         // H (at σ = 1 scaling) and its inverse band: H_true⁻¹ = σ² H⁻¹.
-        let inverse = self.normal(lin, &prior).into_factor()?.inverse_band();
+        let inverse = self.normal(lin, prior).into_factor()?.inverse_band();
         let var = s.sigma_mm * s.sigma_mm;
         // tr(H_true⁻¹ λ Q) for structure `q` on component `c`.
         let trace_h = |c: usize, q: &SymBanded, lambda: f64| {
@@ -1129,8 +1130,8 @@ impl<'a> Problem<'a> {
         let Ok(Converged {
             mut iterations,
             mut lin,
+            mut prior,
             mut descent,
-            ..
         }) = self.converge(u, s, START_ITERATIONS, || ControlFlow::Continue(()))
         else {
             return (s, 0, false); // never: nothing here stops it
@@ -1143,7 +1144,7 @@ impl<'a> Problem<'a> {
         // One linearisation a round serves the weights' update and then
         // one Gauss-Newton step: shapes and weights converge together.
         for round in 0..rounds {
-            let Some(mut next) = self.evidence_step(&lin, u, s, sigma_floor) else {
+            let Some(mut next) = self.evidence_step(&lin, u, s, &prior, sigma_floor) else {
                 return (s, iterations, false);
             };
             let steps = [
@@ -1174,8 +1175,9 @@ impl<'a> Problem<'a> {
                 previous = Some(steps);
             }
             s = next;
+            prior = self.prior(s);
             let negligible = NEGLIGIBLE_GAIN * s.sigma_mm * s.sigma_mm;
-            let moved = self.step(u, &mut lin, &self.prior(s), &mut descent, negligible);
+            let moved = self.step(u, &mut lin, &prior, &mut descent, negligible);
             iterations += 1;
             if round > 0 && settled && moved.is_none_or(|p| p <= negligible) {
                 return (s, iterations, true);
