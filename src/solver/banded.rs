@@ -35,27 +35,14 @@ pub(crate) struct Factor {
 /// closure would be compiled once, with `w` a runtime argument.
 macro_rules! with_width {
     ($width:expr, |$w:ident| $kernel:expr) => {
+        with_width!(@literals $width, $w, $kernel, 2, 4, 6, 8, 10)
+    };
+    (@literals $width:expr, $w:ident, $kernel:expr, $($literal:literal),*) => {
         match $width {
-            2 => {
-                let $w = 2;
+            $($literal => {
+                let $w = $literal;
                 $kernel
-            }
-            4 => {
-                let $w = 4;
-                $kernel
-            }
-            6 => {
-                let $w = 6;
-                $kernel
-            }
-            8 => {
-                let $w = 8;
-                $kernel
-            }
-            10 => {
-                let $w = 10;
-                $kernel
-            }
+            })*
             $w => $kernel,
         }
     };
@@ -212,33 +199,29 @@ macro_rules! rows {
         let (n, w): (usize, usize) = ($n, $w);
         let head = w.min(n);
         let tail = n.saturating_sub(w).max(head);
-        for $i in 0..head {
-            let ($up, $down) = (w.min($i), w.min(n - 1 - $i));
-            $body
-        }
-        for $i in head..tail {
-            let ($up, $down) = (w, w);
-            $body
-        }
-        for $i in tail..n {
-            let ($up, $down) = (w.min($i), w.min(n - 1 - $i));
-            $body
-        }
+        let (edge, whole, other) = (0..head, head..tail, tail..n);
+        rows!(@loops n, w, [edge, whole, other], |$i, $up, $down| $body)
     }};
     (rev $n:expr, $w:expr, |$i:ident, $up:ident, $down:ident| $body:block) => {{
         let (n, w): (usize, usize) = ($n, $w);
         let head = w.min(n);
         let tail = n.saturating_sub(w).max(head);
-        for $i in (tail..n).rev() {
-            let ($up, $down) = (w.min($i), w.min(n - 1 - $i));
+        let (edge, whole, other) = ((tail..n).rev(), (head..tail).rev(), (0..head).rev());
+        rows!(@loops n, w, [edge, whole, other], |$i, $up, $down| $body)
+    }};
+    // The edge rows, the whole-band rows, the edge rows on the other side.
+    (@loops $n:ident, $w:ident, [$edge:expr, $whole:expr, $other:expr],
+        |$i:ident, $up:ident, $down:ident| $body:block) => {{
+        for $i in $edge {
+            let ($up, $down) = ($w.min($i), $w.min($n - 1 - $i));
             $body
         }
-        for $i in (head..tail).rev() {
-            let ($up, $down) = (w, w);
+        for $i in $whole {
+            let ($up, $down) = ($w, $w);
             $body
         }
-        for $i in (0..head).rev() {
-            let ($up, $down) = (w.min($i), w.min(n - 1 - $i));
+        for $i in $other {
+            let ($up, $down) = ($w.min($i), $w.min($n - 1 - $i));
             $body
         }
     }};

@@ -490,7 +490,13 @@ impl ProfileFamily {
     /// into `jac`).
     pub fn tip_and_jacobian(&self, q: &[f64], jac: &mut [f64]) -> Point {
         let m = self.parameters();
-        let tip = self.walk(q, jac, |_, _, _| {});
+        let tip = match m {
+            2 => self.walk_with::<2>(q, jac, |_, _, _| {}),
+            3 => self.walk_with::<3>(q, jac, |_, _, _| {}),
+            4 => self.walk_with::<4>(q, jac, |_, _, _| {}),
+            5 => self.walk_with::<5>(q, jac, |_, _, _| {}),
+            m => unreachable!("{m} parameters: at most {MAX_PROFILE_TERMS} profile terms"),
+        };
         let (jx, jy) = jac[..2 * m].split_at_mut(m);
         for v in jx[1..].iter_mut().chain(&mut jy[1..]) {
             *v *= q[0];
@@ -510,7 +516,7 @@ impl ProfileFamily {
         }
     }
 
-    /// [`Self::joint_sds`] for `M` parameters known to the compiler (see
+    /// [`Self::joint_sds`] for `M` parameters known to the compiler (as
     /// [`Self::walk_with`]).
     fn joint_sds_with<const M: usize>(&self, q: &[f64], cov: &[f64]) -> Vec<Point> {
         let mut c = [[0.0; M]; M];
@@ -520,7 +526,7 @@ impl ProfileFamily {
         let mut jac = [0.0; 2 * (MAX_PROFILE_TERMS + 1)];
         let mut out = Vec::with_capacity(self.lengths.len() + 1);
         out.push(Point::zeros());
-        // `row` as `walk` leaves it: the profile columns still without α.
+        // `row` as the walk leaves it: the profile columns still without α.
         let variance = |row: &[f64]| {
             let mut d = [row[0]; M];
             for a in 1..M {
@@ -546,22 +552,12 @@ impl ProfileFamily {
     /// profile columns' common factor α left out
     /// (`∂joint/∂b_j = α Σ_i l_i (−sin θ_i, cos θ_i) Φ_ij`), so that the
     /// tip's Jacobian, which most walks are for, pays for it once.
-    #[inline]
-    fn walk(&self, q: &[f64], jac: &mut [f64], each: impl FnMut(Point, &[f64], &[f64])) -> Point {
-        match self.parameters() {
-            2 => self.walk_with::<2>(q, jac, each),
-            3 => self.walk_with::<3>(q, jac, each),
-            4 => self.walk_with::<4>(q, jac, each),
-            5 => self.walk_with::<5>(q, jac, each),
-            m => unreachable!("{m} parameters: at most {MAX_PROFILE_TERMS} profile terms"),
-        }
-    }
-
-    /// [`Self::walk`] with the number of parameters `M` known to the
-    /// compiler: the loops over the parameters unrolled and the Jacobian in
-    /// registers, which halves the instructions of a walk (most of the
-    /// fit's time is walks). The sums are taken in the same order as
-    /// [`Self::shape_factor`]'s.
+    ///
+    /// The number of parameters `M` is known to the compiler (callers
+    /// match `parameters()` to a literal): the loops over the parameters
+    /// are unrolled and the Jacobian kept in registers, which halves the
+    /// instructions of a walk (most of the fit's time is walks). The sums
+    /// are taken in the same order as [`Self::shape_factor`]'s.
     #[inline(always)]
     fn walk_with<const M: usize>(
         &self,
