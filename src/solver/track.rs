@@ -410,13 +410,19 @@ const START_ITERATIONS: u32 = 2;
 /// posterior, hence the σ² where it is used.)
 const NEGLIGIBLE_GAIN: f64 = 1e-3;
 
-/// Levenberg-Marquardt's first relative damping of the diagonal: next to
-/// none, so that a step from close to the MAP is the full Gauss-Newton
-/// step. (The customary `τ = 10⁻³` for a start far from it, Madsen,
-/// Nielsen & Tingleff 2004, §3.2, saved a few rejected steps from the
-/// straight profile but left the evidence's fixed point short of its
-/// maximum on the unit test's track, settled in the evidence's flat tail.)
-const START_DAMPING: f64 = 1e-9;
+/// Levenberg-Marquardt's first relative damping of the diagonal from a
+/// start close to the MAP (the decimated fit interpolated): next to none,
+/// so that the first step is the full Gauss-Newton step.
+const NEAR_DAMPING: f64 = 1e-9;
+
+/// Levenberg-Marquardt's first relative damping from a start far from the
+/// MAP (the straight profile): the customary `τ = 10⁻³` (Madsen, Nielsen &
+/// Tingleff 2004, §3.2). From [`NEAR_DAMPING`] the first steps there were
+/// rejected five or six times over while the damping climbed, each a walk
+/// of the track. (With the rounds' old extrapolation, which left a
+/// marching weight alone, this start had let the fixed point settle in
+/// the evidence's flat tail, short of its maximum: the unit test below.)
+const FAR_DAMPING: f64 = 1e-3;
 
 /// Gauss-Newton iterations at most per fit.
 const MAX_ITERATIONS: u32 = 60;
@@ -868,11 +874,12 @@ impl<'a> Problem<'a> {
         &self,
         u: &mut [f64],
         s: Smoothing,
+        damping: f64,
         max_iterations: u32,
         mut stop: impl FnMut() -> ControlFlow<()>,
     ) -> Result<Converged, ()> {
         let prior = self.prior(s);
-        let mut descent = Descent::new(START_DAMPING);
+        let mut descent = Descent::new(damping);
         let negligible = NEGLIGIBLE_GAIN * s.sigma_mm * s.sigma_mm;
         let mut lin = self.linearise(u);
         let mut iterations = max_iterations;
@@ -1128,14 +1135,19 @@ impl<'a> Problem<'a> {
             mut lin,
             mut prior,
             mut descent,
-        }) = self.converge(u, s, START_ITERATIONS, || ControlFlow::Continue(()))
+        }) = self.converge(u, s, FAR_DAMPING, START_ITERATIONS, || {
+            ControlFlow::Continue(())
+        })
         else {
             return (s, 0, false); // never: nothing here stops it
         };
         // The fixed point converges geometrically, slowly where a weight is
         // large; each weight's steps in log space are extrapolated to the
-        // limit of their geometric series when two in a row shrink the
-        // same way (Aitken's Δ²).
+        // limit of their geometric series when two in a row go the same way
+        // (Aitken's Δ²). Steps that do not shrink, a weight marching through
+        // the evidence's flat tail towards its limit, are extrapolated as if
+        // they shrank by 0.95 a step: at most e⁵ at once, which the next
+        // round's fixed point corrects if it overshot.
         let mut previous: Option<[f64; 4]> = None;
         // One linearisation a round serves the weights' update and then
         // one Gauss-Newton step: shapes and weights converge together.
@@ -1159,7 +1171,8 @@ impl<'a> Problem<'a> {
                 ];
                 for ((value, d), b) in fields.into_iter().zip(steps).zip(before) {
                     let ratio = d / b;
-                    if ratio > 0.0 && ratio < 0.95 {
+                    if ratio > 0.0 {
+                        let ratio = ratio.min(0.95);
                         *value *= (d * ratio / (1.0 - ratio)).clamp(-5.0, 5.0).exp();
                     }
                 }
@@ -1319,7 +1332,7 @@ pub fn fit_track(
         &problem
     };
     let converged = problem
-        .converge(&mut u, s, MAX_ITERATIONS, || progress(pass))
+        .converge(&mut u, s, NEAR_DAMPING, MAX_ITERATIONS, || progress(pass))
         .ok()?;
     iterations += converged.iterations;
     pass += 1;
@@ -1469,7 +1482,9 @@ mod tests {
         let (s, _, settled) = problem.fit_hyper(&mut u, start, 1e-3, 500);
         assert!(settled, "{s:?}");
         let lin = problem
-            .converge(&mut u, s, MAX_ITERATIONS, || ControlFlow::Continue(()))
+            .converge(&mut u, s, NEAR_DAMPING, MAX_ITERATIONS, || {
+                ControlFlow::Continue(())
+            })
             .unwrap()
             .lin;
         let best = problem.log_evidence(&lin, &u, s);
