@@ -127,8 +127,8 @@ pub(crate) fn median_step(t: &[f64]) -> f64 {
     if steps.is_empty() {
         return 1.0;
     }
-    steps.sort_by(f64::total_cmp);
-    steps[steps.len() / 2]
+    let middle = steps.len() / 2;
+    *steps.select_nth_unstable_by(middle, f64::total_cmp).1
 }
 
 /// One weighted fit for a given λ.
@@ -279,8 +279,8 @@ fn median(mut v: Vec<f64>) -> f64 {
     if v.is_empty() {
         return 0.0;
     }
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+    let middle = v.len() / 2;
+    *v.select_nth_unstable_by(middle, f64::total_cmp).1
 }
 
 /// Smooths a track (times `t`, tips `x`, `y`, mm) robustly and estimates

@@ -242,7 +242,8 @@ pub(crate) fn solve(
     let mut projected = 0;
     let mut sign = -1.0;
     let mut frames: Vec<FrameSolution> = Vec::with_capacity(total);
-    for (k, f) in fit.frames.iter().enumerate() {
+    let outliers = fit.frames.iter().filter(|f| f.outlier).count();
+    for (k, f) in fit.frames.into_iter().enumerate() {
         sign = match c.bend {
             BendDirection::Clockwise => -1.0,
             BendDirection::CounterClockwise => 1.0,
@@ -254,7 +255,7 @@ pub(crate) fn solve(
             .last()
             .map(|p| (p.angles.as_slice(), track.times()[k] - track.times()[k - 1]));
         let set = FrameConstraints::for_frame(chain, c, sign, previous, user_rows.as_ref());
-        let mut angles = f.angles.clone();
+        let mut angles = f.angles;
         if set.violation(&angles) > 1e-12 {
             // On a noise-free track the tip stays a hard condition.
             let onto = if fit.noise_free && !f.outlier {
@@ -277,8 +278,8 @@ pub(crate) fn solve(
             solution.status = FrameStatus::Unreachable;
         }
         solution.fit = Some(FrameFit {
-            parameters: f.parameters.clone(),
-            joints_sd_mm: f.joints_sd_mm.clone(),
+            parameters: f.parameters,
+            joints_sd_mm: f.joints_sd_mm,
         });
         frames.push(solution);
     }
@@ -302,7 +303,7 @@ pub(crate) fn solve(
         profile_smoothing: fit.smoothing.profile,
         shape_smoothing: fit.smoothing.shape,
         profile_terms: fit.profile_terms,
-        outliers: fit.frames.iter().filter(|f| f.outlier).count(),
+        outliers,
         projected,
         iterations: fit.iterations,
     };
@@ -404,25 +405,34 @@ const START_ITERATIONS: u32 = 2;
 /// A Gauss-Newton step whose predicted gain in the negative log posterior
 /// is below this has converged: the posterior's own spread is a gain of ½
 /// per standard deviation, so 10⁻³ moves the shapes by about 4.5 % of their
-/// uncertainty, over the whole track. (10⁻⁴ cost one more Gauss-Newton
-/// step of the whole track and changed no truth test's backbone RMS by
-/// more than 0.5 µm. The objective at σ = 1 is σ² times the negative log
-/// posterior, hence the σ² where it is used.)
+/// uncertainty. A run of steps at fixed weights ([`Problem::converge`])
+/// reads it per frame: on 9,000 frames the whole-track figure had asked
+/// for two more steps of the full track (predicted 7.2 and 0.24 nats, 20 %
+/// of the solve) that moved no joint by more than 9 µm and took the
+/// backbone no closer to its truth (0.0112 mm RMS before them, 0.0142
+/// after). The evidence rounds, which update the weights between their
+/// steps, read it for the whole track: per frame they did not settle (50
+/// rounds instead of 8 on the 81-frame taper example). (10⁻⁴ cost one
+/// more Gauss-Newton step of the whole track and changed no truth test's
+/// backbone RMS by more than 0.5 µm. The objective at σ = 1 is σ² times
+/// the negative log posterior, hence the σ² where it is used.)
 const NEGLIGIBLE_GAIN: f64 = 1e-3;
 
-/// Levenberg-Marquardt's first relative damping of the diagonal from a
-/// start close to the MAP (the decimated fit interpolated): next to none,
-/// so that the first step is the full Gauss-Newton step.
-const NEAR_DAMPING: f64 = 1e-9;
+/// Levenberg-Marquardt's first relative damping of the diagonal: next to
+/// none, so that a step from close to the MAP is the full Gauss-Newton
+/// step.
+const START_DAMPING: f64 = 1e-9;
 
-/// Levenberg-Marquardt's first relative damping from a start far from the
-/// MAP (the straight profile): the customary `τ = 10⁻³` (Madsen, Nielsen &
-/// Tingleff 2004, §3.2). From [`NEAR_DAMPING`] the first steps there were
-/// rejected five or six times over while the damping climbed, each a walk
-/// of the track. (With the rounds' old extrapolation, which left a
-/// marching weight alone, this start had let the fixed point settle in
-/// the evidence's flat tail, short of its maximum: the unit test below.)
-const FAR_DAMPING: f64 = 1e-3;
+/// The least damping after a rejected step: the customary first damping
+/// for a start far from the minimum, `τ = 10⁻³` (Madsen, Nielsen &
+/// Tingleff 2004, §3.2). A step rejected at [`START_DAMPING`] had left its
+/// quadratic model far behind; climbing from there by factors of ten cost
+/// five or six rejected trials (each a walk of the track) on the first
+/// steps from the straight profile, and on the first after the weights'
+/// first update. Starting every run at `τ` instead cost clean tracks,
+/// whose full steps are all accepted, half as much again (+49 %
+/// instructions on the 81-frame example).
+const REJECTED_DAMPING: f64 = 1e-3;
 
 /// Gauss-Newton iterations at most per fit.
 const MAX_ITERATIONS: u32 = 60;
@@ -874,13 +884,12 @@ impl<'a> Problem<'a> {
         &self,
         u: &mut [f64],
         s: Smoothing,
-        damping: f64,
         max_iterations: u32,
         mut stop: impl FnMut() -> ControlFlow<()>,
     ) -> Result<Converged, ()> {
         let prior = self.prior(s);
-        let mut descent = Descent::new(damping);
-        let negligible = NEGLIGIBLE_GAIN * s.sigma_mm * s.sigma_mm;
+        let mut descent = Descent::new(START_DAMPING);
+        let negligible = NEGLIGIBLE_GAIN * self.frames() as f64 * s.sigma_mm * s.sigma_mm;
         let mut lin = self.linearise(u);
         let mut iterations = max_iterations;
         for it in 0..max_iterations {
@@ -969,7 +978,7 @@ impl<'a> Problem<'a> {
                 }
                 d.trial = Some(at_trial);
             }
-            d.damping *= 10.0;
+            d.damping = (d.damping * 10.0).max(REJECTED_DAMPING);
             if d.damping > 1e12 {
                 return None;
             }
@@ -1135,9 +1144,7 @@ impl<'a> Problem<'a> {
             mut lin,
             mut prior,
             mut descent,
-        }) = self.converge(u, s, FAR_DAMPING, START_ITERATIONS, || {
-            ControlFlow::Continue(())
-        })
+        }) = self.converge(u, s, START_ITERATIONS, || ControlFlow::Continue(()))
         else {
             return (s, 0, false); // never: nothing here stops it
         };
@@ -1332,7 +1339,7 @@ pub fn fit_track(
         &problem
     };
     let converged = problem
-        .converge(&mut u, s, NEAR_DAMPING, MAX_ITERATIONS, || progress(pass))
+        .converge(&mut u, s, MAX_ITERATIONS, || progress(pass))
         .ok()?;
     iterations += converged.iterations;
     pass += 1;
@@ -1482,9 +1489,7 @@ mod tests {
         let (s, _, settled) = problem.fit_hyper(&mut u, start, 1e-3, 500);
         assert!(settled, "{s:?}");
         let lin = problem
-            .converge(&mut u, s, NEAR_DAMPING, MAX_ITERATIONS, || {
-                ControlFlow::Continue(())
-            })
+            .converge(&mut u, s, MAX_ITERATIONS, || ControlFlow::Continue(()))
             .unwrap()
             .lin;
         let best = problem.log_evidence(&lin, &u, s);
