@@ -406,13 +406,14 @@ const START_ITERATIONS: u32 = 2;
 /// is below this has converged: the posterior's own spread is a gain of ½
 /// per standard deviation, so 10⁻³ moves the shapes by about 4.5 % of their
 /// uncertainty. A run of steps at fixed weights ([`Problem::converge`])
-/// reads it per frame: on 9,000 frames the whole-track figure had asked
-/// for two more steps of the full track (predicted 7.2 and 0.24 nats, 20 %
-/// of the solve) that moved no joint by more than 9 µm and took the
-/// backbone no closer to its truth (0.0112 mm RMS before them, 0.0142
-/// after). The evidence rounds, which update the weights between their
-/// steps, read it for the whole track: per frame they did not settle (50
-/// rounds instead of 8 on the 81-frame taper example). (10⁻⁴ cost one
+/// reads it per frame: on a noisy 9,000-frame tapered arc the whole-track
+/// figure had asked for two more steps of the full track (predicted 7.2
+/// and 0.24 nats, 20 % of the solve) that moved no joint by more than
+/// 9 µm and took the joints no closer to the arc (0.0112 mm RMS before
+/// them, 0.0142 after). The evidence rounds, which update the weights
+/// between their steps, read it for the whole track: read per frame there,
+/// the 81-frame taper example took seven times the instructions and its
+/// backbone went from 0.0109 to 0.0129 mm against the truth. (10⁻⁴ cost one
 /// more Gauss-Newton step of the whole track and changed no truth test's
 /// backbone RMS by more than 0.5 µm. The objective at σ = 1 is σ² times
 /// the negative log posterior, hence the σ² where it is used.)
@@ -1090,7 +1091,11 @@ impl<'a> Problem<'a> {
         }
         // A prior that already fixes all but a tenth of a parameter would
         // grow by a few per cent a step without changing the fit: take it
-        // to its limit at once (a constant profile, a linear one).
+        // to its limit at once (a constant profile, a linear one). That
+        // limit is where such a weight stays: letting it fall again when
+        // the fixed point asks (γ/q below the weight) took the clean tip
+        // load's backbone from 0.022 to 0.092 mm against the truth (the
+        // noisy taper's from 0.011 to 0.019 mm).
         let limit = |gamma: f64, quad: f64| {
             if gamma < 0.1 {
                 MAX_WEIGHT
@@ -1153,8 +1158,10 @@ impl<'a> Problem<'a> {
         // limit of their geometric series when two in a row go the same way
         // (Aitken's Δ²). Steps that do not shrink, a weight marching through
         // the evidence's flat tail towards its limit, are extrapolated as if
-        // they shrank by 0.95 a step: at most e⁵ at once, which the next
-        // round's fixed point corrects if it overshot.
+        // they shrank by 0.95 a step: at most e⁵ at once. (A weight that
+        // lands where its prior fixes all but a tenth of a parameter goes
+        // to its limit in the next round and stays there: see
+        // `evidence_step`.)
         let mut previous: Option<[f64; 4]> = None;
         // One linearisation a round serves the weights' update and then
         // one Gauss-Newton step: shapes and weights converge together.
