@@ -1141,9 +1141,10 @@ impl<'a> Problem<'a> {
         // Towards the MAP of the starting weights: the weights' first update
         // must see shapes fitted to the data, not the start's straight
         // profile (which every profile prior would explain perfectly).
-        // The rounds' steps go on from the damping these steps ended with: a
-        // start far from the MAP has raised it, and starting again from the
-        // least damping would walk the track once per factor of ten back up.
+        // The rounds' steps go on from the damping (and the buffers) these
+        // steps ended with: a start far from the MAP has raised it, and
+        // starting again from the least damping would cost a rejected
+        // trial, a walk of the track, to climb back.
         let Ok(Converged {
             mut iterations,
             mut lin,
