@@ -5,7 +5,7 @@
 //! (`POST /v1/solve`, which stores nothing); and a million-frame job is
 //! read in pieces while the server's memory stays flat.
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use crate::support;
 
@@ -13,7 +13,9 @@ use eapshape::proto::shape_service_client::ShapeServiceClient;
 use eapshape::proto::{self, FrameStatus};
 use prost::Message;
 use serde_json::{json, Value};
-use support::{client, long_track, post_json, submit_json, wait_final, Scratch, Server};
+use support::{
+    client, long_track, post_json, submit_json, wait_final, wait_final_within, Scratch, Server,
+};
 use tonic::Code;
 
 async fn get(
@@ -301,7 +303,11 @@ async fn a_million_frame_job_is_read_in_pieces_with_flat_memory() {
         .as_str()
         .unwrap()
         .to_string();
-    let job = wait_final(&http, &server, &id).await;
+    // A hang guard, not a speed target: in a debug build on this 2-core
+    // machine the job has taken from about a minute to, by its progress,
+    // some 220 s (54 % done when the common 120 s limit ran out in one
+    // CI run).
+    let job = wait_final_within(&http, &server, &id, Duration::from_secs(900)).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     eprintln!(
         "1M frames: submitted and solved in {:.1} s",

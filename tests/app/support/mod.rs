@@ -335,9 +335,23 @@ pub fn client() -> reqwest::Client {
         .unwrap()
 }
 
+/// How long a test waits for a job before it calls it hung.
+const HANG_LIMIT: Duration = Duration::from_secs(120);
+
 /// Polls a job until it reaches a final status.
 pub async fn wait_final(http: &reqwest::Client, server: &Server, id: &str) -> Value {
-    wait_until(http, server, id, |job| {
+    wait_final_within(http, server, id, HANG_LIMIT).await
+}
+
+/// [`wait_final`] for a job that is long by design, with its own `limit`
+/// before it counts as hung.
+pub async fn wait_final_within(
+    http: &reqwest::Client,
+    server: &Server,
+    id: &str,
+    limit: Duration,
+) -> Value {
+    wait_until_within(http, server, id, limit, |job| {
         ["succeeded", "failed", "cancelled"].contains(&job["status"].as_str().unwrap_or(""))
     })
     .await
@@ -350,7 +364,17 @@ pub async fn wait_until(
     id: &str,
     pred: impl Fn(&Value) -> bool,
 ) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(120);
+    wait_until_within(http, server, id, HANG_LIMIT, pred).await
+}
+
+async fn wait_until_within(
+    http: &reqwest::Client,
+    server: &Server,
+    id: &str,
+    limit: Duration,
+    pred: impl Fn(&Value) -> bool,
+) -> Value {
+    let deadline = Instant::now() + limit;
     loop {
         let job = get_json(http, server, &format!("/v1/jobs/{id}")).await;
         if pred(&job) {
