@@ -100,6 +100,66 @@ impl SymBanded {
         }
     }
 
+    /// `m = parts.len()` matrices of the same shape interleaved, scaled:
+    /// entry `(k m + c, l m + c)` is `scale · parts[c](k, l)`, half-bandwidth
+    /// `m w`. A prior per component over the frames becomes one prior over
+    /// the frame-major parameters, copied band to band.
+    pub(crate) fn interleave(parts: &[SymBanded], scale: f64) -> SymBanded {
+        let m = parts.len();
+        let (n, w) = parts.first().map_or((0, 0), |p| (p.n, p.w));
+        let mut out = SymBanded::zeros(n * m, w * m);
+        let stride = w * m + 1;
+        for (c, part) in parts.iter().enumerate() {
+            debug_assert_eq!((part.n, part.w), (n, w));
+            // Row k's entry d is (k, k − d); it lands d m left of the
+            // diagonal in row k m + c.
+            for (k, row) in part.band.chunks_exact(w + 1).enumerate() {
+                for (d, v) in row.iter().enumerate() {
+                    out.band[(k * m + c) * stride + d * m] = scale * v;
+                }
+            }
+        }
+        out
+    }
+
+    /// Component `c` of `m` interleaved ones, the inverse of
+    /// [`Self::interleave`]: entry `(k, l)` is `self(k m + c, l m + c)`,
+    /// half-bandwidth `w / m`.
+    pub(crate) fn component(&self, c: usize, m: usize) -> SymBanded {
+        debug_assert!(c < m && self.n % m == 0);
+        let (n, w) = (self.n / m, self.w / m);
+        let mut out = SymBanded::zeros(n, w);
+        let stride = self.w + 1;
+        for (k, row) in out.band.chunks_exact_mut(w + 1).enumerate() {
+            for (d, v) in row.iter_mut().enumerate() {
+                *v = self.band[(k * m + c) * stride + d * m];
+            }
+        }
+        out
+    }
+
+    /// `tr(A B)` of `self` and `other`, both symmetric and of the same
+    /// shape: `Σ_ij A_ij B_ij` over the band, read straight off the
+    /// storage (the evidence's traces had been loops of [`Self::get`]s,
+    /// each testing the band: 7 % of a short track's solve, in
+    /// instructions). Summed row by row, `j` ascending.
+    pub(crate) fn trace_product(&self, other: &SymBanded) -> f64 {
+        debug_assert_eq!((self.n, self.w), (other.n, other.w));
+        let stride = self.w + 1;
+        let mut t = 0.0;
+        for (a, b) in self
+            .band
+            .chunks_exact(stride)
+            .zip(other.band.chunks_exact(stride))
+        {
+            for d in (1..stride).rev() {
+                t += 2.0 * a[d] * b[d];
+            }
+            t += a[0] * b[0];
+        }
+        t
+    }
+
     /// `self += scale · other` (same shape).
     pub(crate) fn add_scaled(&mut self, other: &SymBanded, scale: f64) {
         debug_assert_eq!((self.n, self.w), (other.n, other.w));
@@ -271,8 +331,12 @@ fn factor_kernel(f: &mut [f64], n: usize, w: usize) -> bool {
             let i = j + a;
             let row = &mut f[i * stride..(i + 1) * stride];
             let mut s = row[a];
-            for t in 1..=(w - a).min(up) {
-                s -= row[a + t] * ld[t];
+            // t ≤ min(w − a, up), as a test in a loop of constant length
+            // (unrolled with the loop over a, the test goes).
+            for t in 1..w {
+                if t <= up && a + t <= w {
+                    s -= row[a + t] * ld[t];
+                }
             }
             row[a] = s / d;
         }
@@ -308,23 +372,30 @@ fn solve_kernel(band: &[f64], x: &mut [f64], w: usize) {
 #[inline(always)]
 fn inverse_kernel(l: &[f64], s: &mut [f64], n: usize, w: usize) {
     let stride = w + 1;
-    // Σ_kj for i < k, j ≤ i + w: both in the band, k ≥ j or not.
-    let sigma = |s: &[f64], k: usize, j: usize| {
-        if k >= j {
-            s[k * stride + (k - j)]
-        } else {
-            s[j * stride + (j - k)]
-        }
-    };
     rows!(rev n, w, |i, _up, below| {
-        // Off-diagonal entries (j > i) first, then the diagonal.
+        // Rows i..=i + below of both bands: in the whole-band rows a slice
+        // of constant length, so the unrolled loops below need no bounds
+        // checks.
+        let span = i * stride..(i + below + 1) * stride;
+        let (l, s) = (&l[span.clone()], &mut s[span]);
+        // Off-diagonal entries Σ_{i+a, i} (a > 0) first, then the diagonal:
+        // Σ_{i+a, i} = [a = 0] / d_i − Σ_t L_{i+t, i} Σ_{i+t, i+a}, where
+        // Σ_{i+t, i+a} is stored in row a for t < a and in row t otherwise:
+        // one loop of constant length picking the row per term, so that
+        // both loops unroll and every pick is made at compile time (a loop
+        // per case, of lengths that depend on a, ran a third more
+        // instructions; a branch per term, twice as many).
         for a in (0..=below).rev() {
-            let j = i + a;
-            let mut v = if a == 0 { 1.0 / l[i * stride] } else { 0.0 };
+            let mut v = if a == 0 { 1.0 / l[0] } else { 0.0 };
             for t in 1..=below {
-                v -= l[(i + t) * stride + t] * sigma(s, i + t, j);
+                let at = if t < a {
+                    a * stride + (a - t)
+                } else {
+                    t * stride + (t - a)
+                };
+                v -= l[t * stride + t] * s[at];
             }
-            s[j * stride + a] = v;
+            s[a * stride + a] = v;
         }
     });
 }
@@ -379,6 +450,50 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn interleave_component_and_trace_product_match_dense_algebra() {
+        let m = 3;
+        let parts: Vec<SymBanded> = (0..m)
+            .map(|c| {
+                let (mut p, _) = sample(9, 2);
+                p.add(c, c.saturating_sub(1), 1.0 + c as f64);
+                p
+            })
+            .collect();
+        let all = SymBanded::interleave(&parts, 0.5);
+        assert_eq!((all.dim(), all.w), (27, 6));
+        for i in 0..27 {
+            for j in 0..27 {
+                let want = if i % m == j % m {
+                    0.5 * parts[i % m].get(i / m, j / m)
+                } else {
+                    0.0
+                };
+                assert_eq!(all.get(i, j), want, "({i},{j})");
+            }
+        }
+        for (c, part) in parts.iter().enumerate() {
+            let back = all.component(c, m);
+            for i in 0..9 {
+                for j in 0..9 {
+                    assert_eq!(back.get(i, j), 0.5 * part.get(i, j), "{c}: ({i},{j})");
+                }
+            }
+        }
+        let (a, da) = sample(17, 4);
+        let (mut b, mut db) = (SymBanded::zeros(17, 4), DMatrix::zeros(17, 17));
+        for i in 0..17_usize {
+            for j in i.saturating_sub(4)..=i {
+                let v = (i as f64 - 2.0 * j as f64).cos();
+                b.add(i, j, v);
+                db[(i, j)] = v;
+                db[(j, i)] = v;
+            }
+        }
+        let dense = (da * db).trace();
+        assert!((a.trace_product(&b) - dense).abs() < 1e-12 * dense.abs().max(1.0));
     }
 
     #[test]

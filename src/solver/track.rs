@@ -859,22 +859,8 @@ impl<'a> Problem<'a> {
     /// The prior precision over all parameters (scaled by `σ²`, so that
     /// the data term can be used at `σ = 1`).
     fn prior(&self, s: Smoothing) -> SymBanded {
-        let m = self.m();
-        let n = self.frames();
-        let var = s.sigma_mm * s.sigma_mm;
-        let mut p = SymBanded::zeros(n * m, 2 * m);
-        for c in 0..m {
-            let pc = self.component_prior(c, s);
-            for k in 0..n {
-                for l in k.saturating_sub(2)..=k {
-                    let v = pc.get(k, l);
-                    if v != 0.0 {
-                        p.add(k * m + c, l * m + c, var * v);
-                    }
-                }
-            }
-        }
-        p
+        let parts: Vec<SymBanded> = (0..self.m()).map(|c| self.component_prior(c, s)).collect();
+        SymBanded::interleave(&parts, s.sigma_mm * s.sigma_mm)
     }
 
     /// Gauss-Newton (Levenberg-Marquardt damped) to convergence at fixed
@@ -1038,20 +1024,11 @@ impl<'a> Problem<'a> {
         // H (at σ = 1 scaling) and its inverse band: H_true⁻¹ = σ² H⁻¹.
         let inverse = self.normal(lin, prior).into_factor()?.inverse_band();
         let var = s.sigma_mm * s.sigma_mm;
-        // tr(H_true⁻¹ λ Q) for structure `q` on component `c`.
-        let trace_h = |c: usize, q: &SymBanded, lambda: f64| {
-            let mut t = 0.0;
-            for k in 0..n {
-                for l in k.saturating_sub(2)..=k {
-                    let v = q.get(k, l);
-                    if v != 0.0 {
-                        let f = if k == l { 1.0 } else { 2.0 };
-                        t += f * v * inverse.get(k * m + c, l * m + c);
-                    }
-                }
-            }
-            var * lambda * t
-        };
+        // tr(H_true⁻¹ λ Q) for structure `q` on component `c`, from H⁻¹'s
+        // block of that component.
+        let blocks: Vec<SymBanded> = (0..m).map(|c| inverse.component(c, m)).collect();
+        let trace_h =
+            |c: usize, q: &SymBanded, lambda: f64| var * lambda * blocks[c].trace_product(q);
         let quad = |c: usize, q: &SymBanded| {
             let uc: Vec<f64> = (0..n).map(|k| u[k * m + c]).collect();
             dot(&uc, &q.mul(&uc))
@@ -1072,16 +1049,7 @@ impl<'a> Problem<'a> {
         let (mut gamma_b, mut quad_b, mut gamma_s, mut quad_s) = (0.0, 0.0, 0.0, 0.0);
         for c in 1..m {
             let own = self.component_prior(c, s).factor()?.inverse_band();
-            let within = |q: &SymBanded, lambda: f64| {
-                let mut t = 0.0;
-                for k in 0..n {
-                    for l in k.saturating_sub(2)..=k {
-                        let f = if k == l { 1.0 } else { 2.0 };
-                        t += f * q.get(k, l) * own.get(k, l);
-                    }
-                }
-                lambda * t
-            };
+            let within = |q: &SymBanded, lambda: f64| lambda * own.trace_product(q);
             gamma_b += within(&self.drift, s.profile) - trace_h(c, &self.drift, s.profile);
             quad_b += quad(c, &self.drift);
             if c >= 2 {
@@ -1110,14 +1078,7 @@ impl<'a> Problem<'a> {
             next.shape = limit(gamma_s, quad_s);
         }
         // The noise: the data determine N − tr(H⁻¹ P) parameters.
-        let mut trace_hp = 0.0;
-        for i in 0..n * m {
-            for j in i.saturating_sub(2 * m)..=i {
-                let f = if i == j { 1.0 } else { 2.0 };
-                trace_hp += f * inverse.get(i, j) * prior.get(i, j);
-            }
-        }
-        let used = (n * m) as f64 - trace_hp;
+        let used = (n * m) as f64 - inverse.trace_product(prior);
         let data = 2.0 * self.used();
         let sigma2 = 2.0 * lin.misfit / (data - used).max(1.0);
         next.sigma_mm = sigma2.sqrt().max(sigma_floor);
