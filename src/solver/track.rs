@@ -1120,10 +1120,14 @@ impl<'a> Problem<'a> {
         // limit of their geometric series when two in a row go the same way
         // (Aitken's Δ²). Steps that do not shrink, a weight marching through
         // the evidence's flat tail towards its limit, are extrapolated as if
-        // they shrank by 0.95 a step: at most e⁵ at once. (A weight that
-        // lands where its prior fixes all but a tenth of a parameter goes
-        // to its limit in the next round and stays there: see
-        // `evidence_step`.)
+        // they shrank by 0.95 a step: at most e⁵ at once. A step after one
+        // of zero (the noise held at its floor) has no series to
+        // extrapolate: on the noisy taper example that had read as a march
+        // and doubled σ for a round (0.050 → 0.098 mm; without it the
+        // rounds are as many and no angle moves by more than 1e-6 rad).
+        // (A weight that lands where its prior fixes all but a tenth of a
+        // parameter goes to its limit in the next round and stays there:
+        // see `evidence_step`.)
         let mut previous: Option<[f64; 4]> = None;
         // One linearisation a round serves the weights' update and then
         // one Gauss-Newton step: shapes and weights converge together.
@@ -1146,11 +1150,7 @@ impl<'a> Problem<'a> {
                     &mut next.sigma_mm,
                 ];
                 for ((value, d), b) in fields.into_iter().zip(steps).zip(before) {
-                    let ratio = d / b;
-                    if ratio > 0.0 {
-                        let ratio = ratio.min(0.95);
-                        *value *= (d * ratio / (1.0 - ratio)).clamp(-5.0, 5.0).exp();
-                    }
+                    *value *= aitken_factor(b, d);
                 }
                 next.sigma_mm = next.sigma_mm.max(sigma_floor);
                 for v in [&mut next.amplitude, &mut next.profile, &mut next.shape] {
@@ -1178,6 +1178,22 @@ impl<'a> Problem<'a> {
         self.add_data(&at.lin, &mut h);
         h.scale(1.0 / (s.sigma_mm * s.sigma_mm));
         h.into_factor()
+    }
+}
+
+/// The factor that takes a weight from where its last log step `d` left
+/// it to the limit of the geometric series that step and the one before,
+/// `b`, begin (Aitken's Δ² in log space): 1 unless both go the same way;
+/// a ratio of at least 0.95 (steps that do not shrink) counts as 0.95, and
+/// the jump is at most e⁵ either way. A step after one of zero has no
+/// ratio and is not extrapolated.
+fn aitken_factor(b: f64, d: f64) -> f64 {
+    let ratio = d / b;
+    if ratio > 0.0 && ratio.is_finite() {
+        let ratio = ratio.min(0.95);
+        (d * ratio / (1.0 - ratio)).clamp(-5.0, 5.0).exp()
+    } else {
+        1.0
     }
 }
 
@@ -1427,6 +1443,24 @@ fn project_onto_tip(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn aitken_extrapolates_a_geometric_series_and_nothing_after_a_zero_step() {
+        // Steps 0.4 then 0.2 (ratio ½): the series has 0.2 more to go.
+        let f = aitken_factor(0.4, 0.2);
+        assert!((f.ln() - 0.2).abs() < 1e-12, "{f}");
+        // A step back, or a step after none (a weight held at its floor):
+        // no series, no jump.
+        assert_eq!(aitken_factor(0.4, -0.2), 1.0);
+        assert_eq!(aitken_factor(0.0, 0.03), 1.0);
+        assert_eq!(aitken_factor(0.0, 0.0), 1.0);
+        // Steps that do not shrink count as shrinking by 0.95, and a jump
+        // is at most e⁵.
+        let march = aitken_factor(0.1, 0.1);
+        assert!((march.ln() - 0.1 * 0.95 / 0.05).abs() < 1e-12, "{march}");
+        assert_eq!(aitken_factor(0.5, 0.5), 5f64.exp());
+        assert_eq!(aitken_factor(-0.5, -0.5), (-5f64).exp());
+    }
 
     #[test]
     fn the_evidence_fixed_point_is_a_maximum_of_the_laplace_evidence() {
