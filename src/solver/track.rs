@@ -1116,13 +1116,12 @@ impl<'a> Problem<'a> {
             return (s, 0, false); // never: nothing here stops it
         };
         // The fixed point converges geometrically, slowly where a weight is
-        // large; each weight's steps in log space are extrapolated to the
-        // limit of their geometric series when two in a row go the same way
-        // (Aitken's Δ²). Steps that do not shrink, a weight marching through
-        // the evidence's flat tail towards its limit, are extrapolated as if
-        // they shrank by 0.95 a step: at most e⁵ at once. A step after one
-        // of zero (the noise held at its floor) has no series to
-        // extrapolate: on the noisy taper example that had read as a march
+        // large; every other round each weight's last two steps in log
+        // space are extrapolated to the limit of their geometric series
+        // ([`aitken_factor`]): steps that do not shrink are a weight
+        // marching through the evidence's flat tail towards its limit. A
+        // step after one of zero (the noise held at its floor) is not
+        // extrapolated: on the noisy taper example it had read as a march
         // and doubled σ for a round (0.050 → 0.098 mm; without it the
         // rounds are as many and no angle moves by more than 1e-6 rad).
         // (A weight that lands where its prior fixes all but a tenth of a
