@@ -19,7 +19,7 @@
 //! The projected directions come from a Cholesky factor of `G` and one of
 //! the active rows' Gram matrix `M = Nᵀ G⁻¹ N` (at most 16 × 16 here),
 //! which grows by a row when a constraint is added and is refactorised
-//! when one is dropped — instead of Goldfarb and Idnani's updates of a QR
+//! from the dropped row on when one is dropped — instead of Goldfarb and Idnani's updates of a QR
 //! factorisation by rotations: slower by a constant, but short and easy to
 //! check, and the sizes keep it cheap. A warm start (the rows that bound
 //! in the SQP's previous, similar subproblem) starts active; those whose
@@ -68,142 +68,217 @@ enum Row {
 }
 
 /// The active set: normals `N` (GI's form), `W = G⁻¹ N`, and the lower
-/// Cholesky factor `R` of `M = Nᵀ W` (row-major, grown by one row per
-/// added constraint, refactorised when one is dropped), with one
-/// multiplier per entry.
+/// Cholesky factor `R` of `M = Nᵀ W`, with one multiplier per entry, in
+/// flat buffers allocated once per QP (a heap vector per row had put a
+/// sixth of a noisy AngleOPT frame's instructions in the allocator). `R`
+/// is packed row by row, row `i` at `i (i + 1) / 2`, and grows by a row
+/// per added constraint; a row of `R` depends only on the entries before
+/// it, so dropping entry `i` refactors rows `i..` alone.
 struct Active {
+    n: usize,
     rows: Vec<Row>,
-    normals: Vec<DVector<f64>>,
+    /// `q × n`, row-major.
+    normals: Vec<f64>,
     /// GI's right-hand sides `b` (`nᵀx ≥ b`).
     rhs: Vec<f64>,
-    projected: Vec<DVector<f64>>,
+    /// `q × n`, row-major: each normal's `G⁻¹ n`.
+    projected: Vec<f64>,
     multipliers: Vec<f64>,
-    factor: Vec<Vec<f64>>,
+    factor: Vec<f64>,
 }
 
 impl Active {
-    fn new() -> Self {
+    fn new(n: usize) -> Self {
+        // Independent active rows are at most n.
+        let cap = n + 1;
         Self {
-            rows: Vec::new(),
-            normals: Vec::new(),
-            rhs: Vec::new(),
-            projected: Vec::new(),
-            multipliers: Vec::new(),
-            factor: Vec::new(),
+            n,
+            rows: Vec::with_capacity(cap),
+            normals: Vec::with_capacity(cap * n),
+            rhs: Vec::with_capacity(cap),
+            projected: Vec::with_capacity(cap * n),
+            multipliers: Vec::with_capacity(cap),
+            factor: Vec::with_capacity(cap * (cap + 1) / 2),
         }
+    }
+
+    fn len(&self) -> usize {
+        self.rows.len()
     }
 
     /// Adds a row with `w = G⁻¹ n`; `false` when it is dependent on the
     /// active ones (its pivot vanishes), and then nothing changes.
-    fn push(
-        &mut self,
-        row: Row,
-        (normal, b): (DVector<f64>, f64),
-        w: DVector<f64>,
-        multiplier: f64,
-    ) -> bool {
-        let Some(factor_row) = self.factor_row(&normal, &w) else {
+    fn push(&mut self, row: Row, (normal, b): (&[f64], f64), w: &[f64], multiplier: f64) -> bool {
+        if !extend_factor(&self.normals, self.n, &mut self.factor, normal, w) {
             return false;
-        };
-        self.factor.push(factor_row);
+        }
         self.rows.push(row);
-        self.normals.push(normal);
+        self.normals.extend_from_slice(normal);
         self.rhs.push(b);
-        self.projected.push(w);
+        self.projected.extend_from_slice(w);
         self.multipliers.push(multiplier);
         true
     }
 
-    /// The new row of `R` for a normal: `R l = Nᵀ w` forward, then the
-    /// pivot `√(nᵀw − lᵀl)`.
-    fn factor_row(&self, normal: &DVector<f64>, w: &DVector<f64>) -> Option<Vec<f64>> {
-        let q = self.factor.len();
-        let mut l = Vec::with_capacity(q + 1);
-        for i in 0..q {
-            let mut v = self.normals[i].dot(w);
-            for (k, lk) in l.iter().enumerate() {
-                v -= self.factor[i][k] * lk;
-            }
-            l.push(v / self.factor[i][i]);
-        }
-        let pivot = normal.dot(w) - l.iter().map(|v| v * v).sum::<f64>();
-        // Also refuses a NaN pivot.
-        if pivot.is_nan() || pivot <= DEPENDENT * normal.dot(w) {
-            return None;
-        }
-        l.push(pivot.sqrt());
-        Some(l)
-    }
-
-    /// Drops entry `i` and refactorises what is left.
+    /// Drops entry `i` and refactors the rows of `R` from `i` on.
     fn remove(&mut self, i: usize) -> bool {
+        let n = self.n;
         self.rows.remove(i);
         self.rhs.remove(i);
-        let normals = std::mem::take(&mut self.normals);
-        let projected = std::mem::take(&mut self.projected);
         self.multipliers.remove(i);
-        self.factor.clear();
-        for (j, (normal, w)) in normals.into_iter().zip(projected).enumerate() {
-            if j == i {
-                continue;
-            }
-            let Some(row) = self.factor_row(&normal, &w) else {
+        self.normals.drain(i * n..(i + 1) * n);
+        self.projected.drain(i * n..(i + 1) * n);
+        self.factor.truncate(i * (i + 1) / 2);
+        for j in i..self.len() {
+            let (before, rest) = self.normals.split_at(j * n);
+            let w = &self.projected[j * n..(j + 1) * n];
+            if !extend_factor(before, n, &mut self.factor, &rest[..n], w) {
                 return false;
-            };
-            self.factor.push(row);
-            self.normals.push(normal);
-            self.projected.push(w);
+            }
         }
         true
     }
 
     /// Solves `M v = v₀` in place with the factor: forward, then backward.
     fn solve_gram(&self, v: &mut [f64]) {
-        let q = self.factor.len();
+        let q = self.len();
+        let at = |i: usize| i * (i + 1) / 2;
         for i in 0..q {
-            for k in 0..i {
-                v[i] -= self.factor[i][k] * v[k];
-            }
-            v[i] /= self.factor[i][i];
+            let row = &self.factor[at(i)..at(i) + i + 1];
+            let s: f64 = row[..i].iter().zip(&v[..i]).map(|(a, b)| a * b).sum();
+            v[i] = (v[i] - s) / row[i];
         }
         for i in (0..q).rev() {
+            let mut vi = v[i];
             for k in i + 1..q {
-                v[i] -= self.factor[k][i] * v[k];
+                vi -= self.factor[at(k) + i] * v[k];
             }
-            v[i] /= self.factor[i][i];
+            v[i] = vi / self.factor[at(i) + i];
         }
     }
 
     /// For a new normal `n` with `w = G⁻¹ n`: the primal direction
     /// `z = w − W r` (which keeps every active row where it is) and the dual
-    /// direction `r = M⁻¹ Nᵀ w`.
-    fn directions(&self, w: &DVector<f64>) -> (DVector<f64>, Vec<f64>) {
-        let mut r: Vec<f64> = self.normals.iter().map(|n| n.dot(w)).collect();
-        self.solve_gram(&mut r);
-        let mut z = w.clone();
-        for (wi, ri) in self.projected.iter().zip(&r) {
-            z.axpy(-ri, wi, 1.0);
+    /// direction `r = M⁻¹ Nᵀ w`, into `z` and `r`.
+    fn directions(&self, w: &[f64], z: &mut [f64], r: &mut Vec<f64>) {
+        let n = self.n;
+        r.clear();
+        r.extend(self.normals.chunks_exact(n).map(|nk| dot(nk, w)));
+        self.solve_gram(r);
+        z.copy_from_slice(w);
+        for (wk, rk) in self.projected.chunks_exact(n).zip(r.iter()) {
+            for (zj, wj) in z.iter_mut().zip(wk) {
+                *zj -= rk * wj;
+            }
         }
-        (z, r)
     }
 
     /// The minimiser over the active rows held as equalities, from the
     /// unconstrained minimum `x₀`: multipliers `u = M⁻¹ (b − Nᵀ x₀)`, point
-    /// `x₀ + W u`.
-    fn minimise_from(&mut self, x0: &DVector<f64>) -> DVector<f64> {
+    /// `x₀ + W u`, into `x`.
+    fn minimise_from(&mut self, x0: &[f64], x: &mut [f64]) {
+        let n = self.n;
         let mut u: Vec<f64> = self
             .normals
-            .iter()
+            .chunks_exact(n)
             .zip(&self.rhs)
-            .map(|(n, b)| b - n.dot(x0))
+            .map(|(nk, b)| b - dot(nk, x0))
             .collect();
         self.solve_gram(&mut u);
-        let mut x = x0.clone();
-        for (wi, ui) in self.projected.iter().zip(&u) {
-            x.axpy(*ui, wi, 1.0);
+        x.copy_from_slice(x0);
+        for (wk, uk) in self.projected.chunks_exact(n).zip(&u) {
+            for (xj, wj) in x.iter_mut().zip(wk) {
+                *xj += uk * wj;
+            }
         }
         self.multipliers = u;
-        x
+    }
+}
+
+/// Appends the next row of the packed factor `R` of the active set whose
+/// normals are `normals` (row-major, `n` each) for a new normal with
+/// `w = G⁻¹ normal`: `R l = Nᵀ w` forward, then the pivot `√(nᵀw − lᵀl)`.
+/// `false`, and `R` as it was, when the pivot vanishes (the normal depends
+/// on the active ones).
+fn extend_factor(
+    normals: &[f64],
+    n: usize,
+    factor: &mut Vec<f64>,
+    normal: &[f64],
+    w: &[f64],
+) -> bool {
+    let start = factor.len();
+    for (i, ni) in normals.chunks_exact(n).enumerate() {
+        let row = i * (i + 1) / 2;
+        let (done, l) = factor.split_at(start);
+        let s: f64 = done[row..row + i].iter().zip(l).map(|(a, b)| a * b).sum();
+        let v = (dot(ni, w) - s) / done[row + i];
+        factor.push(v);
+    }
+    let nw = dot(normal, w);
+    let pivot = nw - factor[start..].iter().map(|v| v * v).sum::<f64>();
+    // Also refuses a NaN pivot.
+    if pivot.is_nan() || pivot <= DEPENDENT * nw {
+        factor.truncate(start);
+        return false;
+    }
+    factor.push(pivot.sqrt());
+    true
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// `G = L Lᵀ` (Cholesky), applied as `G⁻¹ v` by two triangular solves
+/// on flat copies of `L` (row-major for the forward pass, column-major for
+/// the backward one, so both read contiguous memory): a quarter of the
+/// instructions of nalgebra's generic solve, with no allocation. Most
+/// normals (bounds, monotone rows) begin with zeros, which the forward pass
+/// skips.
+struct HessianFactor {
+    n: usize,
+    /// `L` row-major.
+    rows: Vec<f64>,
+    /// `L` column-major (`Lᵀ` row-major).
+    columns: Vec<f64>,
+}
+
+impl HessianFactor {
+    /// The factor of `g`; `None` unless it is positive definite.
+    fn new(g: &DMatrix<f64>) -> Option<Self> {
+        let l = g.clone().cholesky()?.unpack();
+        let n = g.nrows();
+        Some(Self {
+            n,
+            rows: l.transpose().as_slice().to_vec(),
+            columns: l.as_slice().to_vec(),
+        })
+    }
+
+    /// `w = G⁻¹ v`.
+    fn apply(&self, v: &[f64], w: &mut [f64]) {
+        let n = self.n;
+        let first = v.iter().position(|x| *x != 0.0).unwrap_or(n);
+        w[..first].fill(0.0);
+        for i in first..n {
+            let row = &self.rows[i * n..i * n + i + 1];
+            let s: f64 = row[first..i]
+                .iter()
+                .zip(&w[first..i])
+                .map(|(a, b)| a * b)
+                .sum();
+            w[i] = (v[i] - s) / row[i];
+        }
+        for i in (0..n).rev() {
+            let column = &self.columns[i * n..(i + 1) * n];
+            let s: f64 = column[i + 1..]
+                .iter()
+                .zip(&w[i + 1..])
+                .map(|(a, b)| a * b)
+                .sum();
+            w[i] = (w[i] - s) / column[i];
+        }
     }
 }
 
@@ -221,34 +296,50 @@ pub(crate) fn solve(
     (rows, rhs): (&DMatrix<f64>, &[f64]),
     warm: &[usize],
 ) -> Dense {
-    let Some(chol) = g.clone().cholesky() else {
+    let n = g.nrows();
+    let Some(inverse) = HessianFactor::new(g) else {
         return Dense::Failed;
     };
-    let mut x = -chol.solve(a);
-    let mut active = Active::new();
+    // The unconstrained minimum x₀ = −G⁻¹ a.
+    let mut x0 = vec![0.0; n];
+    inverse.apply(a.as_slice(), &mut x0);
+    for v in &mut x0 {
+        *v = -*v;
+    }
+    let mut x = x0.clone();
+    let mut active = Active::new(n);
+    let (mut normal, mut w, mut z, mut r) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], Vec::new());
+    // Row j of a column-major matrix, into `out`.
+    let row_of = |m: &DMatrix<f64>, j: usize, sign: f64, out: &mut [f64]| {
+        for (k, o) in out.iter_mut().enumerate() {
+            *o = sign * m[(j, k)];
+        }
+    };
 
     // The equalities first, each by a full step (nothing can block it yet).
     for k in 0..eq_rows.nrows() {
-        let row: DVector<f64> = eq_rows.row(k).transpose();
-        let sign = if row.dot(&x) - eq_rhs[k] > 0.0 {
+        row_of(eq_rows, k, 1.0, &mut normal);
+        let sign = if dot(&normal, &x) - eq_rhs[k] > 0.0 {
             -1.0
         } else {
             1.0
         };
-        let normal = row * sign;
+        for v in &mut normal {
+            *v *= sign;
+        }
         let b = eq_rhs[k] * sign;
-        let w = chol.solve(&normal);
-        let (z, r) = active.directions(&w);
-        let zn = z.dot(&normal);
-        if zn <= DEPENDENT * w.dot(&normal) {
+        inverse.apply(&normal, &mut w);
+        active.directions(&w, &mut z, &mut r);
+        let zn = dot(&z, &normal);
+        if zn <= DEPENDENT * dot(&w, &normal) {
             return Dense::Failed;
         }
-        let t = (b - normal.dot(&x)) / zn;
-        x.axpy(t, &z, 1.0);
+        let t = (b - dot(&normal, &x)) / zn;
+        axpy(&mut x, t, &z);
         for (u, ri) in active.multipliers.iter_mut().zip(&r) {
             *u -= t * ri;
         }
-        if !active.push(Row::Equality { k, sign }, (normal, b), w, t) {
+        if !active.push(Row::Equality { k, sign }, (&normal, b), &w, t) {
             return Dense::Failed;
         }
     }
@@ -258,19 +349,18 @@ pub(crate) fn solve(
     let mut changes = 0;
     let mut is_active = vec![false; rows.nrows()];
     if !warm.is_empty() {
-        let x0 = -chol.solve(a);
         for &j in warm {
             if j >= rows.nrows() || is_active[j] || norms[j] == 0.0 {
                 continue;
             }
-            let normal: DVector<f64> = -rows.row(j).transpose();
-            let w = chol.solve(&normal);
-            if active.push(Row::Inequality(j), (normal, -rhs[j]), w, 0.0) {
+            row_of(rows, j, -1.0, &mut normal);
+            inverse.apply(&normal, &mut w);
+            if active.push(Row::Inequality(j), (&normal, -rhs[j]), &w, 0.0) {
                 is_active[j] = true;
             }
         }
         loop {
-            x = active.minimise_from(&x0);
+            active.minimise_from(&x0, &mut x);
             let negative = active
                 .rows
                 .iter()
@@ -288,10 +378,14 @@ pub(crate) fn solve(
             }
         }
     }
+    let mut lhs = vec![0.0; rows.nrows()];
     loop {
         // The most violated row not yet active, relative to its norm.
         let mut worst: Option<(usize, f64)> = None;
-        let lhs = rows * &x;
+        lhs.fill(0.0);
+        for (column, xk) in rows.as_slice().chunks_exact(rows.nrows().max(1)).zip(&x) {
+            axpy(&mut lhs, *xk, column);
+        }
         for j in 0..rows.nrows() {
             if norms[j] == 0.0 || is_active[j] {
                 continue;
@@ -304,18 +398,18 @@ pub(crate) fn solve(
             }
         }
         let Some((p, _)) = worst else {
-            return solved(x, &active, eq_rows.nrows(), rows.nrows());
+            return solved(DVector::from_vec(x), &active, eq_rows.nrows(), rows.nrows());
         };
-        let normal: DVector<f64> = -rows.row(p).transpose();
+        row_of(rows, p, -1.0, &mut normal);
         let b = -rhs[p];
-        let w = chol.solve(&normal);
+        inverse.apply(&normal, &mut w);
         let mut added = 0.0;
         loop {
             changes += 1;
             if changes > limit {
                 return Dense::Failed;
             }
-            let (z, r) = active.directions(&w);
+            active.directions(&w, &mut z, &mut r);
             // Partial step: the first active inequality whose multiplier
             // would reach zero.
             let mut partial = (f64::INFINITY, usize::MAX);
@@ -328,9 +422,9 @@ pub(crate) fn solve(
                 }
             }
             // Full step: row p becomes satisfied with equality.
-            let zn = z.dot(&normal);
-            let full = if zn > DEPENDENT * w.dot(&normal) {
-                (b - normal.dot(&x)) / zn
+            let zn = dot(&z, &normal);
+            let full = if zn > DEPENDENT * dot(&w, &normal) {
+                (b - dot(&normal, &x)) / zn
             } else {
                 f64::INFINITY
             };
@@ -339,14 +433,14 @@ pub(crate) fn solve(
                 return Dense::Infeasible;
             }
             if full.is_finite() {
-                x.axpy(t, &z, 1.0);
+                axpy(&mut x, t, &z);
             }
             for (u, ri) in active.multipliers.iter_mut().zip(&r) {
                 *u -= t * ri;
             }
             added += t;
             if full <= partial.0 {
-                if !active.push(Row::Inequality(p), (normal, b), w, added) {
+                if !active.push(Row::Inequality(p), (&normal, b), &w, added) {
                     return Dense::Failed;
                 }
                 is_active[p] = true;
@@ -359,6 +453,13 @@ pub(crate) fn solve(
                 return Dense::Failed;
             }
         }
+    }
+}
+
+/// `x += t z`.
+fn axpy(x: &mut [f64], t: f64, z: &[f64]) {
+    for (xi, zi) in x.iter_mut().zip(z) {
+        *xi += t * zi;
     }
 }
 

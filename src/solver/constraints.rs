@@ -439,10 +439,45 @@ impl FrameConstraints {
 impl FrameConstraints {
     /// [`Self::as_rows`] as one matrix `C` and its right-hand sides `d`,
     /// the form the dual active-set QPs take.
+    /// Built in place (the same rows in the same order as `as_rows`): it
+    /// runs once per quick SQP of every noisy frame.
     pub(crate) fn as_matrix(&self) -> (DMatrix<f64>, Vec<f64>) {
-        let (rows, rhs) = self.as_rows();
         let n = self.lower.len();
-        (DMatrix::from_fn(rows.len(), n, |i, j| rows[i][j]), rhs)
+        let bounds = |b: &[f64]| b.iter().filter(|v| v.is_finite()).count();
+        let user = self.rows.as_ref().map_or(0, |(c, _)| c.nrows());
+        let count =
+            bounds(&self.upper) + bounds(&self.lower) + if self.monotone { n } else { 0 } + user;
+        let mut c = DMatrix::zeros(count, n);
+        let mut rhs = Vec::with_capacity(count);
+        for i in 0..n {
+            if self.upper[i].is_finite() {
+                c[(rhs.len(), i)] = 1.0;
+                rhs.push(self.upper[i]);
+            }
+            if self.lower[i].is_finite() {
+                c[(rhs.len(), i)] = -1.0;
+                rhs.push(-self.lower[i]);
+            }
+        }
+        if self.monotone {
+            // −σ (θ_i − θ_{i−1}) ≤ 0, with θ_0 = π/2 fixed.
+            for i in 0..n {
+                let r = rhs.len();
+                c[(r, i)] = -self.sign;
+                if i == 0 {
+                    rhs.push(-self.sign * NEUTRAL_ANGLE);
+                } else {
+                    c[(r, i - 1)] = self.sign;
+                    rhs.push(0.0);
+                }
+            }
+        }
+        if let Some((user_rows, d)) = &self.rows {
+            let first = rhs.len();
+            c.rows_mut(first, user_rows.nrows()).copy_from(user_rows);
+            rhs.extend_from_slice(d);
+        }
+        (c, rhs)
     }
 
     /// The admissible shape nearest `theta` (least squares in θ): one
@@ -501,5 +536,40 @@ mod tests {
         assert_eq!(s.violation(&[1.5, 1.4, 1.3, 1.2]), 0.0);
         assert!((s.violation(&[1.5, 1.6, 1.3, 1.2]) - 0.1).abs() < 1e-12);
         assert!((s.violation(&[1.7, 1.6, 1.5, 1.4]) - (1.7 - NEUTRAL_ANGLE)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_matrix_form_holds_the_same_rows_in_the_same_order() {
+        let chain = Chain::uniform(4, 20.0).unwrap();
+        let user = (
+            DMatrix::from_row_slice(2, 4, &[1.0, 0.0, 0.0, -1.0, 0.0, 2.0, 3.0, 0.0]),
+            vec![0.25, 4.0],
+        );
+        // Rows: 4 upper bounds, 4 lower ones (the default one-direction
+        // bound makes every one finite), 4 monotone rows, 2 of the user's;
+        // then without the physical constraints: no monotone rows, and the
+        // first link's lower bound infinite, so dropped.
+        for (monotone, count) in [(true, 14), (false, 9)] {
+            let options = ConstraintOptions {
+                lower_bounds_rad: Some(vec![f64::NEG_INFINITY, 0.5, 0.5, 0.5]),
+                upper_bounds_rad: Some(vec![2.0; 4]),
+                monotone,
+                one_direction: monotone,
+                ..ConstraintOptions::default()
+            };
+            let set = FrameConstraints::for_frame(&chain, &options, -1.0, None, Some(&user));
+            let (rows, rhs) = set.as_rows();
+            let (c, d) = set.as_matrix();
+            assert_eq!(rows.len(), count);
+            assert_eq!(d, rhs);
+            assert_eq!((c.nrows(), c.ncols()), (rows.len(), 4));
+            for (i, row) in rows.iter().enumerate() {
+                assert_eq!(
+                    c.row(i).iter().copied().collect::<Vec<_>>(),
+                    *row,
+                    "row {i}"
+                );
+            }
+        }
     }
 }
