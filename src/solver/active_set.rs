@@ -344,7 +344,17 @@ pub(crate) fn solve(
         }
     }
 
-    let norms: Vec<f64> = (0..rows.nrows()).map(|j| rows.row(j).norm()).collect();
+    // Each row's norm, summed column by column (the matrix is
+    // column-major: a row is strided, a column contiguous).
+    let mut norms = vec![0.0; rows.nrows()];
+    for column in rows.as_slice().chunks_exact(rows.nrows().max(1)) {
+        for (s, c) in norms.iter_mut().zip(column) {
+            *s += c * c;
+        }
+    }
+    for s in &mut norms {
+        *s = s.sqrt();
+    }
     let limit = 4 * (rows.nrows() + eq_rows.nrows()) + 20;
     let mut changes = 0;
     let mut is_active = vec![false; rows.nrows()];
