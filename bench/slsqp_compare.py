@@ -14,8 +14,8 @@ Usage (from the repository root):
     pip install numpy scipy
     python3 bench/slsqp_compare.py [TRACK.csv] [--repeats N] [--method M]
 
-Prints the time per frame of each and our speed-up as a ratio measured in
-this one run. Not part of the test suite: it needs scipy.
+Prints the scipy release, the time per frame of each and our speed-up as
+a ratio measured in this one run. Not part of the test suite: it needs scipy.
 """
 
 import argparse
@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import scipy
 from scipy.optimize import minimize
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -129,6 +130,11 @@ def main():
     our_frame = statistics.median(ours(args.track, args.repeats, args.method))
 
     print(f"track: {args.track} ({len(track)} frames, {N} links)")
+    # SLSQP's own time per frame moves with the machine and perhaps the
+    # scipy release (1.5-2.5 ms/frame with 1.17.1 in one session, 0.5-1.9
+    # ms on earlier days whose release went unrecorded): a ratio is only
+    # comparable with one made against the same release.
+    print(f"scipy {scipy.__version__}, numpy {np.__version__}")
     print(f"scipy SLSQP : {slsqp_frame * 1e3:8.3f} ms/frame mean, "
           f"{slsqp_warm * 1e3:.3f} ms median warm frame, worst residual {slsqp_res:.2e} mm")
     print(f"eapshape    : {our_frame * 1e6:8.3f} µs/frame ({args.method}, whole track, "
