@@ -19,9 +19,9 @@
 //! The projected directions come from a Cholesky factor of `G` and one of
 //! the active rows' Gram matrix `M = Nᵀ G⁻¹ N` (at most 16 × 16 here),
 //! which grows by a row when a constraint is added and is refactorised
-//! from the dropped row on when one is dropped — instead of Goldfarb and Idnani's updates of a QR
-//! factorisation by rotations: slower by a constant, but short and easy to
-//! check, and the sizes keep it cheap. A warm start (the rows that bound
+//! from the dropped row on when one is dropped — instead of Goldfarb and
+//! Idnani's updates of a QR factorisation by rotations: slower by a
+//! constant, but short and easy to check, and the sizes keep it cheap. A warm start (the rows that bound
 //! in the SQP's previous, similar subproblem) starts active; those whose
 //! multipliers come out negative are dropped before the method goes on.
 //!

@@ -392,55 +392,23 @@ impl FrameConstraints {
     }
 
     /// Every constraint as dense rows `C θ ≤ d` (boxes included, infinite
-    /// bounds dropped), the form the QP solver takes.
+    /// bounds dropped), the form the QP solver takes: the rows of
+    /// `as_matrix`.
     pub fn as_rows(&self) -> (Vec<Vec<f64>>, Vec<f64>) {
-        let n = self.lower.len();
-        let mut rows = Vec::new();
-        let mut rhs = Vec::new();
-        for i in 0..n {
-            if self.upper[i].is_finite() {
-                let mut r = vec![0.0; n];
-                r[i] = 1.0;
-                rows.push(r);
-                rhs.push(self.upper[i]);
-            }
-            if self.lower[i].is_finite() {
-                let mut r = vec![0.0; n];
-                r[i] = -1.0;
-                rows.push(r);
-                rhs.push(-self.lower[i]);
-            }
-        }
-        if self.monotone {
-            // −σ (θ_i − θ_{i−1}) ≤ 0, with θ_0 = π/2 fixed.
-            for i in 0..n {
-                let mut r = vec![0.0; n];
-                r[i] = -self.sign;
-                if i == 0 {
-                    rows.push(r);
-                    rhs.push(-self.sign * NEUTRAL_ANGLE);
-                } else {
-                    r[i - 1] = self.sign;
-                    rows.push(r);
-                    rhs.push(0.0);
-                }
-            }
-        }
-        if let Some((c, d)) = &self.rows {
-            for (row, bound) in c.row_iter().zip(d) {
-                rows.push(row.iter().copied().collect());
-                rhs.push(*bound);
-            }
-        }
-        (rows, rhs)
+        let (c, d) = self.as_matrix();
+        (
+            c.row_iter().map(|r| r.iter().copied().collect()).collect(),
+            d,
+        )
     }
 }
 
 impl FrameConstraints {
-    /// [`Self::as_rows`] as one matrix `C` and its right-hand sides `d`,
-    /// the form the dual active-set QPs take.
-    /// Built in place (the same rows in the same order as `as_rows`): it
-    /// runs once per quick SQP of every noisy frame.
+    /// Every constraint as one matrix `C` and its right-hand sides `d`
+    /// (`C θ ≤ d`; boxes included, infinite bounds dropped), the form the
+    /// dual active-set QPs take: upper and lower bounds link by link, the
+    /// monotone rows, the user's rows. Built in place: it runs once per
+    /// quick SQP of every noisy frame.
     pub(crate) fn as_matrix(&self) -> (DMatrix<f64>, Vec<f64>) {
         let n = self.lower.len();
         let bounds = |b: &[f64]| b.iter().filter(|v| v.is_finite()).count();
@@ -539,7 +507,7 @@ mod tests {
     }
 
     #[test]
-    fn the_matrix_form_holds_the_same_rows_in_the_same_order() {
+    fn the_matrix_form_breaks_a_row_exactly_where_violation_says() {
         let chain = Chain::uniform(4, 20.0).unwrap();
         let user = (
             DMatrix::from_row_slice(2, 4, &[1.0, 0.0, 0.0, -1.0, 0.0, 2.0, 3.0, 0.0]),
@@ -549,6 +517,13 @@ mod tests {
         // bound makes every one finite), 4 monotone rows, 2 of the user's;
         // then without the physical constraints: no monotone rows, and the
         // first link's lower bound infinite, so dropped.
+        let mut seed = 0x2545_f491_4f6c_dd1d_u64;
+        let mut uniform = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
         for (monotone, count) in [(true, 14), (false, 9)] {
             let options = ConstraintOptions {
                 lower_bounds_rad: Some(vec![f64::NEG_INFINITY, 0.5, 0.5, 0.5]),
@@ -558,18 +533,24 @@ mod tests {
                 ..ConstraintOptions::default()
             };
             let set = FrameConstraints::for_frame(&chain, &options, -1.0, None, Some(&user));
-            let (rows, rhs) = set.as_rows();
             let (c, d) = set.as_matrix();
-            assert_eq!(rows.len(), count);
-            assert_eq!(d, rhs);
-            assert_eq!((c.nrows(), c.ncols()), (rows.len(), 4));
-            for (i, row) in rows.iter().enumerate() {
-                assert_eq!(
-                    c.row(i).iter().copied().collect::<Vec<_>>(),
-                    *row,
-                    "row {i}"
+            assert_eq!((c.nrows(), c.ncols(), d.len()), (count, 4, count));
+            // `violation` reads the bounds, the monotone rows and the
+            // user's rows directly: the largest breach of `C θ ≤ d` is it.
+            for _ in 0..200 {
+                let theta: Vec<f64> = (0..4).map(|_| 0.3 + 2.0 * uniform()).collect();
+                let breach = (&c * DVector::from_column_slice(&theta))
+                    .iter()
+                    .zip(&d)
+                    .fold(0.0_f64, |w, (l, r)| w.max(l - r));
+                assert!(
+                    (breach - set.violation(&theta)).abs() < 1e-12,
+                    "{theta:?}: {breach} against {}",
+                    set.violation(&theta)
                 );
             }
+            let (rows, rhs) = set.as_rows();
+            assert_eq!((rows.len(), rhs), (count, d));
         }
     }
 }
