@@ -31,6 +31,8 @@
 
 use nalgebra::{DMatrix, DVector};
 
+use super::dot;
+
 /// A constraint's normal counts as dependent on the active ones when its
 /// G⁻¹-projection keeps less than this fraction of its G⁻¹-norm.
 const DEPENDENT: f64 = 1e-12;
@@ -145,7 +147,7 @@ impl Active {
         let at = |i: usize| i * (i + 1) / 2;
         for i in 0..q {
             let row = &self.factor[at(i)..at(i) + i + 1];
-            let s: f64 = row[..i].iter().zip(&v[..i]).map(|(a, b)| a * b).sum();
+            let s = dot(&row[..i], &v[..i]);
             v[i] = (v[i] - s) / row[i];
         }
         for i in (0..q).rev() {
@@ -211,7 +213,7 @@ fn extend_factor(
     for (i, ni) in normals.chunks_exact(n).enumerate() {
         let row = i * (i + 1) / 2;
         let (done, l) = factor.split_at(start);
-        let s: f64 = done[row..row + i].iter().zip(l).map(|(a, b)| a * b).sum();
+        let s = dot(&done[row..row + i], l);
         let v = (dot(ni, w) - s) / done[row + i];
         factor.push(v);
     }
@@ -224,10 +226,6 @@ fn extend_factor(
     }
     factor.push(pivot.sqrt());
     true
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 /// `G = L Lᵀ` (Cholesky), applied as `G⁻¹ v` by two triangular solves
@@ -263,20 +261,12 @@ impl HessianFactor {
         w[..first].fill(0.0);
         for i in first..n {
             let row = &self.rows[i * n..i * n + i + 1];
-            let s: f64 = row[first..i]
-                .iter()
-                .zip(&w[first..i])
-                .map(|(a, b)| a * b)
-                .sum();
+            let s = dot(&row[first..i], &w[first..i]);
             w[i] = (v[i] - s) / row[i];
         }
         for i in (0..n).rev() {
             let column = &self.columns[i * n..(i + 1) * n];
-            let s: f64 = column[i + 1..]
-                .iter()
-                .zip(&w[i + 1..])
-                .map(|(a, b)| a * b)
-                .sum();
+            let s = dot(&column[i + 1..], &w[i + 1..]);
             w[i] = (w[i] - s) / column[i];
         }
     }

@@ -46,6 +46,12 @@ pub use track::TrackOptions;
 /// A tip residual at or below this (mm) counts as "the tip is reached".
 pub const REACHED_MM: f64 = 1e-6;
 
+/// `aᵀb` of two slices (of the shorter's length), summed in order: the one
+/// dot product the solvers' flat-slice algebra shares.
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
 /// An inverse-kinematics method, by its public name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
 pub enum Method {

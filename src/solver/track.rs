@@ -86,7 +86,7 @@ use super::banded::{Factor, SymBanded};
 use super::constraints::{self, BendDirection, FrameConstraints};
 use super::smoothing::{self, TipSmoothing};
 use super::{
-    Checkpoint, FrameFit, FrameSolution, FrameStatus, Method, SolveOptions, TrackSolution,
+    dot, Checkpoint, FrameFit, FrameSolution, FrameStatus, Method, SolveOptions, TrackSolution,
     REACHED_MM,
 };
 use crate::error::InputError;
@@ -357,7 +357,7 @@ fn nearest_admissible_at(
             let row: Vec<f64> = (0..n)
                 .map(|i| dir[0] * jac[(0, i)] + dir[1] * jac[(1, i)])
                 .collect();
-            let lhs: f64 = row.iter().zip(&theta).map(|(a, b)| a * b).sum();
+            let lhs = dot(&row, &theta);
             eq_rows.extend(row);
             eq_rhs.push(lhs + dir[0] * r.x + dir[1] * r.y);
         }
@@ -1194,10 +1194,6 @@ fn aitken_factor(b: f64, d: f64) -> f64 {
     } else {
         1.0
     }
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 /// Where a fit is, for progress reports: `(done, total)` in passes.
