@@ -31,6 +31,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
+use super::cholesky::Cholesky;
 use super::dot;
 
 /// A constraint's normal counts as dependent on the active ones when its
@@ -228,50 +229,6 @@ fn extend_factor(
     true
 }
 
-/// `G = L Lᵀ` (Cholesky), applied as `G⁻¹ v` by two triangular solves
-/// on flat copies of `L` (row-major for the forward pass, column-major for
-/// the backward one, so both read contiguous memory): a quarter of the
-/// instructions of nalgebra's generic solve, with no allocation. Most
-/// normals (bounds, monotone rows) begin with zeros, which the forward pass
-/// skips.
-struct HessianFactor {
-    n: usize,
-    /// `L` row-major.
-    rows: Vec<f64>,
-    /// `L` column-major (`Lᵀ` row-major).
-    columns: Vec<f64>,
-}
-
-impl HessianFactor {
-    /// The factor of `g`; `None` unless it is positive definite.
-    fn new(g: &DMatrix<f64>) -> Option<Self> {
-        let l = g.clone().cholesky()?.unpack();
-        let n = g.nrows();
-        Some(Self {
-            n,
-            rows: l.transpose().as_slice().to_vec(),
-            columns: l.as_slice().to_vec(),
-        })
-    }
-
-    /// `w = G⁻¹ v`.
-    fn apply(&self, v: &[f64], w: &mut [f64]) {
-        let n = self.n;
-        let first = v.iter().position(|x| *x != 0.0).unwrap_or(n);
-        w[..first].fill(0.0);
-        for i in first..n {
-            let row = &self.rows[i * n..i * n + i + 1];
-            let s = dot(&row[first..i], &w[first..i]);
-            w[i] = (v[i] - s) / row[i];
-        }
-        for i in (0..n).rev() {
-            let column = &self.columns[i * n..(i + 1) * n];
-            let s = dot(&column[i + 1..], &w[i + 1..]);
-            w[i] = (w[i] - s) / column[i];
-        }
-    }
-}
-
 /// Solves the QP of the module docs (see [`Dense`] for what comes back).
 ///
 /// `warm` names rows expected to bind (say, the previous SQP step's): they
@@ -287,12 +244,12 @@ pub(crate) fn solve(
     warm: &[usize],
 ) -> Dense {
     let n = g.nrows();
-    let Some(inverse) = HessianFactor::new(g) else {
+    let Some(inverse) = Cholesky::new(g) else {
         return Dense::Failed;
     };
     // The unconstrained minimum x₀ = −G⁻¹ a.
     let mut x0 = vec![0.0; n];
-    inverse.apply(a.as_slice(), &mut x0);
+    inverse.solve(a.as_slice(), &mut x0);
     for v in &mut x0 {
         *v = -*v;
     }
@@ -318,7 +275,7 @@ pub(crate) fn solve(
             *v *= sign;
         }
         let b = eq_rhs[k] * sign;
-        inverse.apply(&normal, &mut w);
+        inverse.solve(&normal, &mut w);
         active.directions(&w, &mut z, &mut r);
         let zn = dot(&z, &normal);
         if zn <= DEPENDENT * dot(&w, &normal) {
@@ -354,7 +311,7 @@ pub(crate) fn solve(
                 continue;
             }
             row_of(rows, j, -1.0, &mut normal);
-            inverse.apply(&normal, &mut w);
+            inverse.solve(&normal, &mut w);
             if active.push(Row::Inequality(j), (&normal, -rhs[j]), &w, 0.0) {
                 is_active[j] = true;
             }
@@ -402,7 +359,7 @@ pub(crate) fn solve(
         };
         row_of(rows, p, -1.0, &mut normal);
         let b = -rhs[p];
-        inverse.apply(&normal, &mut w);
+        inverse.solve(&normal, &mut w);
         let mut added = 0.0;
         loop {
             changes += 1;

@@ -58,11 +58,20 @@
 //! chain is admissible it is the answer, and the frame is `unreachable`
 //! without an SQP; noisy tips near the straight pose land there often.
 //!
+//! *Noise-aware fast path* (τ > 0): Newton's method on the quick SQP's
+//! problem below with every linear row left out and the tip's disc kept
+//! exactly (not as a polygon), each step's subproblem solved in closed
+//! form up to the disc's one multiplier (a two-dimensional secular
+//! equation). Most noisy frames' answers bind no linear row, and such an
+//! answer is the whole problem's; a frame whose answer breaks a row goes
+//! on to the quick SQP.
+//!
 //! *Quick SQP* (when the candidate violates a constraint — a noisy tip's
 //! family member often bends against the monotone or adaptive constraints
-//! — and for every frame with a tip tolerance): Newton's method on the
-//! optimality conditions, each step a QP solved by the dual active-set
-//! method of [`super::active_set`] in a few microseconds. The tip condition
+//! — and for the frames with a tip tolerance that the fast path above
+//! leaves to it): Newton's method on the optimality conditions, each step
+//! a QP solved by the dual active-set method of [`super::active_set`] in a
+//! few microseconds. The tip condition
 //! is linearised as two equalities (τ = 0) or as a polygon of 16 tangents
 //! to the tip's disc turned to touch it where the tip lies (τ > 0); every
 //! linear constraint is a row. Where the linearised tip misses every
@@ -107,10 +116,11 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::active_set::{self, Dense};
+use super::cholesky::Cholesky;
 use super::constraints::{self, BendDirection, ConstraintOptions, FrameConstraints};
 use super::family::CurvatureFamily;
 use super::qp::{self, Cone, Outcome};
-use super::{FrameSolution, FrameStatus, REACHED_MM};
+use super::{dot, FrameSolution, FrameStatus, REACHED_MM};
 use crate::error::InputError;
 use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
 
@@ -247,6 +257,8 @@ struct Smoothness {
     g: DMatrix<f64>,
     h: DVector<f64>,
     gtg: DMatrix<f64>,
+    /// `Gᵀ h`: E's gradient is `Gᵀ G θ − Gᵀ h`.
+    gth: DVector<f64>,
 }
 
 impl Smoothness {
@@ -280,7 +292,8 @@ impl Smoothness {
         let g = &d * &k;
         let h = &d * &k0;
         let gtg = g.transpose() * &g;
-        Self { g, h, gtg }
+        let gth = g.transpose() * &h;
+        Self { g, h, gtg, gth }
     }
 
     fn residual(&self, theta: &DVector<f64>) -> DVector<f64> {
@@ -429,11 +442,14 @@ impl AngleOpt {
             theta = start;
         }
 
-        let outcome = self.quick_sqp(target, &theta, &set).unwrap_or_else(|| {
-            #[cfg(test)]
-            tests::FALLBACKS.with(|n| n.set(n.get() + 1));
-            self.sqp(target, theta, &set)
-        });
+        let outcome = self
+            .disc_newton(target, &theta, &set)
+            .or_else(|| self.quick_sqp(target, &theta, &set))
+            .unwrap_or_else(|| {
+                #[cfg(test)]
+                tests::FALLBACKS.with(|n| n.set(n.get() + 1));
+                self.sqp(target, theta, &set)
+            });
         let status = match outcome.state {
             SqpState::Converged
                 if outcome.residual <= self.options.tip_tolerance_mm + REACHED_MM =>
@@ -493,6 +509,158 @@ impl AngleOpt {
             family_rate,
         });
         FrameSolution::new(&self.chain, theta, target, iterations, status)
+    }
+
+    /// The noise-aware setting's fast path (τ > 0): Newton's method on the
+    /// quick SQP's problem with every linear row left out, each step's
+    /// subproblem
+    ///
+    /// ```text
+    /// minimise ½ δᵀ H δ + gᵀ δ   subject to ‖r − J δ‖ ≤ τ
+    /// ```
+    ///
+    /// solved on the disc itself (where the quick SQP takes a polygon of
+    /// its tangents) in two dimensions: with `δ₀ = −H⁻¹ g`, `P = H⁻¹ Jᵀ`,
+    /// `S = J P` (2 × 2) and `y₀ = r − J δ₀`, the step is
+    /// `δ₀ + ν P (I + ν S)⁻¹ y₀`, the disc's multiplier ν ≥ 0 the root of
+    /// `‖(I + ν S)⁻¹ y₀‖ = τ` (zero when `y₀` is inside the disc): one
+    /// factorisation and three triangular solve pairs a step, where the
+    /// quick SQP's QP has the disc's 16 rows and every linear row. The
+    /// disc in the subproblem carries its own `ν JᵀJ`, so `H` holds only
+    /// the tip's curvature `ν l_i (cos θ_i, sin θ_i)·r` beyond E, μ and
+    /// ε's Gauss-Newton term (counting `ν JᵀJ` in `H` as well, as the
+    /// polygon needs, halves each step's gain: 15-20 steps where 4-6 do).
+    ///
+    /// Why its answer is the answer: most noisy frames' answers bind no
+    /// linear row (on the example tracks, 67 of 79 and 86 of 118 frames),
+    /// and a shape that satisfies every row and the optimality conditions
+    /// of the problem without them satisfies those of the whole problem,
+    /// the rows' multipliers zero. `None` (and the quick SQP runs from the
+    /// same start) when the shape it settles on breaks a row, a breach
+    /// grows beyond what the remaining steps can mend, a step's `H` is not
+    /// positive definite, no step reaches the linearised disc, or the
+    /// steps do not settle within [`QUICK_ITERATIONS`].
+    fn disc_newton(
+        &self,
+        target: Point,
+        start: &[f64],
+        set: &FrameConstraints,
+    ) -> Option<SqpOutcome> {
+        let tau = self.options.tip_tolerance_mm;
+        if !self.options.fast_path || tau == 0.0 {
+            return None;
+        }
+        let n = self.chain.links();
+        let epsilon = self.options.tip_weight;
+        let (mu, reference) = self.temporal_reference();
+        let gtg = &self.smoothness.gtg;
+        let mut theta = start.to_vec();
+        let mut jacobian = DMatrix::zeros(2, n);
+        let mut hessian = DMatrix::zeros(n, n);
+        let (mut grad, mut delta) = (vec![0.0; n], vec![0.0; n]);
+        // Jᵀ's columns and H⁻¹ Jᵀ's.
+        let (mut jx, mut jy) = (vec![0.0; n], vec![0.0; n]);
+        let (mut px, mut py) = (vec![0.0; n], vec![0.0; n]);
+        // The multiplier of the disc `½ ‖X − tip‖² ≤ ½ τ²`.
+        let mut nu = 0.0;
+        let mut last_step = f64::INFINITY;
+        for iterations in 1..=QUICK_ITERATIONS {
+            let tip = self.chain.tip_and_jacobian_into(&theta, &mut jacobian);
+            let r = target - tip;
+            for i in 0..n {
+                jx[i] = jacobian[(0, i)];
+                jy[i] = jacobian[(1, i)];
+            }
+            // The gradient of E + μ + ε:
+            // Gᵀ G θ − Gᵀ h + μ (θ − θ_prev) − ε Jᵀ r.
+            for i in 0..n {
+                let column = &gtg.as_slice()[i * n..(i + 1) * n];
+                grad[i] = dot(column, &theta)
+                    - self.smoothness.gth[i]
+                    - epsilon * (jx[i] * r.x + jy[i] * r.y);
+                if let Some(p) = &reference {
+                    grad[i] += mu * (theta[i] - p[i]);
+                }
+            }
+            // The Lagrangian's Hessian: E's and μ's, ε JᵀJ (Gauss-Newton),
+            // and the disc's curvature beyond what the subproblem's disc
+            // holds itself (ν JᵀJ): ν l_i (cos θ_i, sin θ_i)·r on the
+            // diagonal, the tip's own curvature.
+            for j in 0..n {
+                for i in 0..n {
+                    hessian[(i, j)] = gtg[(i, j)] + epsilon * (jx[i] * jx[j] + jy[i] * jy[j]);
+                }
+            }
+            for i in 0..n {
+                hessian[(i, i)] += nu * along_link(&jacobian, i, r);
+                if reference.is_some() {
+                    hessian[(i, i)] += mu;
+                }
+            }
+            // Where that curvature makes H indefinite, its negative part
+            // is clipped, as in the quick SQP.
+            let factor = Cholesky::new(&hessian).or_else(|| {
+                for i in 0..n {
+                    hessian[(i, i)] -= (nu * along_link(&jacobian, i, r)).min(0.0);
+                }
+                Cholesky::new(&hessian)
+            })?;
+            factor.solve(&grad, &mut delta);
+            for d in &mut delta {
+                *d = -*d;
+            }
+            let y0 = r - Point::new(dot(&jx, &delta), dot(&jy, &delta));
+            if y0.norm() <= tau {
+                nu = 0.0;
+            } else {
+                factor.solve(&jx, &mut px);
+                factor.solve(&jy, &mut py);
+                let cross = 0.5 * (dot(&jx, &py) + dot(&jy, &px));
+                let s = nalgebra::Matrix2::new(dot(&jx, &px), cross, cross, dot(&jy, &py));
+                nu = disc_multiplier(&s, y0, tau)?;
+                // w = ν (I + ν S)⁻¹ y₀, the residual the step leaves times ν.
+                let w = (nalgebra::Matrix2::identity() + s * nu).try_inverse()? * y0 * nu;
+                for i in 0..n {
+                    delta[i] += px[i] * w.x + py[i] * w.y;
+                }
+            }
+            for (t, d) in theta.iter_mut().zip(&delta) {
+                *t += d;
+            }
+            // The quick SQP's rule: steps end at the subproblems'
+            // precision, or at 1e-9 rad once they stop shrinking.
+            let step = delta.iter().fold(0.0, |m: f64, d| m.max(d.abs()));
+            let shrinking = step < 0.5 * last_step;
+            last_step = step;
+            let tolerance = if step <= QUICK_FLOOR_STEP && !shrinking {
+                QUICK_FLOOR_STEP
+            } else {
+                QUICK_STEP_TOLERANCE
+            };
+            if !step.is_finite() {
+                return None;
+            }
+            // The quick SQP's rule for disc steps that stop shrinking at
+            // this size: the multiplier's weight leaves their last digits
+            // to rounding.
+            let settled = step <= ELASTIC_SETTLED_STEP && !shrinking;
+            let breach = set.violation(&theta);
+            // Bounds and monotone rows move by at most 2 step a step, and
+            // steps that halve have at most one step's worth of way left:
+            // a breach beyond that will not be mended (a guess that
+            // costs only time when wrong).
+            if shrinking && breach > 4.0 * step {
+                return None;
+            }
+            if step <= tolerance || settled {
+                if breach > QUICK_SLACK {
+                    return None;
+                }
+                let theta = DVector::from_vec(theta);
+                return Some(self.outcome(theta, target, SqpState::Converged, iterations));
+            }
+        }
+        None
     }
 
     /// The general path's quick form: Newton's method on the optimality
@@ -915,6 +1083,48 @@ fn project(theta: &[f64], set: &FrameConstraints) -> Option<DVector<f64>> {
         .filter(|x| set.violation(x.as_slice()) <= QUICK_SLACK)
 }
 
+/// The multiplier ν ≥ 0 of the linearised disc `½ ‖y‖² ≤ ½ τ²` in
+/// [`AngleOpt::disc_newton`]'s step: the root of `‖(I + ν S)⁻¹ y₀‖ = τ`
+/// (`S` the 2 × 2 positive semi-definite `J H⁻¹ Jᵀ`, `‖y₀‖ > τ`). In S's
+/// eigenbasis the residual is `c_k / (1 + ν s_k)`, the trust-region
+/// method's secular equation in disguise, so `1/‖y(ν)‖ − 1/τ` is concave
+/// and increasing and Newton's method from ν = 0 climbs to the root
+/// without overshooting. `None` when no ν reaches the disc (the part of
+/// `y₀` that `S` cannot move, as at the straight chain, lies outside it).
+fn disc_multiplier(s: &nalgebra::Matrix2<f64>, y0: Point, tau: f64) -> Option<f64> {
+    let eigen = s.symmetric_eigen();
+    let c = eigen.eigenvectors.transpose() * y0;
+    let largest = eigen.eigenvalues.max();
+    let stuck: f64 = (0..2)
+        .filter(|&k| eigen.eigenvalues[k] <= 1e-12 * largest)
+        .map(|k| c[k] * c[k])
+        .sum();
+    if largest.is_nan() || largest <= 0.0 || stuck >= tau * tau {
+        return None;
+    }
+    let mut nu = 0.0_f64;
+    for _ in 0..100 {
+        let (mut y2, mut slope) = (0.0, 0.0);
+        for k in 0..2 {
+            let (sk, ck) = (eigen.eigenvalues[k].max(0.0), c[k]);
+            let d = 1.0 + nu * sk;
+            y2 += ck * ck / (d * d);
+            slope += ck * ck * sk / (d * d * d);
+        }
+        let norm = y2.sqrt();
+        // ψ = 1/‖y‖ − 1/τ and ψ' = Σ c² s / (1 + ν s)³ / ‖y‖³.
+        let next = nu - (1.0 / norm - 1.0 / tau) * y2 * norm / slope;
+        if !next.is_finite() {
+            return None;
+        }
+        if next <= nu || next - nu <= 1e-15 * next {
+            return Some(nu.max(next));
+        }
+        nu = next;
+    }
+    None
+}
+
 /// `l_i (cos θ_i, sin θ_i) · v`, link `i`'s length times its direction
 /// against `v`: the tip condition's curvature along `θ_i`. Read off the
 /// tip Jacobian's column `l_i (−sin θ_i, cos θ_i)`, which the quick SQP
@@ -1093,6 +1303,32 @@ mod tests {
         pub(super) static FALLBACKS: Cell<usize> = const { Cell::new(0) };
     }
 
+    /// Arcs bending both ways through neutral at 4 Hz with 0.05 mm tip
+    /// noise and a 2.2 mm glitch every 40 frames, on a 16-link, 20 mm
+    /// chain: `(t, target)`.
+    fn noisy_arcs(amplitude: f64, seed: &mut u64) -> Vec<(f64, Point)> {
+        (0..160)
+            .map(|k| {
+                let t = k as f64 / 4.0;
+                let kappa = amplitude * (std::f64::consts::TAU * t / 16.0).sin();
+                let arc = if kappa.abs() < 1e-12 {
+                    Point::new(0.0, 20.0)
+                } else {
+                    Point::new((kappa * 20.0).cos() - 1.0, (kappa * 20.0).sin()) / kappa
+                };
+                let glitch = if k % 40 == 17 {
+                    Point::new(2.0, -1.0)
+                } else {
+                    Point::zeros()
+                };
+                (
+                    t,
+                    arc + glitch + Point::new(0.05 * noise(seed), 0.05 * noise(seed)),
+                )
+            })
+            .collect()
+    }
+
     /// With a tip tolerance every noisy frame is an SQP, and the quick SQP
     /// answers each itself: the trust-region SQP is for the frames it
     /// cannot settle, and costs a hundred times more. Frames whose tip
@@ -1108,25 +1344,9 @@ mod tests {
         let mut seed = 1u64;
         let mut frames = 0;
         FALLBACKS.with(|n| n.set(0));
-        // Arcs bending both ways through neutral at 4 Hz, 0.05 mm noise,
-        // a glitch every 40 frames; two amplitudes.
         for amplitude in [0.04, 0.06] {
             let mut solver = AngleOpt::new(&chain, &options).unwrap();
-            for k in 0..160 {
-                let t = k as f64 / 4.0;
-                let kappa = amplitude * (std::f64::consts::TAU * t / 16.0).sin();
-                let arc = if kappa.abs() < 1e-12 {
-                    Point::new(0.0, 20.0)
-                } else {
-                    Point::new((kappa * 20.0).cos() - 1.0, (kappa * 20.0).sin()) / kappa
-                };
-                let glitch = if k % 40 == 17 {
-                    Point::new(2.0, -1.0)
-                } else {
-                    Point::zeros()
-                };
-                let target =
-                    arc + glitch + Point::new(0.05 * noise(&mut seed), 0.05 * noise(&mut seed));
+            for (k, (t, target)) in noisy_arcs(amplitude, &mut seed).into_iter().enumerate() {
                 let set = solver.constraints_for(t, target);
                 let sol = solver.solve_frame(t, target);
                 assert!(set.violation(&sol.angles) <= 1e-9, "frame {k}");
@@ -1135,5 +1355,46 @@ mod tests {
         }
         let fallbacks = FALLBACKS.with(Cell::get);
         assert_eq!(fallbacks, 0, "{fallbacks} of {frames} frames fell back");
+    }
+
+    /// The noise-aware fast path leaves the linear rows out, so where it
+    /// answers, its answer must be the one the quick SQP finds with every
+    /// row in its QPs (from the same start, the previous frame's shape):
+    /// the same shape, the tip in its disc, every row kept. And it must
+    /// answer most noisy frames, or it is only a detour.
+    #[test]
+    fn the_disc_newton_path_finds_the_quick_sqps_answer() {
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let options = AngleOptOptions {
+            tip_tolerance_mm: 0.05,
+            ..AngleOptOptions::default()
+        };
+        let mut seed = 7u64;
+        let (mut frames, mut answered) = (0, 0);
+        for amplitude in [0.04, 0.06] {
+            let mut solver = AngleOpt::new(&chain, &options).unwrap();
+            let mut start = vec![NEUTRAL_ANGLE; 16];
+            for (k, (t, target)) in noisy_arcs(amplitude, &mut seed).into_iter().enumerate() {
+                let set = solver.constraints_for(t, target);
+                frames += 1;
+                if let Some(fast) = solver.disc_newton(target, &start, &set) {
+                    answered += 1;
+                    let quick = solver.quick_sqp(target, &start, &set).expect("quick SQP");
+                    let apart = fast
+                        .theta
+                        .iter()
+                        .zip(&quick.theta)
+                        .fold(0.0, |m: f64, (a, b)| m.max((a - b).abs()));
+                    assert!(apart <= 1e-6, "frame {k}: {apart} rad apart");
+                    assert!(fast.residual <= 0.05 + 1e-9, "frame {k}: {}", fast.residual);
+                    assert!(set.violation(&fast.theta) <= QUICK_SLACK, "frame {k}");
+                }
+                start = solver.solve_frame(t, target).angles;
+            }
+        }
+        assert!(
+            2 * answered > frames,
+            "{answered} of {frames} frames answered"
+        );
     }
 }

@@ -19,6 +19,7 @@
 mod active_set;
 pub mod angleopt;
 mod banded;
+mod cholesky;
 pub mod closed_form;
 pub mod constraints;
 mod family;
