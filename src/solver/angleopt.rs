@@ -645,10 +645,11 @@ impl AngleOpt {
             // to rounding.
             let settled = step <= ELASTIC_SETTLED_STEP && !shrinking;
             let breach = set.violation(&theta);
-            // Bounds and monotone rows move by at most 2 step a step, and
-            // steps that halve have at most one step's worth of way left:
-            // a breach beyond that will not be mended (a guess that
-            // costs only time when wrong).
+            // A step moves a bound or monotone row by at most twice its
+            // size, and steps that keep halving add up to at most this
+            // one: a breach beyond twice what they could mend will stay
+            // (a guess, which costs only time when wrong: the quick SQP
+            // takes the frame).
             if shrinking && breach > 4.0 * step {
                 return None;
             }
