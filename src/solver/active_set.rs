@@ -32,7 +32,7 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::cholesky::Cholesky;
-use super::dot;
+use super::{axpy, dot};
 
 /// A constraint's normal counts as dependent on the active ones when its
 /// G⁻¹-projection keeps less than this fraction of its G⁻¹-norm.
@@ -410,13 +410,6 @@ pub(crate) fn solve(
                 return Dense::Failed;
             }
         }
-    }
-}
-
-/// `x += t z`.
-fn axpy(x: &mut [f64], t: f64, z: &[f64]) {
-    for (xi, zi) in x.iter_mut().zip(z) {
-        *xi += t * zi;
     }
 }
 

@@ -120,7 +120,7 @@ use super::cholesky::Cholesky;
 use super::constraints::{self, BendDirection, ConstraintOptions, FrameConstraints};
 use super::family::CurvatureFamily;
 use super::qp::{self, Cone, Outcome};
-use super::{dot, FrameSolution, FrameStatus, REACHED_MM};
+use super::{axpy, dot, FrameSolution, FrameStatus, REACHED_MM};
 use crate::error::InputError;
 use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
 
@@ -257,8 +257,6 @@ struct Smoothness {
     g: DMatrix<f64>,
     h: DVector<f64>,
     gtg: DMatrix<f64>,
-    /// `Gᵀ h`: E's gradient is `Gᵀ G θ − Gᵀ h`.
-    gth: DVector<f64>,
 }
 
 impl Smoothness {
@@ -292,12 +290,16 @@ impl Smoothness {
         let g = &d * &k;
         let h = &d * &k0;
         let gtg = g.transpose() * &g;
-        let gth = g.transpose() * &h;
-        Self { g, h, gtg, gth }
+        Self { g, h, gtg }
     }
 
     fn residual(&self, theta: &DVector<f64>) -> DVector<f64> {
         &self.g * theta - &self.h
+    }
+
+    /// E's gradient, `Gᵀ (G θ − h)`.
+    fn gradient(&self, theta: &DVector<f64>) -> DVector<f64> {
+        self.g.transpose() * self.residual(theta)
     }
 }
 
@@ -554,10 +556,10 @@ impl AngleOpt {
         let epsilon = self.options.tip_weight;
         let (mu, reference) = self.temporal_reference();
         let gtg = &self.smoothness.gtg;
-        let mut theta = start.to_vec();
+        let mut theta = DVector::from_column_slice(start);
         let mut jacobian = DMatrix::zeros(2, n);
         let mut hessian = DMatrix::zeros(n, n);
-        let (mut grad, mut delta) = (vec![0.0; n], vec![0.0; n]);
+        let mut delta = vec![0.0; n];
         // Jᵀ's columns and H⁻¹ Jᵀ's.
         let (mut jx, mut jy) = (vec![0.0; n], vec![0.0; n]);
         let (mut px, mut py) = (vec![0.0; n], vec![0.0; n]);
@@ -565,22 +567,21 @@ impl AngleOpt {
         let mut nu = 0.0;
         let mut last_step = f64::INFINITY;
         for iterations in 1..=QUICK_ITERATIONS {
-            let tip = self.chain.tip_and_jacobian_into(&theta, &mut jacobian);
+            let tip = self
+                .chain
+                .tip_and_jacobian_into(theta.as_slice(), &mut jacobian);
             let r = target - tip;
             for i in 0..n {
                 jx[i] = jacobian[(0, i)];
                 jy[i] = jacobian[(1, i)];
             }
-            // The gradient of E + μ + ε:
-            // Gᵀ G θ − Gᵀ h + μ (θ − θ_prev) − ε Jᵀ r.
+            // The gradient of E + μ + ε: E's, μ (θ − θ_prev), − ε Jᵀ r.
+            let mut grad = self.smoothness.gradient(&theta);
+            if let Some(p) = &reference {
+                grad += (&theta - p) * mu;
+            }
             for i in 0..n {
-                let column = &gtg.as_slice()[i * n..(i + 1) * n];
-                grad[i] = dot(column, &theta)
-                    - self.smoothness.gth[i]
-                    - epsilon * (jx[i] * r.x + jy[i] * r.y);
-                if let Some(p) = &reference {
-                    grad[i] += mu * (theta[i] - p[i]);
-                }
+                grad[i] -= epsilon * (jx[i] * r.x + jy[i] * r.y);
             }
             // The Lagrangian's Hessian: E's and μ's, ε JᵀJ (Gauss-Newton),
             // and the disc's curvature beyond what the subproblem's disc
@@ -605,7 +606,7 @@ impl AngleOpt {
                 }
                 Cholesky::new(&hessian)
             })?;
-            factor.solve(&grad, &mut delta);
+            factor.solve(grad.as_slice(), &mut delta);
             for d in &mut delta {
                 *d = -*d;
             }
@@ -624,9 +625,7 @@ impl AngleOpt {
                     delta[i] += px[i] * w.x + py[i] * w.y;
                 }
             }
-            for (t, d) in theta.iter_mut().zip(&delta) {
-                *t += d;
-            }
+            axpy(theta.as_mut_slice(), 1.0, &delta);
             // The quick SQP's rule: steps end at the subproblems'
             // precision, or at 1e-9 rad once they stop shrinking.
             let step = delta.iter().fold(0.0, |m: f64, d| m.max(d.abs()));
@@ -644,7 +643,7 @@ impl AngleOpt {
             // this size: the multiplier's weight leaves their last digits
             // to rounding.
             let settled = step <= ELASTIC_SETTLED_STEP && !shrinking;
-            let breach = set.violation(&theta);
+            let breach = set.violation(theta.as_slice());
             // A step moves a bound or monotone row by at most twice its
             // size, and steps that keep halving add up to at most this
             // one: a breach beyond twice what they could mend will stay
@@ -657,7 +656,6 @@ impl AngleOpt {
                 if breach > QUICK_SLACK {
                     return None;
                 }
-                let theta = DVector::from_vec(theta);
                 return Some(self.outcome(theta, target, SqpState::Converged, iterations));
             }
         }
@@ -725,7 +723,7 @@ impl AngleOpt {
             // clipped to ≥ 0, as in the trust-region SQP, so that the
             // subproblem stays convex).
             let mut hessian = self.smoothness.gtg.clone();
-            let mut grad = self.smoothness.g.transpose() * self.smoothness.residual(&theta);
+            let mut grad = self.smoothness.gradient(&theta);
             if let Some(p) = &reference {
                 grad += (&theta - p) * mu;
                 for i in 0..n {

@@ -17,7 +17,7 @@
 
 use nalgebra::DMatrix;
 
-use super::dot;
+use super::{axpy, dot};
 
 /// `G = L Lᵀ`, `L` column-major in one flat buffer (its strict upper part
 /// left as it was). Both triangular passes run down columns: the forward
@@ -77,16 +77,6 @@ impl Cholesky {
             let s = dot(&column[i + 1..], &w[i + 1..]);
             w[i] = (w[i] - s) / column[i];
         }
-    }
-}
-
-/// `y += a x` over slices of one length (equal lengths let the compiler
-/// drop the bounds checks and vectorise).
-#[inline(always)]
-fn axpy(y: &mut [f64], a: f64, x: &[f64]) {
-    let x = &x[..y.len()];
-    for i in 0..y.len() {
-        y[i] += a * x[i];
     }
 }
 

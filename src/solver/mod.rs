@@ -53,6 +53,19 @@ pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
+/// `y += a x` over the shorter slice's length, the solvers' one axpy. The
+/// loop runs over two slices cut to one length, so the compiler drops the
+/// bounds checks and vectorises it (a zip of the two had cost a third more
+/// instructions in the Cholesky factorisation).
+#[inline(always)]
+pub(crate) fn axpy(y: &mut [f64], a: f64, x: &[f64]) {
+    let n = y.len().min(x.len());
+    let (y, x) = (&mut y[..n], &x[..n]);
+    for i in 0..n {
+        y[i] += a * x[i];
+    }
+}
+
 /// An inverse-kinematics method, by its public name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
 pub enum Method {
