@@ -59,12 +59,12 @@
 //! without an SQP; noisy tips near the straight pose land there often.
 //!
 //! *Noise-aware fast path* (τ > 0): Newton's method on the quick SQP's
-//! problem below with every linear row left out and the tip's disc kept
-//! exactly (not as a polygon), each step's subproblem solved in closed
-//! form up to the disc's one multiplier (a two-dimensional secular
-//! equation). Most noisy frames' answers bind no linear row, and such an
-//! answer is the whole problem's; a frame whose answer breaks a row goes
-//! on to the quick SQP.
+//! problem below with the tip's disc kept exactly (not as a polygon) and
+//! the linear rows a step would break held as equalities (a working set),
+//! each step's subproblem solved in closed form up to the disc's one
+//! multiplier (a two-dimensional secular equation) with banded solves
+//! (`solver::disc`). Where its steps settle, the answer is the whole
+//! problem's; a frame where they do not goes on to the quick SQP.
 //!
 //! *Quick SQP* (when the candidate violates a constraint — a noisy tip's
 //! family member often bends against the monotone or adaptive constraints
@@ -116,11 +116,12 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::active_set::{self, Dense};
-use super::cholesky::Cholesky;
+use super::banded::SymBanded;
 use super::constraints::{self, BendDirection, ConstraintOptions, FrameConstraints};
+use super::disc::{DiscStep, WorkingSet};
 use super::family::CurvatureFamily;
 use super::qp::{self, Cone, Outcome};
-use super::{axpy, dot, FrameSolution, FrameStatus, REACHED_MM};
+use super::{axpy, FrameSolution, FrameStatus, REACHED_MM};
 use crate::error::InputError;
 use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
 
@@ -257,6 +258,12 @@ struct Smoothness {
     g: DMatrix<f64>,
     h: DVector<f64>,
     gtg: DMatrix<f64>,
+    /// `GᵀG` as a band: `G`'s rows span four neighbouring links (a second
+    /// difference of curvatures, each a difference of angles), so `GᵀG`
+    /// couples each link with three neighbours either side.
+    gtg_band: SymBanded,
+    /// `Gᵀ h`.
+    gth: Vec<f64>,
 }
 
 impl Smoothness {
@@ -290,16 +297,43 @@ impl Smoothness {
         let g = &d * &k;
         let h = &d * &k0;
         let gtg = g.transpose() * &g;
-        Self { g, h, gtg }
+        let width = (0..n)
+            .flat_map(|j| (j..n).map(move |i| (i, j)))
+            .filter(|&(i, j)| gtg[(i, j)] != 0.0)
+            .map(|(i, j)| i - j)
+            .max()
+            .unwrap_or(0);
+        let mut gtg_band = SymBanded::zeros(n, width);
+        for j in 0..n {
+            for i in j..n.min(j + width + 1) {
+                gtg_band.add(i, j, gtg[(i, j)]);
+            }
+        }
+        let gth = (g.transpose() * &h).as_slice().to_vec();
+        Self {
+            g,
+            h,
+            gtg,
+            gtg_band,
+            gth,
+        }
     }
 
     fn residual(&self, theta: &DVector<f64>) -> DVector<f64> {
         &self.g * theta - &self.h
     }
 
-    /// E's gradient, `Gᵀ (G θ − h)`.
+    /// E's gradient, `GᵀG θ − Gᵀh`, read off the band of `GᵀG`.
     fn gradient(&self, theta: &DVector<f64>) -> DVector<f64> {
-        self.g.transpose() * self.residual(theta)
+        let mut out = Vec::new();
+        self.gradient_into(theta.as_slice(), &mut out);
+        DVector::from_vec(out)
+    }
+
+    /// [`Self::gradient`] into `out`'s storage.
+    fn gradient_into(&self, theta: &[f64], out: &mut Vec<f64>) {
+        self.gtg_band.mul_into(theta, out);
+        axpy(out, -1.0, &self.gth);
     }
 }
 
@@ -514,34 +548,31 @@ impl AngleOpt {
     }
 
     /// The noise-aware setting's fast path (τ > 0): Newton's method on the
-    /// quick SQP's problem with every linear row left out, each step's
-    /// subproblem
+    /// quick SQP's problem, each step's subproblem
     ///
     /// ```text
-    /// minimise ½ δᵀ H δ + gᵀ δ   subject to ‖r − J δ‖ ≤ τ
+    /// minimise ½ δᵀ B δ + gᵀ δ + ½ ε ‖y‖²   subject to ‖y‖ ≤ τ,  y = r − J δ,
+    ///          the linear rows at θ + δ
     /// ```
     ///
-    /// solved on the disc itself (where the quick SQP takes a polygon of
-    /// its tangents) in two dimensions: with `δ₀ = −H⁻¹ g`, `P = H⁻¹ Jᵀ`,
-    /// `S = J P` (2 × 2) and `y₀ = r − J δ₀`, the step is
-    /// `δ₀ + ν P (I + ν S)⁻¹ y₀`, the disc's multiplier ν ≥ 0 the root of
-    /// `‖(I + ν S)⁻¹ y₀‖ = τ` (zero when `y₀` is inside the disc): one
-    /// factorisation and three triangular solve pairs a step, where the
-    /// quick SQP's QP has the disc's 16 rows and every linear row. The
-    /// disc in the subproblem carries its own `ν JᵀJ`, so `H` holds only
-    /// the tip's curvature `ν l_i (cos θ_i, sin θ_i)·r` beyond E, μ and
-    /// ε's Gauss-Newton term (counting `ν JᵀJ` in `H` as well, as the
-    /// polygon needs, halves each step's gain: 15-20 steps where 4-6 do).
+    /// solved with the disc itself (where the quick SQP takes a polygon of
+    /// its tangents) and the rows the step would break held as equalities
+    /// (a working set, see `solver::disc`): one banded factorisation of
+    /// `B` and a few banded solves a step, where the quick SQP's QP has the
+    /// disc's 16 rows and every linear row. `B` is E's and μ's Hessian plus
+    /// the tip's curvature `ν l_i (cos θ_i, sin θ_i)·r` on the diagonal; the
+    /// disc in the subproblem carries its own `ν JᵀJ` and ε's Gauss-Newton
+    /// term `ε JᵀJ`, so `B` holds neither (counting `ν JᵀJ` in the Hessian
+    /// as well, as the polygon needs, halves each step's gain: 15-20 steps
+    /// where 4-6 do).
     ///
-    /// Why its answer is the answer: most noisy frames' answers bind no
-    /// linear row (on the example tracks, 67 of 79 and 86 of 118 frames),
-    /// and a shape that satisfies every row and the optimality conditions
-    /// of the problem without them satisfies those of the whole problem,
-    /// the rows' multipliers zero. `None` (and the quick SQP runs from the
-    /// same start) when the shape it settles on breaks a row, a breach
-    /// grows beyond what the remaining steps can mend, a step's `H` is not
-    /// positive definite, no step reaches the linearised disc, or the
-    /// steps do not settle within [`QUICK_ITERATIONS`].
+    /// Its answer is the quick SQP's: where the steps settle, the shape
+    /// satisfies every row and the problem's optimality conditions, the
+    /// held rows' multipliers non-negative and the others' zero. `None`
+    /// (and the quick SQP runs from the same start) when a step's `B` is
+    /// not positive definite, a step finds no shape on the linearised disc
+    /// within the rows, or the steps do not settle within
+    /// [`QUICK_ITERATIONS`].
     fn disc_newton(
         &self,
         target: Point,
@@ -555,16 +586,24 @@ impl AngleOpt {
         let n = self.chain.links();
         let epsilon = self.options.tip_weight;
         let (mu, reference) = self.temporal_reference();
-        let gtg = &self.smoothness.gtg;
+        // E's and μ's part of B, the same for every step.
+        let mut base = self.smoothness.gtg_band.clone();
+        if reference.is_some() {
+            for i in 0..n {
+                base.add(i, i, mu);
+            }
+        }
         let mut theta = DVector::from_column_slice(start);
         let mut jacobian = DMatrix::zeros(2, n);
-        let mut hessian = DMatrix::zeros(n, n);
         let mut delta = vec![0.0; n];
-        // Jᵀ's columns and H⁻¹ Jᵀ's.
+        // J's rows, and B⁻¹ g, B⁻¹ Jᵀ's columns.
         let (mut jx, mut jy) = (vec![0.0; n], vec![0.0; n]);
-        let (mut px, mut py) = (vec![0.0; n], vec![0.0; n]);
+        let (mut grad, mut a, mut px, mut py) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         // The multiplier of the disc `½ ‖X − tip‖² ≤ ½ τ²`.
         let mut nu = 0.0;
+        let mut working = WorkingSet::default();
+        // B's storage, reused from step to step.
+        let mut spare = None;
         let mut last_step = f64::INFINITY;
         for iterations in 1..=QUICK_ITERATIONS {
             let tip = self
@@ -575,56 +614,46 @@ impl AngleOpt {
                 jx[i] = jacobian[(0, i)];
                 jy[i] = jacobian[(1, i)];
             }
-            // The gradient of E + μ + ε: E's, μ (θ − θ_prev), − ε Jᵀ r.
-            let mut grad = self.smoothness.gradient(&theta);
+            // The gradient of E + μ: E's and μ (θ − θ_prev); ε's is in y.
+            self.smoothness.gradient_into(theta.as_slice(), &mut grad);
             if let Some(p) = &reference {
-                grad += (&theta - p) * mu;
-            }
-            for i in 0..n {
-                grad[i] -= epsilon * (jx[i] * r.x + jy[i] * r.y);
-            }
-            // The Lagrangian's Hessian: E's and μ's, ε JᵀJ (Gauss-Newton),
-            // and the disc's curvature beyond what the subproblem's disc
-            // holds itself (ν JᵀJ): ν l_i (cos θ_i, sin θ_i)·r on the
-            // diagonal, the tip's own curvature.
-            for j in 0..n {
                 for i in 0..n {
-                    hessian[(i, j)] = gtg[(i, j)] + epsilon * (jx[i] * jx[j] + jy[i] * jy[j]);
+                    grad[i] += mu * (theta[i] - p[i]);
                 }
             }
-            for i in 0..n {
-                hessian[(i, i)] += nu * along_link(&jacobian, i, r);
-                if reference.is_some() {
-                    hessian[(i, i)] += mu;
-                }
-            }
-            // Where that curvature makes H indefinite, its negative part
-            // is clipped, as in the quick SQP.
-            let factor = Cholesky::new(&hessian).or_else(|| {
+            let hessian = |clip: bool, spare: Option<SymBanded>| {
+                let mut b = spare.unwrap_or_else(|| base.clone());
+                b.assign(&base);
                 for i in 0..n {
-                    hessian[(i, i)] -= (nu * along_link(&jacobian, i, r)).min(0.0);
+                    let curvature = nu * along_link(&jacobian, i, r);
+                    b.add(i, i, if clip { curvature.max(0.0) } else { curvature });
                 }
-                Cholesky::new(&hessian)
-            })?;
-            factor.solve(grad.as_slice(), &mut delta);
-            for d in &mut delta {
-                *d = -*d;
-            }
-            let y0 = r - Point::new(dot(&jx, &delta), dot(&jy, &delta));
-            if y0.norm() <= tau {
-                nu = 0.0;
-            } else {
-                factor.solve(&jx, &mut px);
-                factor.solve(&jy, &mut py);
-                let cross = 0.5 * (dot(&jx, &py) + dot(&jy, &px));
-                let s = nalgebra::Matrix2::new(dot(&jx, &px), cross, cross, dot(&jy, &py));
-                nu = disc_multiplier(&s, y0, tau)?;
-                // w = ν (I + ν S)⁻¹ y₀, the residual the step leaves times ν.
-                let w = (nalgebra::Matrix2::identity() + s * nu).try_inverse()? * y0 * nu;
-                for i in 0..n {
-                    delta[i] += px[i] * w.x + py[i] * w.y;
-                }
-            }
+                b.into_factor()
+            };
+            // Where the tip's curvature makes B indefinite, its negative
+            // part is clipped, as in the quick SQP.
+            let factor = hessian(false, spare.take()).or_else(|| hessian(true, None))?;
+            factor.solve_into(&grad, &mut a);
+            factor.solve_into(&jx, &mut px);
+            factor.solve_into(&jy, &mut py);
+            let lambda = working.step(
+                &factor,
+                set,
+                DiscStep {
+                    theta: theta.as_slice(),
+                    r,
+                    jx: &jx,
+                    jy: &jy,
+                    a: &a,
+                    px: &px,
+                    py: &py,
+                    tau,
+                    epsilon,
+                },
+                &mut delta,
+            )?;
+            nu = lambda - epsilon;
+            spare = Some(factor.into_storage());
             axpy(theta.as_mut_slice(), 1.0, &delta);
             // The quick SQP's rule: steps end at the subproblems'
             // precision, or at 1e-9 rad once they stop shrinking.
@@ -643,17 +672,8 @@ impl AngleOpt {
             // this size: the multiplier's weight leaves their last digits
             // to rounding.
             let settled = step <= ELASTIC_SETTLED_STEP && !shrinking;
-            let breach = set.violation(theta.as_slice());
-            // A step moves a bound or monotone row by at most twice its
-            // size, and steps that keep halving add up to at most this
-            // one: a breach beyond twice what they could mend will stay
-            // (a guess, which costs only time when wrong: the quick SQP
-            // takes the frame).
-            if shrinking && breach > 4.0 * step {
-                return None;
-            }
             if step <= tolerance || settled {
-                if breach > QUICK_SLACK {
+                if set.violation(theta.as_slice()) > QUICK_SLACK {
                     return None;
                 }
                 return Some(self.outcome(theta, target, SqpState::Converged, iterations));
@@ -1082,48 +1102,6 @@ fn project(theta: &[f64], set: &FrameConstraints) -> Option<DVector<f64>> {
         .filter(|x| set.violation(x.as_slice()) <= QUICK_SLACK)
 }
 
-/// The multiplier ν ≥ 0 of the linearised disc `½ ‖y‖² ≤ ½ τ²` in
-/// [`AngleOpt::disc_newton`]'s step: the root of `‖(I + ν S)⁻¹ y₀‖ = τ`
-/// (`S` the 2 × 2 positive semi-definite `J H⁻¹ Jᵀ`, `‖y₀‖ > τ`). In S's
-/// eigenbasis the residual is `c_k / (1 + ν s_k)`, the trust-region
-/// method's secular equation in disguise, so `1/‖y(ν)‖ − 1/τ` is concave
-/// and increasing and Newton's method from ν = 0 climbs to the root
-/// without overshooting. `None` when no ν reaches the disc (the part of
-/// `y₀` that `S` cannot move, as at the straight chain, lies outside it).
-fn disc_multiplier(s: &nalgebra::Matrix2<f64>, y0: Point, tau: f64) -> Option<f64> {
-    let eigen = s.symmetric_eigen();
-    let c = eigen.eigenvectors.transpose() * y0;
-    let largest = eigen.eigenvalues.max();
-    let stuck: f64 = (0..2)
-        .filter(|&k| eigen.eigenvalues[k] <= 1e-12 * largest)
-        .map(|k| c[k] * c[k])
-        .sum();
-    if largest.is_nan() || largest <= 0.0 || stuck >= tau * tau {
-        return None;
-    }
-    let mut nu = 0.0_f64;
-    for _ in 0..100 {
-        let (mut y2, mut slope) = (0.0, 0.0);
-        for k in 0..2 {
-            let (sk, ck) = (eigen.eigenvalues[k].max(0.0), c[k]);
-            let d = 1.0 + nu * sk;
-            y2 += ck * ck / (d * d);
-            slope += ck * ck * sk / (d * d * d);
-        }
-        let norm = y2.sqrt();
-        // ψ = 1/‖y‖ − 1/τ and ψ' = Σ c² s / (1 + ν s)³ / ‖y‖³.
-        let next = nu - (1.0 / norm - 1.0 / tau) * y2 * norm / slope;
-        if !next.is_finite() {
-            return None;
-        }
-        if next <= nu || next - nu <= 1e-15 * next {
-            return Some(nu.max(next));
-        }
-        nu = next;
-    }
-    None
-}
-
 /// `l_i (cos θ_i, sin θ_i) · v`, link `i`'s length times its direction
 /// against `v`: the tip condition's curvature along `θ_i`. Read off the
 /// tip Jacobian's column `l_i (−sin θ_i, cos θ_i)`, which the quick SQP
@@ -1295,6 +1273,7 @@ mod tests {
     use std::cell::Cell;
 
     use super::*;
+    use crate::solver::constraints::LinearConstraints;
     use crate::solver::smoothing::tests::noise;
 
     thread_local! {
@@ -1364,36 +1343,76 @@ mod tests {
     #[test]
     fn the_disc_newton_path_finds_the_quick_sqps_answer() {
         let chain = Chain::uniform(16, 20.0).unwrap();
-        let options = AngleOptOptions {
-            tip_tolerance_mm: 0.05,
-            ..AngleOptOptions::default()
+        // The physical constraints and the adaptive bounds alone, then
+        // with a user row that binds at the peaks: the outer half may bend
+        // 0.4 rad at most (`θ_16 − θ_8 ≤ 0.4`, the peaks bend it 0.45).
+        let mut outer_half = vec![0.0; 16];
+        (outer_half[7], outer_half[15]) = (-1.0, 1.0);
+        let user = LinearConstraints {
+            a: vec![outer_half],
+            b: vec![0.4],
         };
-        let mut seed = 7u64;
-        let (mut frames, mut answered) = (0, 0);
-        for amplitude in [0.04, 0.06] {
-            let mut solver = AngleOpt::new(&chain, &options).unwrap();
-            let mut start = vec![NEUTRAL_ANGLE; 16];
-            for (k, (t, target)) in noisy_arcs(amplitude, &mut seed).into_iter().enumerate() {
-                let set = solver.constraints_for(t, target);
-                frames += 1;
-                if let Some(fast) = solver.disc_newton(target, &start, &set) {
-                    answered += 1;
-                    let quick = solver.quick_sqp(target, &start, &set).expect("quick SQP");
-                    let apart = fast
-                        .theta
-                        .iter()
-                        .zip(&quick.theta)
-                        .fold(0.0, |m: f64, (a, b)| m.max((a - b).abs()));
-                    assert!(apart <= 1e-6, "frame {k}: {apart} rad apart");
-                    assert!(fast.residual <= 0.05 + 1e-9, "frame {k}: {}", fast.residual);
-                    assert!(set.violation(&fast.theta) <= QUICK_SLACK, "frame {k}");
+        for linear in [None, Some(user)] {
+            let options = AngleOptOptions {
+                tip_tolerance_mm: 0.05,
+                constraints: ConstraintOptions {
+                    linear: linear.clone(),
+                    ..ConstraintOptions::default()
+                },
+                ..AngleOptOptions::default()
+            };
+            let mut seed = 7u64;
+            let (mut frames, mut answered, mut binding) = (0, 0, 0);
+            for amplitude in [0.04, 0.06] {
+                let mut solver = AngleOpt::new(&chain, &options).unwrap();
+                let smoothness = Smoothness::new(&chain);
+                let objective = |theta: &[f64], residual: f64| {
+                    let e = smoothness.residual(&DVector::from_column_slice(theta));
+                    0.5 * e.norm_squared() + 0.5 * options.tip_weight * residual * residual
+                };
+                let mut start = vec![NEUTRAL_ANGLE; 16];
+                for (k, (t, target)) in noisy_arcs(amplitude, &mut seed).into_iter().enumerate() {
+                    let set = solver.constraints_for(t, target);
+                    frames += 1;
+                    if let Some(fast) = solver.disc_newton(target, &start, &set) {
+                        answered += 1;
+                        assert!(fast.residual <= 0.05 + 1e-9, "frame {k}: {}", fast.residual);
+                        assert!(set.violation(&fast.theta) <= QUICK_SLACK, "frame {k}");
+                        // Whether a row holds it (slack under 1e-9 rad).
+                        let (c, d) = set.as_matrix();
+                        let lhs = &c * DVector::from_column_slice(&fast.theta);
+                        binding += usize::from(lhs.iter().zip(&d).any(|(l, r)| r - l < 1e-9));
+                        match solver.quick_sqp(target, &start, &set) {
+                            Some(quick) => {
+                                let apart = fast
+                                    .theta
+                                    .iter()
+                                    .zip(&quick.theta)
+                                    .fold(0.0, |m: f64, (a, b)| m.max((a - b).abs()));
+                                assert!(apart <= 1e-6, "frame {k}: {apart} rad apart");
+                            }
+                            // Where the quick SQP gives up (the first
+                            // frame, from the straight chain), the
+                            // trust-region SQP may stop elsewhere within its
+                            // tolerance: the fast path's shape is no worse.
+                            None => {
+                                let general = solver.sqp(target, start.clone(), &set);
+                                let (f, g) = (
+                                    objective(&fast.theta, fast.residual),
+                                    objective(&general.theta, general.residual),
+                                );
+                                assert!(f <= g * (1.0 + 1e-9), "frame {k}: {f} against {g}");
+                            }
+                        }
+                    }
+                    start = solver.solve_frame(t, target).angles;
                 }
-                start = solver.solve_frame(t, target).angles;
             }
+            eprintln!("disc_newton answered {answered} of {frames} frames ({binding} on a row)");
+            assert!(
+                5 * answered > 4 * frames,
+                "{answered} of {frames} frames answered"
+            );
         }
-        assert!(
-            2 * answered > frames,
-            "{answered} of {frames} frames answered"
-        );
     }
 }

@@ -6,7 +6,9 @@
 //! lower band, factors it as `L D Lᵀ` in `O(N w²)`, and from the factor
 //! gives the solve, `log det` (for the marginal likelihood) and the band of
 //! the inverse (for posterior variances and the influence matrix's trace)
-//! without ever forming an `N × N` matrix.
+//! without ever forming an `N × N` matrix. Per-frame AngleOPT's
+//! noise-aware fast path factors its Hessian here too: E's `GᵀG` couples
+//! each link with three neighbours only.
 
 /// A symmetric `N × N` matrix with half-bandwidth `w`: entries with
 /// `|i − j| > w` are zero. Only the lower band is stored.
@@ -29,13 +31,13 @@ pub(crate) struct Factor {
 
 /// Runs `kernel` with `w` bound to a literal for the half-bandwidths the
 /// fits use (2 for one series over time, `2 m` for `m` parameters per
-/// frame), so that each inlined copy of the kernel runs loops of known
+/// frame; 3 for AngleOPT's smoothness over a chain's links), so that each inlined copy of the kernel runs loops of known
 /// length: the bands are so narrow that loop bookkeeping, not arithmetic,
 /// would otherwise dominate. A macro, not a function taking a closure: the
 /// closure would be compiled once, with `w` a runtime argument.
 macro_rules! with_width {
     ($width:expr, |$w:ident| $kernel:expr) => {
-        with_width!(@literals $width, $w, $kernel, 2, 4, 6, 8, 10)
+        with_width!(@literals $width, $w, $kernel, 2, 3, 4, 6, 8, 10)
     };
     (@literals $width:expr, $w:ident, $kernel:expr, $($literal:literal),*) => {
         match $width {

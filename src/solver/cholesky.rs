@@ -1,11 +1,13 @@
-//! The dense Cholesky factor `G = L Lᵀ` of the per-frame solvers' small
+//! The dense Cholesky factor `G = L Lᵀ` of the quick SQP's small
 //! symmetric positive definite matrices (16 × 16 for 16 links), applied as
-//! `G⁻¹ v`.
+//! `G⁻¹ v`. Dense because their Hessian carries the tip's Gauss-Newton
+//! term `JᵀJ`; the noise-aware fast path, whose matrix leaves that to its
+//! closed form and so stays banded, factors with `solver::banded`.
 //!
 //! Why not nalgebra's `Cholesky`: these matrices are factored once per SQP
 //! step and the factor applied to a vector dozens of times (the
 //! unconstrained minimum, every constraint normal the dual active-set
-//! method adds, the noise-aware fast path's tip directions). nalgebra's
+//! method adds). nalgebra's
 //! generic solves cost about four times the instructions of plain loops
 //! (they had been 17 % of a noisy AngleOPT frame), and its factorisation
 //! with the copies around it was a quarter of a noise-aware frame once

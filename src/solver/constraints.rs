@@ -256,6 +256,16 @@ impl ConstraintOptions {
     }
 }
 
+/// One row `cᵀ θ ≤ d` of a [`FrameConstraints`], named by what it bounds
+/// (link `i`'s angle, the deflection at joint `i`, the user's row `r`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Row {
+    Upper(usize),
+    Lower(usize),
+    Monotone(usize),
+    User(usize),
+}
+
 /// The constraint set of one frame: boxes on θ plus rows `C θ ≤ d`.
 #[derive(Debug, Clone)]
 pub struct FrameConstraints {
@@ -341,24 +351,72 @@ impl FrameConstraints {
 
     /// The largest violation of any constraint by `theta` (0 when feasible).
     pub fn violation(&self, theta: &[f64]) -> f64 {
-        let mut worst: f64 = 0.0;
+        self.worst_row(theta).map_or(0.0, |(_, v)| v)
+    }
+
+    /// The row `theta` breaks most, and by how much; `None` when it breaks
+    /// none. The noise-aware fast path adds it to its working set.
+    pub(crate) fn worst_row(&self, theta: &[f64]) -> Option<(Row, f64)> {
+        let mut worst: Option<(Row, f64)> = None;
+        let mut consider = |row: Row, v: f64| {
+            if v > worst.map_or(0.0, |(_, w)| w) {
+                worst = Some((row, v));
+            }
+        };
         for (i, t) in theta.iter().enumerate() {
-            worst = worst.max(self.lower[i] - t).max(t - self.upper[i]);
+            consider(Row::Lower(i), self.lower[i] - t);
+            consider(Row::Upper(i), t - self.upper[i]);
         }
         if self.monotone {
             let mut prev = NEUTRAL_ANGLE;
-            for t in theta {
-                worst = worst.max(-self.sign * (t - prev));
+            for (i, t) in theta.iter().enumerate() {
+                consider(Row::Monotone(i), -self.sign * (t - prev));
                 prev = *t;
             }
         }
         if let Some((c, d)) = &self.rows {
             for r in 0..c.nrows() {
                 let lhs: f64 = (0..c.ncols()).map(|j| c[(r, j)] * theta[j]).sum();
-                worst = worst.max(lhs - d[r]);
+                consider(Row::User(r), lhs - d[r]);
             }
         }
         worst
+    }
+
+    /// Row `row` as `cᵀ θ ≤ d`: writes `c` into `normal` (of length n) and
+    /// returns `d`.
+    pub(crate) fn row(&self, row: Row, normal: &mut [f64]) -> f64 {
+        normal.fill(0.0);
+        match row {
+            Row::Upper(i) => {
+                normal[i] = 1.0;
+                self.upper[i]
+            }
+            Row::Lower(i) => {
+                normal[i] = -1.0;
+                -self.lower[i]
+            }
+            // −σ (θ_i − θ_{i−1}) ≤ 0, with θ_0 = π/2 fixed.
+            Row::Monotone(0) => {
+                normal[0] = -self.sign;
+                -self.sign * NEUTRAL_ANGLE
+            }
+            Row::Monotone(i) => {
+                normal[i] = -self.sign;
+                normal[i - 1] = self.sign;
+                0.0
+            }
+            Row::User(r) => {
+                let (c, d) = self
+                    .rows
+                    .as_ref()
+                    .expect("a user row of a set with user rows");
+                for (n, v) in normal.iter_mut().zip(c.row(r).iter()) {
+                    *n = *v;
+                }
+                d[r]
+            }
+        }
     }
 
     /// Whether any shape satisfies the set. Boxes with the monotone rows
@@ -548,6 +606,19 @@ mod tests {
                     "{theta:?}: {breach} against {}",
                     set.violation(&theta)
                 );
+                // `worst_row` names a row of `C θ ≤ d` that `row` writes
+                // out, broken by exactly that much.
+                if let Some((row, v)) = set.worst_row(&theta) {
+                    let mut normal = vec![0.0; 4];
+                    let rhs = set.row(row, &mut normal);
+                    let lhs: f64 = normal.iter().zip(&theta).map(|(a, b)| a * b).sum();
+                    assert!((lhs - rhs - v).abs() < 1e-12, "{row:?}");
+                    assert!((0..c.nrows()).any(|r| {
+                        d[r] == rhs && c.row(r).iter().zip(&normal).all(|(a, b)| a == b)
+                    }));
+                } else {
+                    assert_eq!(breach, 0.0);
+                }
             }
             let (rows, rhs) = set.as_rows();
             assert_eq!((rows.len(), rhs), (count, d));

@@ -22,6 +22,7 @@ mod banded;
 mod cholesky;
 pub mod closed_form;
 pub mod constraints;
+mod disc;
 mod family;
 pub mod jacobian;
 mod qp;
