@@ -22,7 +22,6 @@ mod banded;
 mod cholesky;
 pub mod closed_form;
 pub mod constraints;
-mod disc;
 mod family;
 pub mod jacobian;
 mod qp;

@@ -1,5 +1,5 @@
-//! One step of per-frame AngleOPT's noise-aware fast path
-//! (`AngleOpt::disc_newton`): the subproblem
+//! Per-frame AngleOPT's noise-aware fast path (`AngleOpt::disc_newton`),
+//! Newton's method whose every step solves the subproblem
 //!
 //! ```text
 //! minimise ½ δᵀ B δ + gᵀ δ + ½ ε ‖y‖²   subject to ‖y‖ ≤ τ,  y = r − J δ,
@@ -13,7 +13,7 @@
 //! held rows are a projection (a `k × k` system for `k` rows, mostly
 //! none); and the disc with its multiplier λ = ε + ν is a 2-D secular
 //! equation. The quick SQP's QP, with the disc's 16 polygon rows and
-//! every linear row, costs tens of times more.
+//! every linear row, costs several times more.
 //!
 //! The rows are linear in θ, so a step that holds the rows its trial
 //! shape would break lands on them exactly. The working set is that of a
@@ -23,14 +23,155 @@
 
 use nalgebra::{DMatrix, DVector, Matrix2};
 
-use super::banded::Factor;
-use super::constraints::{FrameConstraints, Row};
-use super::{axpy, dot};
+use super::{
+    along_link, AngleOpt, SqpOutcome, SqpState, ELASTIC_SETTLED_STEP, QUICK_FLOOR_STEP,
+    QUICK_ITERATIONS, QUICK_SLACK, QUICK_STEP_TOLERANCE,
+};
 use crate::kinematics::Point;
+use crate::solver::banded::{Factor, SymBanded};
+use crate::solver::constraints::{FrameConstraints, Row};
+use crate::solver::{axpy, dot};
 
 /// A row broken by at most this much (rad) counts as held: the quick SQP's
 /// steps leave as much.
 const ROW_SLACK: f64 = 1e-12;
+
+impl AngleOpt {
+    /// The noise-aware setting's fast path (τ > 0): Newton's method on the
+    /// quick SQP's problem, each step's subproblem
+    ///
+    /// ```text
+    /// minimise ½ δᵀ B δ + gᵀ δ + ½ ε ‖y‖²   subject to ‖y‖ ≤ τ,  y = r − J δ,
+    ///          the linear rows at θ + δ
+    /// ```
+    ///
+    /// solved with the disc itself (where the quick SQP takes a polygon of
+    /// its tangents) and the rows the step would break held as equalities
+    /// (a working set, see the module's comment): one banded factorisation of
+    /// `B` and a few banded solves a step, where the quick SQP's QP has the
+    /// disc's 16 rows and every linear row. `B` is E's and μ's Hessian plus
+    /// the tip's curvature `ν l_i (cos θ_i, sin θ_i)·r` on the diagonal; the
+    /// disc in the subproblem carries its own `ν JᵀJ` and ε's Gauss-Newton
+    /// term `ε JᵀJ`, so `B` holds neither (counting `ν JᵀJ` in the Hessian
+    /// as well, as the polygon needs, halves each step's gain: 15-20 steps
+    /// where 4-6 do).
+    ///
+    /// Its answer is the quick SQP's: where the steps settle, the shape
+    /// satisfies every row and the problem's optimality conditions, the
+    /// held rows' multipliers non-negative and the others' zero. `None`
+    /// (and the quick SQP runs from the same start) when a step's `B` is
+    /// not positive definite, a step finds no shape on the linearised disc
+    /// within the rows, or the steps do not settle within
+    /// [`QUICK_ITERATIONS`](super::QUICK_ITERATIONS).
+    pub(super) fn disc_newton(
+        &self,
+        target: Point,
+        start: &[f64],
+        set: &FrameConstraints,
+    ) -> Option<SqpOutcome> {
+        let tau = self.options.tip_tolerance_mm;
+        if !self.options.fast_path || tau == 0.0 {
+            return None;
+        }
+        let n = self.chain.links();
+        let epsilon = self.options.tip_weight;
+        let (mu, reference) = self.temporal_reference();
+        // E's and μ's part of B, the same for every step.
+        let mut base = self.smoothness.gtg_band.clone();
+        if reference.is_some() {
+            for i in 0..n {
+                base.add(i, i, mu);
+            }
+        }
+        let mut theta = DVector::from_column_slice(start);
+        let mut jacobian = DMatrix::zeros(2, n);
+        let mut delta = vec![0.0; n];
+        // J's rows, and B⁻¹ g, B⁻¹ Jᵀ's columns.
+        let (mut jx, mut jy) = (vec![0.0; n], vec![0.0; n]);
+        let (mut grad, mut a, mut px, mut py) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        // The multiplier of the disc `½ ‖X − tip‖² ≤ ½ τ²`.
+        let mut nu = 0.0;
+        let mut working = WorkingSet::default();
+        // B's storage, reused from step to step.
+        let mut spare = None;
+        let mut last_step = f64::INFINITY;
+        for iterations in 1..=QUICK_ITERATIONS {
+            let tip = self
+                .chain
+                .tip_and_jacobian_into(theta.as_slice(), &mut jacobian);
+            let r = target - tip;
+            for i in 0..n {
+                jx[i] = jacobian[(0, i)];
+                jy[i] = jacobian[(1, i)];
+            }
+            // The gradient of E + μ: E's and μ (θ − θ_prev); ε's is in y.
+            self.smoothness.gradient_into(theta.as_slice(), &mut grad);
+            if let Some(p) = &reference {
+                for i in 0..n {
+                    grad[i] += mu * (theta[i] - p[i]);
+                }
+            }
+            let hessian = |clip: bool, spare: Option<SymBanded>| {
+                let mut b = spare.unwrap_or_else(|| base.clone());
+                b.assign(&base);
+                for i in 0..n {
+                    let curvature = nu * along_link(&jacobian, i, r);
+                    b.add(i, i, if clip { curvature.max(0.0) } else { curvature });
+                }
+                b.into_factor()
+            };
+            // Where the tip's curvature makes B indefinite, its negative
+            // part is clipped, as in the quick SQP.
+            let factor = hessian(false, spare.take()).or_else(|| hessian(true, None))?;
+            factor.solve_into(&grad, &mut a);
+            factor.solve_into(&jx, &mut px);
+            factor.solve_into(&jy, &mut py);
+            let lambda = working.step(
+                &factor,
+                set,
+                DiscStep {
+                    theta: theta.as_slice(),
+                    r,
+                    jx: &jx,
+                    jy: &jy,
+                    a: &a,
+                    px: &px,
+                    py: &py,
+                    tau,
+                    epsilon,
+                },
+                &mut delta,
+            )?;
+            nu = lambda - epsilon;
+            spare = Some(factor.into_storage());
+            axpy(theta.as_mut_slice(), 1.0, &delta);
+            // The quick SQP's rule: steps end at the subproblems'
+            // precision, or at 1e-9 rad once they stop shrinking.
+            let step = delta.iter().fold(0.0, |m: f64, d| m.max(d.abs()));
+            let shrinking = step < 0.5 * last_step;
+            last_step = step;
+            let tolerance = if step <= QUICK_FLOOR_STEP && !shrinking {
+                QUICK_FLOOR_STEP
+            } else {
+                QUICK_STEP_TOLERANCE
+            };
+            if !step.is_finite() {
+                return None;
+            }
+            // The quick SQP's rule for disc steps that stop shrinking at
+            // this size: the multiplier's weight leaves their last digits
+            // to rounding.
+            let settled = step <= ELASTIC_SETTLED_STEP && !shrinking;
+            if step <= tolerance || settled {
+                if set.violation(theta.as_slice()) > QUICK_SLACK {
+                    return None;
+                }
+                return Some(self.outcome(theta, target, SqpState::Converged, iterations));
+            }
+        }
+        None
+    }
+}
 
 /// What a disc step needs of its Newton step's linearisation: the shape,
 /// the tip residual `r = X − tip(θ)`, the tip Jacobian's rows `jx`, `jy`,
