@@ -32,8 +32,8 @@ use crate::solver::banded::{Factor, SymBanded};
 use crate::solver::constraints::{FrameConstraints, Row};
 use crate::solver::{axpy, dot};
 
-/// A row broken by at most this much (rad) counts as held: the quick SQP's
-/// steps leave as much.
+/// A trial shape may break a row by this much (rad) before the row is
+/// held: rounding, well inside the 1e-10 rad the answer is checked to.
 const ROW_SLACK: f64 = 1e-12;
 
 impl AngleOpt {
