@@ -31,9 +31,9 @@ pub(crate) struct Factor {
 
 /// Runs `kernel` with `w` bound to a literal for the half-bandwidths the
 /// fits use (2 for one series over time, `2 m` for `m` parameters per
-/// frame; 3 for AngleOPT's smoothness over a chain's links), so that each inlined copy of the kernel runs loops of known
-/// length: the bands are so narrow that loop bookkeeping, not arithmetic,
-/// would otherwise dominate. A macro, not a function taking a closure: the
+/// frame; 3 for AngleOPT's smoothness over a chain's links), so that each
+/// inlined copy of the kernel runs loops of known length: the bands are so
+/// narrow that loop bookkeeping, not arithmetic, would otherwise dominate. A macro, not a function taking a closure: the
 /// closure would be compiled once, with `w` a runtime argument.
 macro_rules! with_width {
     ($width:expr, |$w:ident| $kernel:expr) => {

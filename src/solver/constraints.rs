@@ -465,45 +465,34 @@ impl FrameConstraints {
     /// Every constraint as one matrix `C` and its right-hand sides `d`
     /// (`C θ ≤ d`; boxes included, infinite bounds dropped), the form the
     /// dual active-set QPs take: upper and lower bounds link by link, the
-    /// monotone rows, the user's rows. Built in place: it runs once per
-    /// quick SQP of every noisy frame.
+    /// monotone rows, the user's rows, each written by [`Self::row`], so
+    /// that the QPs and the noise-aware fast path read the same rows.
     pub(crate) fn as_matrix(&self) -> (DMatrix<f64>, Vec<f64>) {
         let n = self.lower.len();
-        let bounds = |b: &[f64]| b.iter().filter(|v| v.is_finite()).count();
-        let user = self.rows.as_ref().map_or(0, |(c, _)| c.nrows());
-        let count =
-            bounds(&self.upper) + bounds(&self.lower) + if self.monotone { n } else { 0 } + user;
-        let mut c = DMatrix::zeros(count, n);
-        let mut rhs = Vec::with_capacity(count);
-        for i in 0..n {
-            if self.upper[i].is_finite() {
-                c[(rhs.len(), i)] = 1.0;
-                rhs.push(self.upper[i]);
-            }
-            if self.lower[i].is_finite() {
-                c[(rhs.len(), i)] = -1.0;
-                rhs.push(-self.lower[i]);
-            }
-        }
-        if self.monotone {
-            // −σ (θ_i − θ_{i−1}) ≤ 0, with θ_0 = π/2 fixed.
-            for i in 0..n {
-                let r = rhs.len();
-                c[(r, i)] = -self.sign;
-                if i == 0 {
-                    rhs.push(-self.sign * NEUTRAL_ANGLE);
-                } else {
-                    c[(r, i - 1)] = self.sign;
-                    rhs.push(0.0);
-                }
-            }
-        }
-        if let Some((user_rows, d)) = &self.rows {
-            let first = rhs.len();
-            c.rows_mut(first, user_rows.nrows()).copy_from(user_rows);
-            rhs.extend_from_slice(d);
+        let rows: Vec<Row> = self.rows().collect();
+        let mut c = DMatrix::zeros(rows.len(), n);
+        let mut rhs = Vec::with_capacity(rows.len());
+        let mut normal = vec![0.0; n];
+        for (k, row) in rows.into_iter().enumerate() {
+            rhs.push(self.row(row, &mut normal));
+            c.row_mut(k).copy_from_slice(&normal);
         }
         (c, rhs)
+    }
+
+    /// Every row of the set, in [`Self::as_matrix`]'s order: upper and
+    /// lower bounds link by link (infinite ones left out), the monotone
+    /// rows, the user's rows.
+    fn rows(&self) -> impl Iterator<Item = Row> + '_ {
+        let n = self.lower.len();
+        let bounds = (0..n).flat_map(move |i| {
+            let upper = self.upper[i].is_finite().then_some(Row::Upper(i));
+            let lower = self.lower[i].is_finite().then_some(Row::Lower(i));
+            upper.into_iter().chain(lower)
+        });
+        let monotone = (0..if self.monotone { n } else { 0 }).map(Row::Monotone);
+        let user = (0..self.rows.as_ref().map_or(0, |(c, _)| c.nrows())).map(Row::User);
+        bounds.chain(monotone).chain(user)
     }
 
     /// The admissible shape nearest `theta` (least squares in θ): one
