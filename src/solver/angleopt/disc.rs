@@ -50,11 +50,13 @@ impl AngleOpt {
     /// (a working set, see the module's comment): one banded factorisation of
     /// `B` and a few banded solves a step, where the quick SQP's QP has the
     /// disc's 16 rows and every linear row. `B` is E's and μ's Hessian plus
-    /// the tip's curvature `ν l_i (cos θ_i, sin θ_i)·r` on the diagonal; the
-    /// disc in the subproblem carries its own `ν JᵀJ` and ε's Gauss-Newton
-    /// term `ε JᵀJ`, so `B` holds neither (counting `ν JᵀJ` in the Hessian
-    /// as well, as the polygon needs, halves each step's gain: 15-20 steps
-    /// where 4-6 do).
+    /// the tip's curvature `λ l_i (cos θ_i, sin θ_i)·r` on the diagonal,
+    /// `λ = ε + ν` (the tip weight's and the disc's, so the steps are
+    /// Newton's, not Gauss-Newton's for ε: on a frame inside the disc they
+    /// shrink quadratically, not by a factor ~10⁻³ a step); the subproblem
+    /// carries `λ JᵀJ` in its closed form, so `B` does not (counting
+    /// `ν JᵀJ` in the Hessian as well, as the polygon needs, halves each
+    /// step's gain: 15-20 steps where 4-6 do).
     ///
     /// Its answer is the quick SQP's: where the steps settle, the shape
     /// satisfies every row and the problem's optimality conditions, the
@@ -115,7 +117,7 @@ impl AngleOpt {
                 let mut b = spare.unwrap_or_else(|| base.clone());
                 b.assign(&base);
                 for i in 0..n {
-                    let curvature = nu * along_link(&jacobian, i, r);
+                    let curvature = (epsilon + nu) * along_link(&jacobian, i, r);
                     b.add(i, i, if clip { curvature.max(0.0) } else { curvature });
                 }
                 b.into_factor()
@@ -149,6 +151,16 @@ impl AngleOpt {
             // precision, or at 1e-9 rad once they stop shrinking.
             let step = delta.iter().fold(0.0, |m: f64, d| m.max(d.abs()));
             let shrinking = step < 0.5 * last_step;
+            // Or when the next step would only confirm it: with the
+            // contraction Θ = ‖δ_k‖ / ‖δ_{k−1}‖ of a step that kept the
+            // working set, what is left of the error after it is about
+            // Θ / (1 − Θ) ‖δ_k‖ (Deuflhard's estimate; smaller still when
+            // the steps shrink quadratically, as Newton's do here).
+            let contraction = step / last_step;
+            let confirmed = !working.changed
+                && last_step.is_finite()
+                && contraction <= 0.5
+                && contraction / (1.0 - contraction) * step <= QUICK_STEP_TOLERANCE;
             last_step = step;
             let tolerance = if step <= QUICK_FLOOR_STEP && !shrinking {
                 QUICK_FLOOR_STEP
@@ -162,7 +174,7 @@ impl AngleOpt {
             // this size: the multiplier's weight leaves their last digits
             // to rounding.
             let settled = step <= ELASTIC_SETTLED_STEP && !shrinking;
-            if step <= tolerance || settled {
+            if step <= tolerance || settled || confirmed {
                 if set.violation(theta.as_slice()) > QUICK_SLACK {
                     return None;
                 }
@@ -190,16 +202,26 @@ pub(crate) struct DiscStep<'a> {
     pub(crate) epsilon: f64,
 }
 
-/// The rows a frame's disc steps hold as equalities, each with its normal
-/// `c` and right-hand side `d` (`cᵀ θ ≤ d`).
+/// A row a frame's disc steps hold as an equality `cᵀ θ = d`.
+#[derive(Debug)]
+struct Held {
+    row: Row,
+    /// The normal `c` and right-hand side `d` of its `cᵀ θ ≤ d`.
+    normal: Vec<f64>,
+    rhs: f64,
+    /// `B⁻¹ c`, for this step's `B`.
+    z: Vec<f64>,
+}
+
+/// The rows a frame's disc steps hold as equalities, carried from one
+/// Newton step to the next.
 #[derive(Debug, Default)]
 pub(crate) struct WorkingSet {
-    rows: Vec<Row>,
-    normals: Vec<Vec<f64>>,
-    rhs: Vec<f64>,
-    /// Scratch, kept from step to step: `B⁻¹ c` per held row, `w₀`, `Q`'s
-    /// two columns, the trial shape.
-    z: Vec<Vec<f64>>,
+    held: Vec<Held>,
+    /// Whether the last step added or let go of a row.
+    changed: bool,
+    /// Scratch, kept from step to step: `w₀`, `Q`'s two columns, the
+    /// trial shape.
     w0: Vec<f64>,
     qx: Vec<f64>,
     qy: Vec<f64>,
@@ -210,8 +232,8 @@ impl WorkingSet {
     /// The step `δ` (into `delta`) of the subproblem above, and its
     /// multiplier `λ = ε + ν` (ν the disc's). `None`, and the frame goes
     /// to the quick SQP, when no step reaches the linearised disc within
-    /// the held rows, the held rows are dependent, or the working set
-    /// changes more than `2 n + 2` times (a cycle).
+    /// the held rows, the held rows are dependent, a held row is broken,
+    /// or the working set changes more than `2 n + 2` times (a cycle).
     pub(crate) fn step(
         &mut self,
         factor: &Factor,
@@ -220,37 +242,36 @@ impl WorkingSet {
         delta: &mut [f64],
     ) -> Option<f64> {
         let n = s.theta.len();
-        // Z = B⁻¹ C_Wᵀ, column by column.
-        self.z.clear();
-        for c in &self.normals {
-            self.z.push(factor.solve(c));
+        self.changed = false;
+        for h in &mut self.held {
+            factor.solve_into(&h.normal, &mut h.z);
         }
         self.trial.resize(n, 0.0);
         for _ in 0..2 * n + 2 {
-            let k = self.rows.len();
+            let k = self.held.len();
             // K = C_W B⁻¹ C_Wᵀ.
+            let held = &self.held;
             let gram = match k {
                 0 => None,
                 _ => Some(
-                    DMatrix::from_fn(k, k, |i, j| dot(&self.normals[i], &self.z[j])).cholesky()?,
+                    DMatrix::from_fn(k, k, |i, j| dot(&held[i].normal, &held[j].z)).cholesky()?,
                 ),
             };
             // The held rows' slack `e = d − C_W θ`.
-            let e = DVector::from_fn(k, |i, _| self.rhs[i] - dot(&self.normals[i], s.theta));
+            let e = DVector::from_fn(k, |i, _| held[i].rhs - dot(&held[i].normal, s.theta));
             // `v − Z K⁻¹ (C_W v + shift)` into `out`: what B⁻¹'s image `v`
             // becomes when the held rows must move by `−shift`.
-            let (normals, z) = (&self.normals, &self.z);
             let project = |v: &[f64], shift: Option<&DVector<f64>>, out: &mut Vec<f64>| {
                 out.clear();
                 out.extend_from_slice(v);
                 if let Some(g) = &gram {
-                    let mut c = DVector::from_fn(k, |i, _| dot(&normals[i], v));
+                    let mut c = DVector::from_fn(k, |i, _| dot(&held[i].normal, v));
                     if let Some(shift) = shift {
                         c += shift;
                     }
                     let coefficients = g.solve(&c);
-                    for (zj, cj) in z.iter().zip(coefficients.iter()) {
-                        axpy(out, -cj, zj);
+                    for (h, cj) in held.iter().zip(coefficients.iter()) {
+                        axpy(out, -cj, &h.z);
                     }
                 }
             };
@@ -280,34 +301,42 @@ impl WorkingSet {
                 let u: Vec<f64> = (0..n)
                     .map(|i| s.px[i] * w.x + s.py[i] * w.y - s.a[i])
                     .collect();
-                let m = g.solve(&DVector::from_fn(k, |i, _| {
-                    dot(&self.normals[i], &u) - e[i]
-                }));
+                let m = g.solve(&DVector::from_fn(k, |i, _| dot(&held[i].normal, &u) - e[i]));
                 let (j, mj) = m.argmin();
                 if mj < 0.0 {
-                    self.rows.remove(j);
-                    self.normals.remove(j);
-                    self.rhs.remove(j);
-                    self.z.remove(j);
+                    self.held.remove(j);
+                    self.changed = true;
                     continue;
                 }
+            }
+            // Where λ is large (the held rows leave the tip little room),
+            // its product with the projection's rounding breaks the held
+            // rows by more than that rounding: one step of refinement,
+            // `δ − Z K⁻¹ (C_W δ − e)`, puts them back on.
+            if gram.is_some() {
+                project(delta, Some(&-&e), &mut self.trial);
+                delta.copy_from_slice(&self.trial);
             }
             for i in 0..n {
                 self.trial[i] = s.theta[i] + delta[i];
             }
-            match set.worst_row(&self.trial) {
-                Some((row, v)) if v > ROW_SLACK => {
-                    if self.rows.contains(&row) {
-                        return None;
-                    }
-                    let mut normal = vec![0.0; n];
-                    self.rhs.push(set.row(row, &mut normal));
-                    self.z.push(factor.solve(&normal));
-                    self.rows.push(row);
-                    self.normals.push(normal);
-                }
+            let row = match set.worst_row(&self.trial) {
+                Some((row, v)) if v > ROW_SLACK => row,
                 _ => return Some(lambda),
+            };
+            if held.iter().any(|h| h.row == row) {
+                return None;
             }
+            let mut normal = vec![0.0; n];
+            let rhs = set.row(row, &mut normal);
+            let z = factor.solve(&normal);
+            self.changed = true;
+            self.held.push(Held {
+                row,
+                normal,
+                rhs,
+                z,
+            });
         }
         None
     }

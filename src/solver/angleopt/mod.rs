@@ -466,7 +466,13 @@ impl AngleOpt {
 
         let outcome = self
             .disc_newton(target, &theta, &set)
-            .or_else(|| self.quick_sqp(target, &theta, &set))
+            .or_else(|| {
+                #[cfg(test)]
+                if self.options.fast_path && self.options.tip_tolerance_mm > 0.0 {
+                    tests::HANDED_OVER.with(|n| n.set(n.get() + 1));
+                }
+                self.quick_sqp(target, &theta, &set)
+            })
             .unwrap_or_else(|| {
                 #[cfg(test)]
                 tests::FALLBACKS.with(|n| n.set(n.get() + 1));
@@ -595,6 +601,9 @@ mod tests {
     thread_local! {
         /// Frames this thread's solvers left to the trust-region SQP.
         pub(super) static FALLBACKS: Cell<usize> = const { Cell::new(0) };
+        /// Noise-aware frames this thread's solvers' fast path handed to
+        /// the quick SQP.
+        pub(super) static HANDED_OVER: Cell<usize> = const { Cell::new(0) };
     }
 
     /// Arcs bending both ways through neutral at 4 Hz with 0.05 mm tip
@@ -730,5 +739,31 @@ mod tests {
                 "{answered} of {frames} frames answered"
             );
         }
+    }
+
+    /// The public example's noisy track (a taper, σ = 0.05 mm) at the
+    /// tolerance its noise asks for: the noise-aware fast path answers
+    /// every frame itself (two tips beyond reach never get to it). Its third frame holds 12 rows with a disc
+    /// multiplier near 4·10⁶; that multiplier times the projection's
+    /// rounding used to leave a held row 1.3e-10 rad broken, and the frame
+    /// went to the quick SQP (a fifth of the track's cost).
+    #[test]
+    fn the_disc_newton_path_answers_every_frame_of_the_noisy_example() {
+        let text = include_str!("../../../tests/data/example_taper040/track_noisy.csv");
+        let track = crate::track::TipTrack::parse_csv(text).unwrap();
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let options = AngleOptOptions {
+            tip_tolerance_mm: 0.05,
+            ..AngleOptOptions::default()
+        };
+        let mut solver = AngleOpt::new(&chain, &options).unwrap();
+        HANDED_OVER.with(|n| n.set(0));
+        for (k, &t) in track.times().iter().enumerate() {
+            let set = solver.constraints_for(t, track.point(k));
+            let sol = solver.solve_frame(t, track.point(k));
+            assert!(set.violation(&sol.angles) <= 1e-9, "frame {k}");
+        }
+        let handed = HANDED_OVER.with(Cell::get);
+        assert_eq!(handed, 0, "{handed} of {} frames handed over", track.len());
     }
 }
