@@ -24,8 +24,8 @@
 use nalgebra::{DMatrix, DVector, Matrix2};
 
 use super::{
-    along_link, AngleOpt, SqpOutcome, SqpState, ELASTIC_SETTLED_STEP, QUICK_FLOOR_STEP,
-    QUICK_ITERATIONS, QUICK_SLACK, QUICK_STEP_TOLERANCE,
+    along_link, next_step_only_confirms, AngleOpt, SqpOutcome, SqpState, ELASTIC_SETTLED_STEP,
+    QUICK_FLOOR_STEP, QUICK_ITERATIONS, QUICK_SLACK, QUICK_STEP_TOLERANCE,
 };
 use crate::kinematics::Point;
 use crate::solver::banded::{Factor, SymBanded};
@@ -151,16 +151,8 @@ impl AngleOpt {
             // precision, or at 1e-9 rad once they stop shrinking.
             let step = delta.iter().fold(0.0, |m: f64, d| m.max(d.abs()));
             let shrinking = step < 0.5 * last_step;
-            // Or when the next step would only confirm it: with the
-            // contraction Θ = ‖δ_k‖ / ‖δ_{k−1}‖ of a step that kept the
-            // working set, what is left of the error after it is about
-            // Θ / (1 − Θ) ‖δ_k‖ (Deuflhard's estimate; smaller still when
-            // the steps shrink quadratically, as Newton's do here).
-            let contraction = step / last_step;
-            let confirmed = !working.changed
-                && last_step.is_finite()
-                && contraction <= 0.5
-                && contraction / (1.0 - contraction) * step <= QUICK_STEP_TOLERANCE;
+            // Or when the next step would only confirm it.
+            let confirmed = !working.changed && next_step_only_confirms(step, last_step);
             last_step = step;
             let tolerance = if step <= QUICK_FLOOR_STEP && !shrinking {
                 QUICK_FLOOR_STEP

@@ -146,6 +146,21 @@ const QUICK_SLACK: f64 = 1e-10;
 /// frame reports.
 const QUICK_FLOOR_STEP: f64 = 1e-9;
 
+/// Whether a Newton step of `step` (rad, max-norm) after one of
+/// `last_step` leaves less than [`QUICK_STEP_TOLERANCE`] to go, so that the
+/// next step would only confirm it: with the contraction
+/// `Θ = ‖δ_k‖ / ‖δ_{k−1}‖`, what is left of the error is about
+/// `Θ / (1 − Θ) ‖δ_k‖` (Deuflhard's estimate, exact for steps that shrink
+/// linearly and generous for Newton's, which shrink quadratically). Only
+/// for a step that kept the rows it holds: a change of rows says nothing
+/// of the contraction.
+fn next_step_only_confirms(step: f64, last_step: f64) -> bool {
+    let contraction = step / last_step;
+    last_step.is_finite()
+        && contraction <= 0.5
+        && contraction / (1.0 - contraction) * step <= QUICK_STEP_TOLERANCE
+}
+
 /// Largest iteration limit a request may set (per frame): enough for any
 /// frame that converges at all, and it bounds what one frame can cost.
 pub const MAX_ITERATIONS: u32 = 10_000;
@@ -739,6 +754,21 @@ mod tests {
                 "{answered} of {frames} frames answered"
             );
         }
+    }
+
+    /// Deuflhard's end rule: a step ends the iteration only when the error
+    /// it leaves, `Θ/(1 − Θ) ‖δ_k‖`, is below the step tolerance, never on
+    /// the first step (no contraction yet) nor when the steps stop
+    /// shrinking.
+    #[test]
+    fn a_step_ends_newtons_iteration_when_what_it_leaves_is_below_tolerance() {
+        // Θ = 1e-5: about 1e-14 rad left.
+        assert!(next_step_only_confirms(1e-9, 1e-4));
+        // Θ = 1e-3: about 1e-9 rad left, one more step is needed.
+        assert!(!next_step_only_confirms(1e-6, 1e-3));
+        // Tiny steps that no longer shrink (rounding) say nothing.
+        assert!(!next_step_only_confirms(1e-13, 1.5e-13));
+        assert!(!next_step_only_confirms(1e-3, f64::INFINITY));
     }
 
     /// The public example's noisy track (a taper, σ = 0.05 mm) at the

@@ -8,8 +8,8 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::{
-    along_link, AngleOpt, SqpOutcome, SqpState, ELASTIC_SETTLED_STEP, QUICK_FLOOR_STEP,
-    QUICK_ITERATIONS, QUICK_SLACK, QUICK_STEP_TOLERANCE,
+    along_link, next_step_only_confirms, AngleOpt, SqpOutcome, SqpState, ELASTIC_SETTLED_STEP,
+    QUICK_FLOOR_STEP, QUICK_ITERATIONS, QUICK_SLACK, QUICK_STEP_TOLERANCE,
 };
 use crate::kinematics::Point;
 use crate::solver::active_set::{self, Dense};
@@ -72,6 +72,7 @@ impl AngleOpt {
         // Whether θ satisfies the linear constraints (to QUICK_SLACK).
         let mut admissible = set.violation(start) <= QUICK_SLACK;
         for iterations in 1..=QUICK_ITERATIONS {
+            let held = sorted(&binding);
             let tip = self
                 .chain
                 .tip_and_jacobian_into(theta.as_slice(), &mut jacobian);
@@ -245,13 +246,16 @@ impl AngleOpt {
             let step = delta.amax();
             let shrinking = step < 0.5 * last_step;
             let floor = step <= QUICK_FLOOR_STEP && !shrinking;
+            // Or when the next step would only confirm it.
+            let confirmed =
+                !elastic && held == sorted(&binding) && next_step_only_confirms(step, last_step);
             last_step = step;
             let tolerance = if elastic || floor {
                 QUICK_FLOOR_STEP
             } else {
                 QUICK_STEP_TOLERANCE
             };
-            if step <= tolerance && admissible {
+            if (step <= tolerance || confirmed) && admissible {
                 return Some(self.outcome(theta, target, SqpState::Converged, iterations));
             }
             // Elastic steps against an unreachable tip settle at the
@@ -298,4 +302,11 @@ fn project(theta: &[f64], set: &FrameConstraints) -> Option<DVector<f64>> {
     }
     set.nearest(theta)
         .filter(|x| set.violation(x.as_slice()) <= QUICK_SLACK)
+}
+
+/// `rows` in increasing order: a QP's binding rows as a set.
+fn sorted(rows: &[usize]) -> Vec<usize> {
+    let mut rows = rows.to_vec();
+    rows.sort_unstable();
+    rows
 }
