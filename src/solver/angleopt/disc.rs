@@ -97,6 +97,10 @@ impl AngleOpt {
         // B's storage, reused from step to step.
         let mut spare = None;
         let mut last_step = f64::INFINITY;
+        // Whether a step has already gone for the nearest tip (at most
+        // one a frame: where a second is needed, the held rows keep the
+        // disc out of reach, and the quick SQP's elastic steps take over).
+        let mut went_nearest = false;
         for iterations in 1..=QUICK_ITERATIONS {
             let tip = self
                 .chain
@@ -128,7 +132,7 @@ impl AngleOpt {
             factor.solve_into(&grad, &mut a);
             factor.solve_into(&jx, &mut px);
             factor.solve_into(&jy, &mut py);
-            let lambda = working.step(
+            let stepped = working.step(
                 &factor,
                 set,
                 DiscStep {
@@ -144,7 +148,17 @@ impl AngleOpt {
                 },
                 &mut delta,
             )?;
-            nu = lambda - epsilon;
+            let nearest = match stepped {
+                Stepped::Disc(lambda) => {
+                    nu = lambda - epsilon;
+                    false
+                }
+                Stepped::Nearest if went_nearest => return None,
+                Stepped::Nearest => {
+                    went_nearest = true;
+                    true
+                }
+            };
             spare = Some(factor.into_storage());
             axpy(theta.as_mut_slice(), 1.0, &delta);
             // The quick SQP's rule: steps end at the subproblems'
@@ -152,7 +166,8 @@ impl AngleOpt {
             let step = delta.iter().fold(0.0, |m: f64, d| m.max(d.abs()));
             let shrinking = step < 0.5 * last_step;
             // Or when the next step would only confirm it.
-            let confirmed = !working.changed && next_step_only_confirms(step, last_step);
+            let confirmed =
+                !nearest && !working.changed && next_step_only_confirms(step, last_step);
             last_step = step;
             let tolerance = if step <= QUICK_FLOOR_STEP && !shrinking {
                 QUICK_FLOOR_STEP
@@ -166,7 +181,7 @@ impl AngleOpt {
             // this size: the multiplier's weight leaves their last digits
             // to rounding.
             let settled = step <= ELASTIC_SETTLED_STEP && !shrinking;
-            if step <= tolerance || settled || confirmed {
+            if !nearest && (step <= tolerance || settled || confirmed) {
                 if set.violation(theta.as_slice()) > QUICK_SLACK {
                     return None;
                 }
@@ -205,6 +220,18 @@ struct Held {
     z: Vec<f64>,
 }
 
+/// What a disc step found.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Stepped {
+    /// A step onto (or inside) the linearised disc, its multiplier
+    /// `λ = ε + ν`.
+    Disc(f64),
+    /// The held rows leave the linearised disc out of reach: the step
+    /// takes the tip as near the target as they allow (the limit λ → ∞),
+    /// from where the next linearisation may reach it.
+    Nearest,
+}
+
 /// The rows a frame's disc steps hold as equalities, carried from one
 /// Newton step to the next.
 #[derive(Debug, Default)]
@@ -221,18 +248,19 @@ pub(crate) struct WorkingSet {
 }
 
 impl WorkingSet {
-    /// The step `δ` (into `delta`) of the subproblem above, and its
-    /// multiplier `λ = ε + ν` (ν the disc's). `None`, and the frame goes
-    /// to the quick SQP, when no step reaches the linearised disc within
-    /// the held rows, the held rows are dependent, a held row is broken,
-    /// or the working set changes more than `2 n + 2` times (a cycle).
+    /// The step `δ` (into `delta`) of the subproblem above, and what it
+    /// found: its multiplier `λ = ε + ν` (ν the disc's), or, where the held
+    /// rows leave the linearised disc out of reach, the step to the
+    /// nearest tip they allow. `None`, and the frame goes to the quick
+    /// SQP, when the held rows are dependent, a held row is broken, or the
+    /// working set changes more than `2 n + 2` times (a cycle).
     pub(crate) fn step(
         &mut self,
         factor: &Factor,
         set: &FrameConstraints,
         s: DiscStep,
         delta: &mut [f64],
-    ) -> Option<f64> {
+    ) -> Option<Stepped> {
         let n = s.theta.len();
         self.changed = false;
         for h in &mut self.held {
@@ -277,19 +305,27 @@ impl WorkingSet {
             let sm = Matrix2::new(dot(s.jx, qx), cross, cross, dot(s.jy, qy));
             let y0 = s.r + Point::new(dot(s.jx, w0), dot(s.jy, w0));
             let left = |lambda: f64| (Matrix2::identity() + sm * lambda).try_inverse();
-            let mut lambda = s.epsilon;
-            let mut y = left(lambda)? * y0;
-            if y.norm() > s.tau {
-                lambda = disc_multiplier(&sm, y0, s.tau, s.epsilon)?;
-                y = left(lambda)? * y0;
-            }
-            let w = y * lambda;
+            let inside = left(s.epsilon)? * y0;
+            let (stepped, w) = if inside.norm() <= s.tau {
+                (Stepped::Disc(s.epsilon), inside * s.epsilon)
+            } else if let Some(lambda) = disc_multiplier(&sm, y0, s.tau, s.epsilon) {
+                (Stepped::Disc(lambda), left(lambda)? * y0 * lambda)
+            } else {
+                // The limit λ → ∞: λ y → S⁺ y₀ (Q is zero on S's null
+                // space, what λ y does there does not move δ).
+                (Stepped::Nearest, pseudo_inverse_times(&sm, y0))
+            };
             for i in 0..n {
                 delta[i] = qx[i] * w.x + qy[i] * w.y - w0[i];
             }
             // The held rows' multipliers m = K⁻¹ (C_W u − e), u = −a + λ P y
             // (so that δ = u − Z m): a negative one's row is let go.
-            if let Some(g) = &gram {
+            // (Unbounded on a step for the nearest tip: none is let go.)
+            let multipliers = match stepped {
+                Stepped::Disc(_) => gram.as_ref(),
+                Stepped::Nearest => None,
+            };
+            if let Some(g) = multipliers {
                 let u: Vec<f64> = (0..n)
                     .map(|i| s.px[i] * w.x + s.py[i] * w.y - s.a[i])
                     .collect();
@@ -314,7 +350,7 @@ impl WorkingSet {
             }
             let row = match set.worst_row(&self.trial) {
                 Some((row, v)) if v > ROW_SLACK => row,
-                _ => return Some(lambda),
+                _ => return Some(stepped),
             };
             if held.iter().any(|h| h.row == row) {
                 return None;
@@ -332,6 +368,22 @@ impl WorkingSet {
         }
         None
     }
+}
+
+/// `S⁺ y₀`, S's pseudo-inverse (eigenvalues below 1e-12 of the largest
+/// taken as zero) applied to `y₀`.
+fn pseudo_inverse_times(s: &Matrix2<f64>, y0: Point) -> Point {
+    let eigen = s.symmetric_eigen();
+    let largest = eigen.eigenvalues.max();
+    let mut w = Point::zeros();
+    for k in 0..2 {
+        let sk = eigen.eigenvalues[k];
+        if sk > 1e-12 * largest && largest > 0.0 {
+            let v = eigen.eigenvectors.column(k);
+            w += v * (v.dot(&y0) / sk);
+        }
+    }
+    w
 }
 
 /// The multiplier λ ≥ `from` of the linearised disc `½ ‖y‖² ≤ ½ τ²` in
