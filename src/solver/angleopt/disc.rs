@@ -370,7 +370,12 @@ impl WorkingSet {
     }
 }
 
-/// `S⁺ y₀`, S's pseudo-inverse (eigenvalues below 1e-12 of the largest
+/// An eigenvalue of a disc step's `S` below this fraction of the largest
+/// counts as zero: a direction the held rows leave the tip no way to move
+/// in.
+const NULL_EIGENVALUE: f64 = 1e-12;
+
+/// `S⁺ y₀`, S's pseudo-inverse (eigenvalues below [`NULL_EIGENVALUE`]
 /// taken as zero) applied to `y₀`.
 fn pseudo_inverse_times(s: &Matrix2<f64>, y0: Point) -> Point {
     let eigen = s.symmetric_eigen();
@@ -378,7 +383,7 @@ fn pseudo_inverse_times(s: &Matrix2<f64>, y0: Point) -> Point {
     let mut w = Point::zeros();
     for k in 0..2 {
         let sk = eigen.eigenvalues[k];
-        if sk > 1e-12 * largest && largest > 0.0 {
+        if sk > NULL_EIGENVALUE * largest && largest > 0.0 {
             let v = eigen.eigenvectors.column(k);
             w += v * (v.dot(&y0) / sk);
         }
@@ -400,7 +405,7 @@ fn disc_multiplier(s: &Matrix2<f64>, y0: Point, tau: f64, from: f64) -> Option<f
     let c = eigen.eigenvectors.transpose() * y0;
     let largest = eigen.eigenvalues.max();
     let stuck: f64 = (0..2)
-        .filter(|&k| eigen.eigenvalues[k] <= 1e-12 * largest)
+        .filter(|&k| eigen.eigenvalues[k] <= NULL_EIGENVALUE * largest)
         .map(|k| c[k] * c[k])
         .sum();
     if largest.is_nan() || largest <= 0.0 || stuck >= tau * tau {

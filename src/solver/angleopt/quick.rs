@@ -72,7 +72,7 @@ impl AngleOpt {
         // Whether θ satisfies the linear constraints (to QUICK_SLACK).
         let mut admissible = set.violation(start) <= QUICK_SLACK;
         for iterations in 1..=QUICK_ITERATIONS {
-            let held = sorted(&binding);
+            let binding_before = sorted(&binding);
             let tip = self
                 .chain
                 .tip_and_jacobian_into(theta.as_slice(), &mut jacobian);
@@ -247,8 +247,9 @@ impl AngleOpt {
             let shrinking = step < 0.5 * last_step;
             let floor = step <= QUICK_FLOOR_STEP && !shrinking;
             // Or when the next step would only confirm it.
-            let confirmed =
-                !elastic && held == sorted(&binding) && next_step_only_confirms(step, last_step);
+            let confirmed = !elastic
+                && binding_before == sorted(&binding)
+                && next_step_only_confirms(step, last_step);
             last_step = step;
             let tolerance = if elastic || floor {
                 QUICK_FLOOR_STEP
