@@ -33,8 +33,9 @@ pub(crate) struct Factor {
 /// fits use (2 for one series over time, `2 m` for `m` parameters per
 /// frame; 3 for AngleOPT's smoothness over a chain's links), so that each
 /// inlined copy of the kernel runs loops of known length: the bands are so
-/// narrow that loop bookkeeping, not arithmetic, would otherwise dominate. A macro, not a function taking a closure: the
-/// closure would be compiled once, with `w` a runtime argument.
+/// narrow that loop bookkeeping, not arithmetic, would otherwise dominate.
+/// A macro, not a function taking a closure: the closure would be compiled
+/// once, with `w` a runtime argument.
 macro_rules! with_width {
     ($width:expr, |$w:ident| $kernel:expr) => {
         with_width!(@literals $width, $w, $kernel, 2, 3, 4, 6, 8, 10)

@@ -773,10 +773,11 @@ mod tests {
 
     /// The public example's noisy track (a taper, σ = 0.05 mm) at the
     /// tolerance its noise asks for: the noise-aware fast path answers
-    /// every frame itself (two tips beyond reach never get to it). Its third frame holds 12 rows with a disc
-    /// multiplier near 4·10⁶; that multiplier times the projection's
-    /// rounding used to leave a held row 1.3e-10 rad broken, and the frame
-    /// went to the quick SQP (a fifth of the track's cost).
+    /// every frame itself (two tips beyond reach never get to it). Its
+    /// third frame holds 12 rows with a disc multiplier near 4·10⁶; that
+    /// multiplier times the projection's rounding used to leave a held row
+    /// 1.3e-10 rad broken, and the frame went to the quick SQP (a fifth of
+    /// the track's cost).
     #[test]
     fn the_disc_newton_path_answers_every_frame_of_the_noisy_example() {
         let text = include_str!("../../../tests/data/example_taper040/track_noisy.csv");
