@@ -94,34 +94,31 @@ impl Heading {
 }
 
 /// `(sin x, cos x)` for `|x| ≤ Heading::SMALL_TURN` by their Taylor
-/// series to `x¹³` and `x¹²`, nested:
-/// `sin x = x (1 − x²/(2·3) (1 − x²/(4·5) (1 − …)))`,
-/// `cos x = 1 − x²/(1·2) (1 − x²/(3·4) (1 − …))`.
+/// series to `x¹³` and `x¹²`, by Horner's rule in `y = x²`:
+/// `sin x = x (1 + y (−1/3! + y (1/5! − …)))`,
+/// `cos x = 1 + y (−1/2! + y (1/4! − …))`.
+/// One multiplication and one addition a term, the two series side by
+/// side (the nested form `1 − y/(2·3) (1 − y/(4·5) (…))` took two
+/// multiplications a term: in the track fit's walks this function was a
+/// third of a link's instructions).
 #[inline]
 fn small_sin_cos(x: f64) -> (f64, f64) {
-    const SIN: [f64; 6] = [
-        1.0 / 6.0,
-        1.0 / 20.0,
-        1.0 / 42.0,
-        1.0 / 72.0,
-        1.0 / 110.0,
-        1.0 / 156.0,
+    /// `(−1)ᵏ / (2k + 1)!` and `(−1)ᵏ / (2k)!` for k = 6 down to 1.
+    const TERMS: [(f64, f64); 6] = [
+        (1.0 / 6_227_020_800.0, 1.0 / 479_001_600.0),
+        (-1.0 / 39_916_800.0, -1.0 / 3_628_800.0),
+        (1.0 / 362_880.0, 1.0 / 40_320.0),
+        (-1.0 / 5_040.0, -1.0 / 720.0),
+        (1.0 / 120.0, 1.0 / 24.0),
+        (-1.0 / 6.0, -1.0 / 2.0),
     ];
-    const COS: [f64; 6] = [
-        1.0 / 2.0,
-        1.0 / 12.0,
-        1.0 / 30.0,
-        1.0 / 56.0,
-        1.0 / 90.0,
-        1.0 / 132.0,
-    ];
-    let x2 = x * x;
-    let (mut s, mut c) = (1.0, 1.0);
-    for (a, b) in SIN.iter().zip(&COS).rev() {
-        s = 1.0 - x2 * a * s;
-        c = 1.0 - x2 * b * c;
+    let y = x * x;
+    let (mut s, mut c) = TERMS[0];
+    for &(a, b) in &TERMS[1..] {
+        s = s * y + a;
+        c = c * y + b;
     }
-    (x * s, c)
+    (x + x * (y * s), 1.0 + y * c)
 }
 
 /// A planar chain of rigid links clamped at the origin.

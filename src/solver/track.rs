@@ -536,24 +536,30 @@ impl ProfileFamily {
     /// [`Self::joint_sds`] for `M` parameters known to the compiler (as
     /// [`Self::walk_with`]).
     fn joint_sds_with<const M: usize>(&self, q: &[f64], cov: &[f64]) -> Vec<Point> {
+        // The walk leaves the profile columns of `J` without their factor
+        // α: put it into the covariance instead, `c = S Σ S` with
+        // `S = diag(1, α, .., α)`, once per frame, and keep its lower
+        // triangle with the off-diagonal doubled, so that each joint's
+        // `J c Jᵀ` is `Σ_a J_a (c_aa J_a + Σ_{b<a} 2 c_ab J_b)`.
+        let scale = |a: usize| if a == 0 { 1.0 } else { q[0] };
         let mut c = [[0.0; M]; M];
         for (a, row) in c.iter_mut().enumerate() {
-            row.copy_from_slice(&cov[a * M..(a + 1) * M]);
+            for (b, v) in row.iter_mut().enumerate().take(a + 1) {
+                let twice = if b < a { 2.0 } else { 1.0 };
+                *v = twice * scale(a) * scale(b) * cov[a * M + b];
+            }
         }
         let mut jac = [0.0; 2 * (MAX_PROFILE_TERMS + 1)];
         let mut out = Vec::with_capacity(self.lengths.len() + 1);
         out.push(Point::zeros());
-        // `row` as the walk leaves it: the profile columns still without α.
         let variance = |row: &[f64]| {
-            let mut d = [row[0]; M];
-            for a in 1..M {
-                d[a] = q[0] * row[a];
-            }
             let mut v = 0.0;
             for a in 0..M {
-                for b in 0..M {
-                    v += d[a] * c[a][b] * d[b];
+                let mut inner = c[a][a] * row[a];
+                for b in 0..a {
+                    inner += c[a][b] * row[b];
                 }
+                v += row[a] * inner;
             }
             v.max(0.0).sqrt()
         };
@@ -1455,6 +1461,47 @@ mod tests {
         assert!((march.ln() - 0.1 * 0.95 / 0.05).abs() < 1e-12, "{march}");
         assert_eq!(aitken_factor(0.5, 0.5), 5f64.exp());
         assert_eq!(aitken_factor(-0.5, -0.5), (-5f64).exp());
+    }
+
+    #[test]
+    fn joint_sds_are_the_square_roots_of_the_propagated_covariance() {
+        // First-order propagation J Σ Jᵀ with J by central differences of
+        // the joints (`Chain::joints` of the family's angles), on an uneven
+        // chain, for every number of profile terms, against the walk's.
+        let chain = Chain::from_lengths(vec![1.0, 2.5, 0.75, 3.0, 1.5, 2.0, 1.25, 4.0]).unwrap();
+        for terms in 1..=MAX_PROFILE_TERMS {
+            let family = ProfileFamily::new(&chain, terms);
+            let m = family.parameters();
+            let q: Vec<f64> = (0..m).map(|a| [0.9, -0.4, 0.3, -0.2, 0.1][a]).collect();
+            // Σ = A Aᵀ with a fixed, full A: correlated, positive definite.
+            let a = DMatrix::from_fn(m, m, |i, j| 0.01 * (1.0 + i as f64 + 0.5 * (i * j) as f64));
+            let cov = &a * a.transpose();
+            let joints = |q: &[f64]| chain.joints(&family.angles(q));
+            let h = 1e-6;
+            let mut jac = DMatrix::zeros(2 * (chain.links() + 1), m);
+            for c in 0..m {
+                let (mut up, mut down) = (q.clone(), q.clone());
+                up[c] += h;
+                down[c] -= h;
+                for (k, (p, n)) in joints(&up).iter().zip(joints(&down)).enumerate() {
+                    jac[(2 * k, c)] = (p.x - n.x) / (2.0 * h);
+                    jac[(2 * k + 1, c)] = (p.y - n.y) / (2.0 * h);
+                }
+            }
+            let propagated = &jac * &cov * jac.transpose();
+            let cov_rows: Vec<f64> = cov.transpose().iter().copied().collect();
+            let sds = family.joint_sds(&q, &cov_rows);
+            assert_eq!(sds.len(), chain.links() + 1);
+            for (k, sd) in sds.iter().enumerate() {
+                for (axis, got) in [sd.x, sd.y].into_iter().enumerate() {
+                    let want = propagated[(2 * k + axis, 2 * k + axis)].max(0.0).sqrt();
+                    assert!(
+                        (got - want).abs() <= 1e-7 * (1.0 + want),
+                        "{terms} terms, joint {k}, axis {axis}: {got} vs {want}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
