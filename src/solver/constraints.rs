@@ -349,23 +349,39 @@ impl FrameConstraints {
             .collect()
     }
 
-    /// The largest violation of any constraint by `theta` (0 when feasible).
+    /// The largest violation of any constraint by `theta` (0 when feasible),
+    /// the bounds the monotone rows imply included (a breach of one of
+    /// those is shared among several rows of [`Self::as_matrix`]; this is
+    /// the stricter measure, for admissibility).
     pub fn violation(&self, theta: &[f64]) -> f64 {
-        self.worst_row(theta).map_or(0.0, |(_, v)| v)
+        self.worst(theta, true).map_or(0.0, |(_, v)| v)
     }
 
-    /// The row `theta` breaks most, and by how much; `None` when it breaks
-    /// none. The noise-aware fast path adds it to its working set.
+    /// The row of [`Self::as_matrix`] that `theta` breaks most, and by how
+    /// much; `None` when it breaks none. The noise-aware fast path adds it
+    /// to its working set, which so never holds a row the others imply.
     pub(crate) fn worst_row(&self, theta: &[f64]) -> Option<(Row, f64)> {
+        self.worst(theta, false)
+    }
+
+    /// [`Self::worst_row`] over every row (`implied`: the bounds the
+    /// monotone rows imply as well) or over [`Self::as_matrix`]'s.
+    fn worst(&self, theta: &[f64], implied: bool) -> Option<(Row, f64)> {
         let mut worst: Option<(Row, f64)> = None;
         let mut consider = |row: Row, v: f64| {
             if v > worst.map_or(0.0, |(_, w)| w) {
                 worst = Some((row, v));
             }
         };
+        let mut neutral_side = NeutralSide::new(self);
         for (i, t) in theta.iter().enumerate() {
-            consider(Row::Lower(i), self.lower[i] - t);
-            consider(Row::Upper(i), t - self.upper[i]);
+            let skip = !implied && neutral_side.implied(i);
+            if !(skip && self.sign > 0.0) {
+                consider(Row::Lower(i), self.lower[i] - t);
+            }
+            if !(skip && self.sign < 0.0) {
+                consider(Row::Upper(i), t - self.upper[i]);
+            }
         }
         if self.monotone {
             let mut prev = NEUTRAL_ANGLE;
@@ -481,14 +497,18 @@ impl FrameConstraints {
     }
 
     /// Every row of the set, in [`Self::as_matrix`]'s order: upper and
-    /// lower bounds link by link (infinite ones left out), the monotone
-    /// rows, the user's rows.
+    /// lower bounds link by link (infinite ones left out, and those the
+    /// monotone rows imply: [`NeutralSide`]), the monotone rows, the
+    /// user's rows.
     fn rows(&self) -> impl Iterator<Item = Row> + '_ {
         let n = self.lower.len();
+        let mut neutral_side = NeutralSide::new(self);
         let bounds = (0..n).flat_map(move |i| {
-            let upper = self.upper[i].is_finite().then_some(Row::Upper(i));
-            let lower = self.lower[i].is_finite().then_some(Row::Lower(i));
-            upper.into_iter().chain(lower)
+            let implied = neutral_side.implied(i);
+            let upper = self.upper[i].is_finite() && !(implied && self.sign < 0.0);
+            let lower = self.lower[i].is_finite() && !(implied && self.sign > 0.0);
+            let upper = upper.then_some(Row::Upper(i));
+            upper.into_iter().chain(lower.then_some(Row::Lower(i)))
         });
         let monotone = (0..if self.monotone { n } else { 0 }).map(Row::Monotone);
         let user = (0..self.rows.as_ref().map_or(0, |(c, _)| c.nrows())).map(Row::User);
@@ -505,6 +525,53 @@ impl FrameConstraints {
         match active_set::solve(&DMatrix::identity(n, n), &q, (&none, &[]), (&c, &d), &[]) {
             Dense::Solved { x, .. } => Some(x),
             _ => None,
+        }
+    }
+}
+
+/// Which bounds on the neutral side (the upper ones bending clockwise, the
+/// lower ones counter-clockwise) the monotone rows make redundant, link by
+/// link from the clamp. Bending clockwise (σ = −1) they chain every angle to
+/// those before it, `θ_i ≤ θ_{i−1} ≤ … ≤ θ_0 = π/2`, so `θ_i ≤ u_i` is
+/// implied wherever `u_i` is no tighter than `π/2` and every earlier
+/// link's bound (counter-clockwise the same for the lower bounds). The
+/// one-direction box puts such a bound at `π/2` on every link: where a
+/// stretch of the chain lies at neutral, each `Upper(i)` was then the
+/// sum of `Monotone(i)` and `Upper(i − 1)`, every QP's active set held
+/// dependent rows, and the dual active-set method spent its adds and
+/// drops on them (a noisy taper frame's quick SQP, 2.8 M instructions
+/// for ten QPs). Leaving the implied rows out keeps the admissible set
+/// exactly as it is.
+struct NeutralSide<'a> {
+    set: &'a FrameConstraints,
+    /// The tightest bound on the neutral side of the links so far, π/2
+    /// (the clamp's direction) included.
+    tightest: f64,
+}
+
+impl<'a> NeutralSide<'a> {
+    fn new(set: &'a FrameConstraints) -> Self {
+        Self {
+            set,
+            tightest: NEUTRAL_ANGLE,
+        }
+    }
+
+    /// Whether link `i`'s bound on the neutral side is implied; call it
+    /// for each link in turn.
+    fn implied(&mut self, i: usize) -> bool {
+        let set = self.set;
+        if !set.monotone {
+            return false;
+        }
+        if set.sign < 0.0 {
+            let implied = set.upper[i] >= self.tightest;
+            self.tightest = self.tightest.min(set.upper[i]);
+            implied
+        } else {
+            let implied = set.lower[i] <= self.tightest;
+            self.tightest = self.tightest.max(set.lower[i]);
+            implied
         }
     }
 }
@@ -554,16 +621,20 @@ mod tests {
     }
 
     #[test]
-    fn the_matrix_form_breaks_a_row_exactly_where_violation_says() {
+    fn the_matrix_form_breaks_a_row_exactly_where_worst_row_says() {
         let chain = Chain::uniform(4, 20.0).unwrap();
         let user = (
             DMatrix::from_row_slice(2, 4, &[1.0, 0.0, 0.0, -1.0, 0.0, 2.0, 3.0, 0.0]),
             vec![0.25, 4.0],
         );
-        // Rows: 4 upper bounds, 4 lower ones (the default one-direction
-        // bound makes every one finite), 4 monotone rows, 2 of the user's;
-        // then without the physical constraints: no monotone rows, and the
-        // first link's lower bound infinite, so dropped.
+        // Rows, bending clockwise: 4 lower bounds (the default
+        // one-direction bound makes every one finite), no upper ones (the
+        // box's π/2 on each link is implied by the monotone rows), 4
+        // monotone rows, 2 of the user's; with an upper bound below π/2 on
+        // the second link, that bound and the third's, tighter still, are
+        // rows; then without the physical constraints: no monotone rows,
+        // every upper bound a row, and the first link's lower bound
+        // infinite, so dropped.
         let mut seed = 0x2545_f491_4f6c_dd1d_u64;
         let mut uniform = move || {
             seed ^= seed << 13;
@@ -571,10 +642,15 @@ mod tests {
             seed ^= seed << 17;
             (seed >> 11) as f64 / (1u64 << 53) as f64
         };
-        for (monotone, count) in [(true, 14), (false, 9)] {
+        let cases = [
+            (true, vec![2.0; 4], 10),
+            (true, vec![2.0, 1.2, 1.1, 1.15], 12),
+            (false, vec![2.0; 4], 9),
+        ];
+        for (monotone, upper, count) in cases {
             let options = ConstraintOptions {
                 lower_bounds_rad: Some(vec![f64::NEG_INFINITY, 0.5, 0.5, 0.5]),
-                upper_bounds_rad: Some(vec![2.0; 4]),
+                upper_bounds_rad: Some(upper),
                 monotone,
                 one_direction: monotone,
                 ..ConstraintOptions::default()
@@ -582,22 +658,27 @@ mod tests {
             let set = FrameConstraints::for_frame(&chain, &options, -1.0, None, Some(&user));
             let (c, d) = set.as_matrix();
             assert_eq!((c.nrows(), c.ncols(), d.len()), (count, 4, count));
-            // `violation` reads the bounds, the monotone rows and the
-            // user's rows directly: the largest breach of `C θ ≤ d` is it.
-            for _ in 0..200 {
+            for _ in 0..400 {
                 let theta: Vec<f64> = (0..4).map(|_| 0.3 + 2.0 * uniform()).collect();
                 let breach = (&c * DVector::from_column_slice(&theta))
                     .iter()
                     .zip(&d)
                     .fold(0.0_f64, |w, (l, r)| w.max(l - r));
-                assert!(
-                    (breach - set.violation(&theta)).abs() < 1e-12,
-                    "{theta:?}: {breach} against {}",
-                    set.violation(&theta)
-                );
+                // `violation` reads every row, the implied bounds too: it
+                // is zero exactly where `C θ ≤ d` holds, and never below
+                // the matrix's breach (an implied bound's breach is the
+                // sum of at most n of the matrix's).
+                let violation = set.violation(&theta);
+                assert_eq!(violation == 0.0, breach == 0.0, "{theta:?}");
+                assert!(violation >= breach - 1e-12, "{theta:?}");
+                assert!(violation <= 4.0 * breach + 1e-12, "{theta:?}");
                 // `worst_row` names a row of `C θ ≤ d` that `row` writes
-                // out, broken by exactly that much.
+                // out, broken by exactly the matrix's breach.
                 if let Some((row, v)) = set.worst_row(&theta) {
+                    assert!(
+                        (v - breach).abs() < 1e-12,
+                        "{theta:?}: {v} against {breach}"
+                    );
                     let mut normal = vec![0.0; 4];
                     let rhs = set.row(row, &mut normal);
                     let lhs: f64 = normal.iter().zip(&theta).map(|(a, b)| a * b).sum();
