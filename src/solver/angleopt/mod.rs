@@ -797,4 +797,46 @@ mod tests {
         let handed = HANDED_OVER.with(Cell::get);
         assert_eq!(handed, 0, "{handed} of {} frames handed over", track.len());
     }
+
+    #[test]
+    fn elastic_steps_settled_at_rounding_keep_unreachable_frames_off_the_trust_region_sqp() {
+        // 30 s at 30 fps with 0.05 mm noise of an actuator that is nearly
+        // straight at the start and end of each 20 s period (a fine
+        // 256-link chain's tips, as the bench's periodic track): many tips
+        // fall just out of the admissible shapes' reach, where the elastic
+        // steps end with the tip distance jittering at rounding level.
+        // The quick SQP answers them, on admissible shapes.
+        let fine = Chain::uniform(256, 20.0).unwrap();
+        let arms = fine.joint_arms_mm();
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let mut solver = AngleOpt::new(&chain, &AngleOptOptions::default()).unwrap();
+        let mut seed = 11u64;
+        FALLBACKS.with(|n| n.set(0));
+        let (mut unreachable, frames) = (0, 900);
+        for k in 0..frames {
+            let t = k as f64 / 30.0;
+            let level = 0.55 - 0.45 * (2.0 * std::f64::consts::PI * t / 20.0).cos();
+            let mut acc = NEUTRAL_ANGLE;
+            let theta: Vec<f64> = arms
+                .iter()
+                .enumerate()
+                .map(|(j, m)| {
+                    acc -= 0.04 * level * (1.0 - 0.4 * fine.joint_arc_mm(j) / 20.0) * m;
+                    acc
+                })
+                .collect();
+            let target =
+                fine.tip(&theta) + Point::new(0.05 * noise(&mut seed), 0.05 * noise(&mut seed));
+            let set = solver.constraints_for(t, target);
+            let sol = solver.solve_frame(t, target);
+            assert!(set.violation(&sol.angles) <= 1e-9, "frame {k}");
+            unreachable += usize::from(sol.status == FrameStatus::Unreachable);
+        }
+        // 215 of the 900 are unreachable; 9 went to the trust-region SQP
+        // before elastic steps at rounding level counted as settled, 3 (a
+        // subproblem the dual active-set method fails on) do now.
+        let fallbacks = FALLBACKS.with(Cell::get);
+        assert!(unreachable >= 100, "only {unreachable} unreachable frames");
+        assert!(fallbacks <= 3, "{fallbacks} of {frames} frames fell back");
+    }
 }

@@ -286,6 +286,18 @@ impl AngleOpt {
                 return Some(self.outcome(polished, target, SqpState::Converged, iterations));
             }
         }
+        // Out of steps while elastic, at steps of the answer's last digits:
+        // against an unreachable tip an ill-conditioned subproblem (its tip
+        // weight W dwarfs E) leaves the tip distance jittering by ~1e-9 mm
+        // from step to step, never steady by the test above, and a row
+        // broken by 1e-10 to 4e-9 rad. The shape is settled all the same:
+        // polish it as a settled one rather than hand it to the
+        // trust-region SQP (on a noisy 9,000-frame track, 70-90 frames and
+        // half of the solve's instructions).
+        if elastic && last_step <= ELASTIC_SETTLED_STEP {
+            let polished = project(theta.as_slice(), set)?;
+            return Some(self.outcome(polished, target, SqpState::Converged, QUICK_ITERATIONS));
+        }
         None
     }
 }
