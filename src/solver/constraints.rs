@@ -354,19 +354,19 @@ impl FrameConstraints {
     /// those is shared among several rows of [`Self::as_matrix`]; this is
     /// the stricter measure, for admissibility).
     pub fn violation(&self, theta: &[f64]) -> f64 {
-        self.worst(theta, true).map_or(0.0, |(_, v)| v)
+        self.worst(theta, Implied::Read).map_or(0.0, |(_, v)| v)
     }
 
     /// The row of [`Self::as_matrix`] that `theta` breaks most, and by how
     /// much; `None` when it breaks none. The noise-aware fast path adds it
     /// to its working set, which so never holds a row the others imply.
     pub(crate) fn worst_row(&self, theta: &[f64]) -> Option<(Row, f64)> {
-        self.worst(theta, false)
+        self.worst(theta, Implied::Skipped)
     }
 
-    /// [`Self::worst_row`] over every row (`implied`: the bounds the
-    /// monotone rows imply as well) or over [`Self::as_matrix`]'s.
-    fn worst(&self, theta: &[f64], implied: bool) -> Option<(Row, f64)> {
+    /// The row `theta` breaks most, and by how much, of every row or of
+    /// [`Self::as_matrix`]'s (`implied`).
+    fn worst(&self, theta: &[f64], implied: Implied) -> Option<(Row, f64)> {
         let mut worst: Option<(Row, f64)> = None;
         let mut consider = |row: Row, v: f64| {
             if v > worst.map_or(0.0, |(_, w)| w) {
@@ -375,11 +375,14 @@ impl FrameConstraints {
         };
         let mut neutral_side = NeutralSide::new(self);
         for (i, t) in theta.iter().enumerate() {
-            let skip = !implied && neutral_side.implied(i);
-            if !(skip && self.sign > 0.0) {
+            let skipped = match implied {
+                Implied::Read => None,
+                Implied::Skipped => neutral_side.implied(i),
+            };
+            if skipped != Some(Row::Lower(i)) {
                 consider(Row::Lower(i), self.lower[i] - t);
             }
-            if !(skip && self.sign < 0.0) {
+            if skipped != Some(Row::Upper(i)) {
                 consider(Row::Upper(i), t - self.upper[i]);
             }
         }
@@ -505,10 +508,10 @@ impl FrameConstraints {
         let mut neutral_side = NeutralSide::new(self);
         let bounds = (0..n).flat_map(move |i| {
             let implied = neutral_side.implied(i);
-            let upper = self.upper[i].is_finite() && !(implied && self.sign < 0.0);
-            let lower = self.lower[i].is_finite() && !(implied && self.sign > 0.0);
-            let upper = upper.then_some(Row::Upper(i));
-            upper.into_iter().chain(lower.then_some(Row::Lower(i)))
+            let kept =
+                |row: Row, bound: f64| (bound.is_finite() && implied != Some(row)).then_some(row);
+            let upper = kept(Row::Upper(i), self.upper[i]);
+            upper.into_iter().chain(kept(Row::Lower(i), self.lower[i]))
         });
         let monotone = (0..if self.monotone { n } else { 0 }).map(Row::Monotone);
         let user = (0..self.rows.as_ref().map_or(0, |(c, _)| c.nrows())).map(Row::User);
@@ -557,23 +560,32 @@ impl<'a> NeutralSide<'a> {
         }
     }
 
-    /// Whether link `i`'s bound on the neutral side is implied; call it
-    /// for each link in turn.
-    fn implied(&mut self, i: usize) -> bool {
+    /// Link `i`'s bound on the neutral side, when the monotone rows imply
+    /// it; call it for each link in turn.
+    fn implied(&mut self, i: usize) -> Option<Row> {
         let set = self.set;
         if !set.monotone {
-            return false;
+            return None;
         }
         if set.sign < 0.0 {
             let implied = set.upper[i] >= self.tightest;
             self.tightest = self.tightest.min(set.upper[i]);
-            implied
+            implied.then_some(Row::Upper(i))
         } else {
             let implied = set.lower[i] <= self.tightest;
             self.tightest = self.tightest.max(set.lower[i]);
-            implied
+            implied.then_some(Row::Lower(i))
         }
     }
+}
+
+/// Whether [`FrameConstraints::worst`] reads the bounds the monotone rows
+/// imply ([`NeutralSide`]) or skips them, as [`FrameConstraints::as_matrix`]
+/// does.
+#[derive(Clone, Copy)]
+enum Implied {
+    Read,
+    Skipped,
 }
 
 /// The user's rows as a matrix, built once per track.
