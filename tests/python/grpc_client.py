@@ -4,8 +4,10 @@ proto/ by grpcio-tools: SubmitJob -> WatchJob -> GetResult -> StreamShapes.
 
     python3 grpc_client.py 127.0.0.1:50051 tests/data/example_taper040/track_noisy.csv
 """
+import atexit
 import csv
 import pathlib
+import shutil
 import sys
 import tempfile
 
@@ -16,8 +18,10 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def stubs():
-    """Generates the Python stubs of proto/ into a temporary directory."""
+    """Generates the Python stubs of proto/ into a temporary directory,
+    removed when the client exits (the modules are loaded by then)."""
     out = tempfile.mkdtemp(prefix="eapshape-stubs-")
+    atexit.register(shutil.rmtree, out, ignore_errors=True)
     proto = ROOT / "proto"
     code = protoc.main([
         "protoc",
