@@ -712,6 +712,29 @@ struct Converged {
     descent: Descent,
 }
 
+/// Where [`Problem::fit_hyper`] ended.
+struct Chosen {
+    /// The prior weights and σ it chose.
+    smoothing: Smoothing,
+    /// Gauss-Newton steps taken.
+    iterations: u32,
+    /// When the weights settled: the MAP for them, which the rounds' last
+    /// (negligible) step has already found, so a fit on the same frames
+    /// need not look for it again (on the 81-frame noisy taper that had
+    /// been a walk of the track and a factorisation, 4.5 % of its solve).
+    map: Option<Converged>,
+}
+
+impl Chosen {
+    fn unsettled(smoothing: Smoothing, iterations: u32) -> Self {
+        Self {
+            smoothing,
+            iterations,
+            map: None,
+        }
+    }
+}
+
 /// What a run of Gauss-Newton steps carries from one step to the next:
 /// the Levenberg-Marquardt damping, and the buffers a step works in. On a
 /// long track the buffers are hundreds of kilobytes to megabytes each, and
@@ -1063,15 +1086,24 @@ impl<'a> Problem<'a> {
                 quad_s += quad(c, &identity);
             }
         }
-        // A prior that already fixes all but a tenth of a parameter would
-        // grow by a few per cent a step without changing the fit: take it
-        // to its limit at once (a constant profile, a linear one). That
-        // limit is where such a weight stays: letting it fall again when
-        // the fixed point asks (γ/q below the weight) took the clean tip
-        // load's backbone from 0.022 to 0.092 mm against the truth (the
-        // noisy taper's from 0.011 to 0.019 mm).
+        // A prior that leaves the data less than half a parameter (γ < ½)
+        // goes to its limit at once (a constant profile, a linear one).
+        // There γ and λ uᵀQu both fall as 1/λ, so the fixed point's ratio
+        // γ / (λ uᵀQu) no longer changes: above 1 it marches to the limit
+        // by the same factor every round (the noisy taper's drift weight:
+        // ×1.6 a round from γ = 0.30, five rounds of the eight it took),
+        // below 1 it settles where γ* = λ uᵀQu. Either way the rest of the
+        // way, ½ ∫ (γ − λ uᵀQu) d ln λ, changes the log evidence by less
+        // than γ/2 (a quarter of a nat) and frees less than half a
+        // parameter. (At γ < 0.1, as before, the noisy taper example
+        // took eight rounds instead of six for the same fit: no joint
+        // moved by more than 3e-5 rad, and the truth tests' table is the
+        // same to 0.1 µm.) That limit is where such a weight stays:
+        // letting it fall again when the fixed point asks (γ/q below the
+        // weight) took the clean tip load's backbone from 0.022 to 0.092
+        // mm against the truth (the noisy taper's from 0.011 to 0.019 mm).
         let limit = |gamma: f64, quad: f64| {
-            if gamma < 0.1 {
+            if gamma < 0.5 {
                 MAX_WEIGHT
             } else {
                 gamma / quad.max(1e-300)
@@ -1096,15 +1128,14 @@ impl<'a> Problem<'a> {
     }
 
     /// Alternates Gauss-Newton and [`Self::evidence_step`] until the
-    /// weights settle (to 5 % in each, or `rounds` steps): the weights, the
-    /// Gauss-Newton steps taken and whether they settled.
+    /// weights settle (to 5 % in each, or `rounds` steps).
     fn fit_hyper(
         &self,
         u: &mut [f64],
         mut s: Smoothing,
         sigma_floor: f64,
         rounds: usize,
-    ) -> (Smoothing, u32, bool) {
+    ) -> Chosen {
         // Towards the MAP of the starting weights: the weights' first update
         // must see shapes fitted to the data, not the start's straight
         // profile (which every profile prior would explain perfectly).
@@ -1119,7 +1150,7 @@ impl<'a> Problem<'a> {
             mut descent,
         }) = self.converge(u, s, START_ITERATIONS, || ControlFlow::Continue(()))
         else {
-            return (s, 0, false); // never: nothing here stops it
+            return Chosen::unsettled(s, 0); // never: nothing here stops it
         };
         // The fixed point converges geometrically, slowly where a weight is
         // large; every other round each weight's last two steps in log
@@ -1130,7 +1161,7 @@ impl<'a> Problem<'a> {
         // extrapolated: on the noisy taper example it had read as a march
         // and doubled σ for a round (0.050 → 0.098 mm; without it the
         // rounds are as many and no angle moves by more than 1e-6 rad).
-        // (A weight that lands where its prior fixes all but a tenth of a
+        // (A weight that lands where its prior leaves less than half a
         // parameter goes to its limit in the next round and stays there:
         // see `evidence_step`.)
         let mut previous: Option<[f64; 4]> = None;
@@ -1138,7 +1169,7 @@ impl<'a> Problem<'a> {
         // one Gauss-Newton step: shapes and weights converge together.
         for round in 0..rounds {
             let Some(mut next) = self.evidence_step(&lin, u, s, &prior, sigma_floor) else {
-                return (s, iterations, false);
+                return Chosen::unsettled(s, iterations);
             };
             let steps = [
                 (next.amplitude / s.amplitude).ln(),
@@ -1169,11 +1200,22 @@ impl<'a> Problem<'a> {
             let negligible = NEGLIGIBLE_GAIN * s.sigma_mm * s.sigma_mm;
             let moved = self.step(u, &mut lin, &prior, &mut descent, negligible);
             iterations += 1;
+            // No step taken: `u` is the MAP of the final weights, and `lin`
+            // is linearised there.
             if round > 0 && settled && moved.is_none_or(|p| p <= negligible) {
-                return (s, iterations, true);
+                return Chosen {
+                    smoothing: s,
+                    iterations,
+                    map: Some(Converged {
+                        iterations: 0,
+                        lin,
+                        prior,
+                        descent,
+                    }),
+                };
             }
         }
-        (s, iterations, false)
+        Chosen::unsettled(s, iterations)
     }
 
     /// The Gauss-Newton matrix (for `σ`) where `at` ended, factored in the
@@ -1277,14 +1319,16 @@ pub fn fit_track(
     // A second run of the fixed point, from where the first stopped, when
     // that one did not settle within its rounds. The choice is passes 1
     // and 2 of the four either way.
+    let mut map = None;
     for run in 1..=2 {
-        let (next, used, settled) = sub.fit_hyper(&mut us, s, sigma0, 50);
-        s = next;
-        iterations += used;
+        let chosen = sub.fit_hyper(&mut us, s, sigma0, 50);
+        s = chosen.smoothing;
+        iterations += chosen.iterations;
         if progress(run).is_break() {
             return None;
         }
-        if settled {
+        if chosen.map.is_some() {
+            map = chosen.map;
             break;
         }
     }
@@ -1324,9 +1368,14 @@ pub fn fit_track(
         problem = Problem::new(&family, &times, z.to_vec(), weights);
         &problem
     };
-    let converged = problem
-        .converge(&mut u, s, MAX_ITERATIONS, || progress(pass))
-        .ok()?;
+    // On an undecimated track whose weights settled, the choice ended at
+    // their MAP.
+    let converged = match map.filter(|_| stride == 1) {
+        Some(map) => map,
+        None => problem
+            .converge(&mut u, s, MAX_ITERATIONS, || progress(pass))
+            .ok()?,
+    };
     iterations += converged.iterations;
     pass += 1;
     if progress(pass).is_break() {
@@ -1531,12 +1580,9 @@ mod tests {
             shape: 1.0,
             sigma_mm: 0.05,
         };
-        let (s, _, settled) = problem.fit_hyper(&mut u, start, 1e-3, 500);
-        assert!(settled, "{s:?}");
-        let lin = problem
-            .converge(&mut u, s, MAX_ITERATIONS, || ControlFlow::Continue(()))
-            .unwrap()
-            .lin;
+        let chosen = problem.fit_hyper(&mut u, start, 1e-3, 500);
+        let s = chosen.smoothing;
+        let lin = chosen.map.expect("the weights settle").lin;
         let best = problem.log_evidence(&lin, &u, s);
         let fields: [fn(&mut Smoothing) -> &mut f64; 4] = [
             |s| &mut s.amplitude,
