@@ -1,17 +1,14 @@
 //! One-dimensional searches for the fits' hyperparameters.
 
-/// The maximiser of `f` on `[lo, hi]`, to `tolerance` in the argument: a
-/// scan of `steps + 1` evenly spaced points picks the bracket around the
-/// best one (never past `lo` or `hi`), golden sections refine it, and the better of the refined
-/// point and the best scanned point is returned (so a wrong bracket can
-/// never lose the scan's answer). `f` need only be unimodal near its top.
-pub(crate) fn maximise(
-    lo: f64,
-    hi: f64,
-    steps: usize,
-    tolerance: f64,
-    mut f: impl FnMut(f64) -> f64,
-) -> f64 {
+/// The maximiser of `f` on `[lo, hi]`: a scan of `steps + 1` evenly
+/// spaced points finds the best one (never past `lo` or `hi`), and
+/// [`refine`] in quarter steps takes it to the top of the parabola there
+/// (the scan's answer when that is no better, so a wrong bracket can never
+/// lose it). `f` need only be unimodal near its top. (Golden sections to a
+/// twentieth of a step had taken 11 evaluations after the scan, the
+/// parabola takes 4 to 6; as the tip smoother's GCV search the noise
+/// estimates of the example tracks moved by at most 0.06 %.)
+pub(crate) fn maximise(lo: f64, hi: f64, steps: usize, mut f: impl FnMut(f64) -> f64) -> f64 {
     let grid: Vec<f64> = (0..=steps)
         .map(|i| lo + (hi - lo) * i as f64 / steps as f64)
         .collect();
@@ -20,31 +17,17 @@ pub(crate) fn maximise(
         .max_by(|&a, &b| values[a].total_cmp(&values[b]))
         .unwrap_or(0);
     let width = (hi - lo) / steps as f64;
-    let (mut a, mut b) = ((grid[best] - width).max(lo), (grid[best] + width).min(hi));
-    let g = 0.5 * (5f64.sqrt() - 1.0);
-    let (mut c, mut d) = (b - g * (b - a), a + g * (b - a));
-    let (mut fc, mut fd) = (f(c), f(d));
-    while b - a > tolerance {
-        if fc > fd {
-            b = d;
-            d = c;
-            fd = fc;
-            c = b - g * (b - a);
-            fc = f(c);
+    // Within a step of the best scanned point, inside the range.
+    let (from, to) = ((grid[best] - width).max(lo), (grid[best] + width).min(hi));
+    refine(grid[best], 0.25 * width, 4, |x| {
+        if x == grid[best] {
+            values[best] // scanned already
+        } else if (from..=to).contains(&x) {
+            f(x)
         } else {
-            a = c;
-            c = d;
-            fc = fd;
-            d = a + g * (b - a);
-            fd = f(d);
+            f64::NEG_INFINITY
         }
-    }
-    let mid = 0.5 * (a + b);
-    if values[best] > f(mid) {
-        grid[best]
-    } else {
-        mid
-    }
+    })
 }
 
 /// The maximiser of a smooth `f` known to lie near `start`, to a small
@@ -52,10 +35,9 @@ pub(crate) fn maximise(
 /// moved by `step` towards the better end while an end is the best of them
 /// (at most `reach` moves); then the vertex of the parabola through them.
 /// Returns the better of the vertex and the best point evaluated. Where
-/// `start` is within a step of the top that is four evaluations, against a
-/// dozen for [`maximise`]'s scan and golden sections to the same tolerance:
-/// the refinement of a hyperparameter on a long track, where every
-/// evaluation is a fit of all its frames.
+/// `start` is within a step of the top that is four evaluations: the
+/// refinement of a hyperparameter on a long track, where every evaluation
+/// is a fit of all its frames, and the end of [`maximise`]'s scan.
 pub(crate) fn refine(start: f64, step: f64, reach: usize, mut f: impl FnMut(f64) -> f64) -> f64 {
     let mut x = [start - step, start, start + step];
     let mut v = [f(x[0]), f(x[1]), f(x[2])];
@@ -89,12 +71,12 @@ mod tests {
 
     #[test]
     fn finds_the_top_of_a_skewed_peak_and_keeps_an_edge_maximum() {
-        let x = maximise(-6.0, 10.0, 16, 1e-3, |x| {
+        let x = maximise(-6.0, 10.0, 16, |x| {
             -(x - 2.3_f64).powi(2) * (1.0 + 0.1 * x.abs())
         });
-        assert!((x - 2.3).abs() < 2e-3, "{x}");
+        assert!((x - 2.3).abs() < 5e-3, "{x}");
         // Increasing everywhere: the scan's best point, the upper end.
-        assert_eq!(maximise(0.0, 1.0, 4, 1e-3, |x| x), 1.0);
+        assert_eq!(maximise(0.0, 1.0, 4, |x| x), 1.0);
     }
 
     #[test]

@@ -176,10 +176,11 @@ fn fit(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], lambda: f64) -> Opt
     })
 }
 
-/// GCV's λ: a scan over decades from 10⁻⁶ to 10¹⁰, then golden-section
-/// refinement in log λ around the best of them; with `near` (the last
-/// pass's λ, or a long track's decimated copy's) a parabolic refinement
-/// from there, in quarter decades ([`search::refine`]): the robust passes
+/// GCV's λ: a scan over decades from 10⁻⁶ to 10¹⁰, then a parabolic
+/// refinement in quarter decades of log λ from the best of them
+/// ([`search::maximise`]); with `near` (the last pass's λ, or a long
+/// track's decimated copy's) the same refinement from there
+/// ([`search::refine`]), without the scan: the robust passes
 /// change a few weights, not the motion, and the copy sees the same
 /// motion, so the top is close and four fits usually find it.
 fn best_lambda(
@@ -203,7 +204,7 @@ fn best_lambda(
         gcv
     };
     let best = match near {
-        None => search::maximise(-6.0, 10.0, 16, 0.05, |x| -score(x)),
+        None => search::maximise(-6.0, 10.0, 16, |x| -score(x)),
         Some(l) => search::refine(l.log10(), 0.25, 8, |x| -score(x)),
     };
     let fit = kept.filter(|(at, _, _)| *at == best).map(|(_, _, f)| f);
