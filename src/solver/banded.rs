@@ -236,11 +236,26 @@ impl Factor {
     /// The band of `A⁻¹` (same half-bandwidth), by Takahashi's recurrence
     /// `Σ_ij = δ_ij / d_i − Σ_{k>i} L_ki Σ_kj`, run from the last row up:
     /// every entry it reads lies inside the band.
+    ///
+    /// Half-bandwidths up to [`MAX_INVERSE_WIDTH`] (the fits use at most
+    /// 10); panics beyond.
     pub(crate) fn inverse_band(&self) -> SymBanded {
         let mut s = SymBanded::zeros(self.n, self.w);
-        with_width!(self.w, |w| {
-            inverse_kernel(&self.band, &mut s.band, self.n, w)
-        });
+        let (l, n, w) = (&self.band, self.n, self.w);
+        let out = &mut s.band;
+        // The window is a `W × W` array on the stack: the widths the fits
+        // use exactly, any other in the next size up.
+        match w {
+            2 => inverse_kernel::<2>(l, out, n, 2),
+            3 => inverse_kernel::<3>(l, out, n, 3),
+            4 => inverse_kernel::<4>(l, out, n, 4),
+            6 => inverse_kernel::<6>(l, out, n, 6),
+            8 => inverse_kernel::<8>(l, out, n, 8),
+            10 => inverse_kernel::<10>(l, out, n, 10),
+            w if w <= 16 => inverse_kernel::<16>(l, out, n, w),
+            w if w <= MAX_INVERSE_WIDTH => inverse_kernel::<MAX_INVERSE_WIDTH>(l, out, n, w),
+            w => panic!("inverse_band: half-bandwidth {w} > {MAX_INVERSE_WIDTH}"),
+        }
         s
     }
 }
@@ -372,35 +387,64 @@ fn solve_kernel(band: &[f64], x: &mut [f64], w: usize) {
     });
 }
 
+/// The widest band [`Factor::inverse_band`] takes: its kernel keeps a
+/// `w × w` window of the inverse on the stack (32 KiB at this width).
+pub(crate) const MAX_INVERSE_WIDTH: usize = 64;
+
+/// Takahashi's recurrence from the last row up, `w ≤ W`. Row `i` needs
+/// `Σ` on rows `i + 1 ..= i + w` only, all of it inside the band: that
+/// block is kept as a dense window, so that row `i`'s off-diagonal entries
+/// are one product of the window with `L`'s column below `d_i`,
+/// `Σ_{i+a, i} = −Σ_t Σ_{i+a, i+t} L_{i+t, i}`, then its diagonal
+/// `Σ_ii = 1 / d_i − Σ_t L_{i+t, i} Σ_{i+t, i}`, and the window moves up a
+/// row. (Read from the band, `Σ_{i+a, i+t}` lies in row `a` or row `t`
+/// depending on which is larger: that choice per term, and the index
+/// arithmetic it needs, had cost 11 instructions a multiply-add.) Terms
+/// past the end of the matrix are zeros in `L` and in the window, so every
+/// row runs the same loops; subtracting them changes no value, and the
+/// sums keep the order `t = 1, 2, ..`.
 #[inline(always)]
-fn inverse_kernel(l: &[f64], s: &mut [f64], n: usize, w: usize) {
+fn inverse_kernel<const W: usize>(l: &[f64], s: &mut [f64], n: usize, w: usize) {
+    debug_assert!(w <= W);
     let stride = w + 1;
-    rows!(rev n, w, |i, _up, below| {
-        // Rows i..=i + below of both bands: in the whole-band rows a slice
-        // of constant length, so the unrolled loops below need no bounds
-        // checks.
-        let span = i * stride..(i + below + 1) * stride;
-        let (l, s) = (&l[span.clone()], &mut s[span]);
-        // Off-diagonal entries Σ_{i+a, i} (a > 0) first, then the diagonal:
-        // Σ_{i+a, i} = [a = 0] / d_i − Σ_t L_{i+t, i} Σ_{i+t, i+a}, where
-        // Σ_{i+t, i+a} is stored in row a for t < a and in row t otherwise:
-        // one loop of constant length picking the row per term, so that
-        // both loops unroll and every pick is made at compile time (a loop
-        // per case, of lengths that depend on a, ran a third more
-        // instructions; a branch per term, twice as many).
-        for a in (0..=below).rev() {
-            let mut v = if a == 0 { 1.0 / l[0] } else { 0.0 };
-            for t in 1..=below {
-                let at = if t < a {
-                    a * stride + (a - t)
-                } else {
-                    t * stride + (t - a)
-                };
-                v -= l[t * stride + t] * s[at];
-            }
-            s[a * stride + a] = v;
+    // window[a][b] = Σ_{i+1+a, i+1+b}, zero for rows past the last.
+    let mut window = [[0.0; W]; W];
+    for i in (0..n).rev() {
+        let below = w.min(n - 1 - i);
+        let mut column = [0.0; W];
+        for (t, c) in column.iter_mut().enumerate().take(below) {
+            *c = l[(i + 1 + t) * stride + t + 1];
         }
-    });
+        let mut off = [0.0; W];
+        for (o, row) in off.iter_mut().zip(&window).take(w) {
+            let mut v = 0.0;
+            for (x, c) in row.iter().zip(&column).take(w) {
+                v -= c * x;
+            }
+            *o = v;
+        }
+        let mut diagonal = 1.0 / l[i * stride];
+        for (c, o) in column.iter().zip(&off).take(w) {
+            diagonal -= c * o;
+        }
+        s[i * stride] = diagonal;
+        for (a, o) in off.iter().enumerate().take(below) {
+            s[(i + 1 + a) * stride + a + 1] = *o;
+        }
+        // Up a row: rows i ..= i + w − 1.
+        for a in (1..w).rev() {
+            for b in (1..w).rev() {
+                window[a][b] = window[a - 1][b - 1];
+            }
+        }
+        for a in 1..w {
+            window[a][0] = off[a - 1];
+            window[0][a] = off[a - 1];
+        }
+        if w > 0 {
+            window[0][0] = diagonal;
+        }
+    }
 }
 
 #[cfg(test)]
