@@ -798,6 +798,36 @@ mod tests {
         assert_eq!(handed, 0, "{handed} of {} frames handed over", track.len());
     }
 
+    /// The noisy taper example's first three tips: two beyond reach
+    /// (straight chains), then one within reach whose linear-curvature
+    /// candidate breaks the monotone rows, and from which the first
+    /// linearised tip equalities admit no step: elastic steps mend the
+    /// rows, and from there the equalities hold. Elastic steps alone had
+    /// crawled along the tip's level set for 22 steps at a miss of 1e-4
+    /// mm (26 in all); on frames a little harder they had settled short
+    /// of the tip and called it unreachable.
+    #[test]
+    fn a_tip_in_reach_after_straight_frames_is_met_once_the_rows_hold() {
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let mut solver = AngleOpt::new(&chain, &AngleOptOptions::default()).unwrap();
+        let frames = [
+            (0.0, Point::new(-0.046066, 20.111729)),
+            (0.5, Point::new(0.485435, 20.020317)),
+            (1.0, Point::new(0.850700, 19.857646)),
+        ];
+        let mut last = None;
+        for (t, target) in frames {
+            let set = solver.constraints_for(t, target);
+            let sol = solver.solve_frame(t, target);
+            assert!(set.violation(&sol.angles) <= 1e-9, "t = {t}");
+            last = Some(sol);
+        }
+        let sol = last.unwrap();
+        assert_eq!(sol.status, FrameStatus::Ok);
+        assert!(sol.residual_mm <= 1e-9, "{}", sol.residual_mm);
+        assert!(sol.iterations <= 12, "{} quick-SQP steps", sol.iterations);
+    }
+
     #[test]
     fn elastic_steps_settled_at_rounding_keep_unreachable_frames_off_the_trust_region_sqp() {
         // 30 s at 30 fps with 0.05 mm noise of an actuator that is nearly
@@ -832,9 +862,11 @@ mod tests {
             assert!(set.violation(&sol.angles) <= 1e-9, "frame {k}");
             unreachable += usize::from(sol.status == FrameStatus::Unreachable);
         }
-        // 215 of the 900 are unreachable; 9 went to the trust-region SQP
-        // before elastic steps at rounding level counted as settled, 3 (a
-        // subproblem the dual active-set method fails on) do now.
+        // 205 of the 900 are unreachable (215 before stalled elastic
+        // steps tried the equalities again: 10 of them meet their tips);
+        // 9 went to the trust-region SQP before elastic steps at rounding
+        // level counted as settled, then 3 (a subproblem the dual
+        // active-set method fails on), none since the stalled steps' retry.
         let fallbacks = FALLBACKS.with(Cell::get);
         assert!(unreachable >= 100, "only {unreachable} unreachable frames");
         assert!(fallbacks <= 3, "{fallbacks} of {frames} frames fell back");

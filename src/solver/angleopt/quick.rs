@@ -69,6 +69,7 @@ impl AngleOpt {
         let mut last_step = f64::INFINITY;
         let mut last_miss = f64::INFINITY;
         let mut retried = false;
+        let mut stall_retried = false;
         // Whether θ satisfies the linear constraints (to QUICK_SLACK).
         let mut admissible = set.violation(start) <= QUICK_SLACK;
         for iterations in 1..=QUICK_ITERATIONS {
@@ -272,7 +273,27 @@ impl AngleOpt {
             let small = step <= ELASTIC_SETTLED_STEP;
             let steady = (miss - last_miss).abs() <= 1e-12 * self.chain.length_mm();
             let settled = small && ((elastic && steady) || (tau > 0.0 && !shrinking));
+            // An admissible elastic iterate whose miss stopped halving (or
+            // grew, as where the first elastic step leaves a candidate that
+            // met the tip to mend its rows) may be crawling: the tip
+            // weighted 10⁴ above E, Gauss-Newton without the tip's own
+            // curvature leaves and regains the tip's level set every step
+            // while E falls slowly along it. Try the equalities once from
+            // there; where they are infeasible the step is elastic anyway.
+            // (On the noisy taper example's third frame, after two beyond
+            // reach, the crawl had been 22 elastic steps at a miss of
+            // 1e-4 mm before the equalities held again, and the frame half
+            // of the track's instructions; from the first admissible iterate
+            // they hold at once, and it takes 9 steps. On the noisy 9,000
+            // frames, 104 frames the crawl had left 1e-5 to 1.3e-4 mm short,
+            // `unreachable`, now meet their tips.)
+            let stalled = elastic && tau == 0.0 && admissible && miss > 0.5 * last_miss;
             last_miss = miss;
+            if stalled && !stall_retried && !settled {
+                elastic = false;
+                stall_retried = true;
+                continue;
+            }
             if settled && !retried && tau == 0.0 {
                 // The elastic weight leaves the tip ~λ/W short of a target
                 // just in reach: try the equalities once more from here
