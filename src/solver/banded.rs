@@ -36,9 +36,17 @@ pub(crate) struct Factor {
 /// narrow that loop bookkeeping, not arithmetic, would otherwise dominate.
 /// A macro, not a function taking a closure: the closure would be compiled
 /// once, with `w` a runtime argument.
+///
+/// The second form also binds a constant `W ≥ w` for kernels that keep a
+/// window of the band in arrays (registers, once unrolled): the same
+/// literal widths exactly, any other in a 16- or [`MAX_WINDOW`]-wide
+/// window, and `wide` beyond.
 macro_rules! with_width {
     ($width:expr, |$w:ident| $kernel:expr) => {
         with_width!(@literals $width, $w, $kernel, 2, 3, 4, 6, 8, 10)
+    };
+    ($width:expr, |$w:ident, const $W:ident| $kernel:expr, else $wide:expr) => {
+        with_width!(@windows $width, $w, $W, $kernel, $wide, 2, 3, 4, 6, 8, 10)
     };
     (@literals $width:expr, $w:ident, $kernel:expr, $($literal:literal),*) => {
         match $width {
@@ -47,6 +55,25 @@ macro_rules! with_width {
                 $kernel
             })*
             $w => $kernel,
+        }
+    };
+    (@windows $width:expr, $w:ident, $W:ident, $kernel:expr, $wide:expr,
+        $($literal:literal),*) => {
+        match $width {
+            $($literal => {
+                const $W: usize = $literal;
+                let $w = $literal;
+                $kernel
+            })*
+            $w if $w <= 16 => {
+                const $W: usize = 16;
+                $kernel
+            }
+            $w if $w <= MAX_WINDOW => {
+                const $W: usize = MAX_WINDOW;
+                $kernel
+            }
+            _ => $wide,
         }
     };
 }
@@ -145,22 +172,22 @@ impl SymBanded {
     /// shape: `Σ_ij A_ij B_ij` over the band, read straight off the
     /// storage (the evidence's traces had been loops of [`Self::get`]s,
     /// each testing the band: 7 % of a short track's solve, in
-    /// instructions). Summed row by row, `j` ascending.
+    /// instructions). Each row's off-diagonal products are summed on their
+    /// own, then added to the total: rows overlap, where one running sum
+    /// over the whole band had waited for each addition in turn.
     pub(crate) fn trace_product(&self, other: &SymBanded) -> f64 {
         debug_assert_eq!((self.n, self.w), (other.n, other.w));
         let stride = self.w + 1;
-        let mut t = 0.0;
+        let (mut diagonal, mut off) = (0.0, 0.0);
         for (a, b) in self
             .band
             .chunks_exact(stride)
             .zip(other.band.chunks_exact(stride))
         {
-            for d in (1..stride).rev() {
-                t += 2.0 * a[d] * b[d];
-            }
-            t += a[0] * b[0];
+            diagonal += a[0] * b[0];
+            off += a[1..].iter().zip(&b[1..]).map(|(x, y)| x * y).sum::<f64>();
         }
-        t
+        diagonal + 2.0 * off
     }
 
     /// `self += scale · other` (same shape).
@@ -187,7 +214,8 @@ impl SymBanded {
     }
 
     /// `L D Lᵀ`; `None` when a pivot is not positive (not positive
-    /// definite, to working precision).
+    /// definite, to working precision). Half-bandwidths up to
+    /// [`MAX_WINDOW`] (the fits use at most 10); panics beyond.
     pub(crate) fn factor(&self) -> Option<Factor> {
         self.clone().into_factor()
     }
@@ -196,7 +224,12 @@ impl SymBanded {
     pub(crate) fn into_factor(self) -> Option<Factor> {
         let (n, w) = (self.n, self.w);
         let mut band = self.band;
-        with_width!(w, |w| factor_kernel(&mut band, n, w)).then_some(Factor { n, w, band })
+        with_width!(
+            w,
+            |w, const W| factor_kernel::<W>(&mut band, n, w),
+            else panic!("factor: half-bandwidth {w} > {MAX_WINDOW}")
+        )
+        .then_some(Factor { n, w, band })
     }
 }
 
@@ -219,11 +252,18 @@ impl Factor {
     }
 
     /// [`Self::solve`] into `x`'s storage.
+    ///
+    /// Half-bandwidths up to [`MAX_WINDOW`] (the fits use at most 10);
+    /// panics beyond.
     pub(crate) fn solve_into(&self, b: &[f64], x: &mut Vec<f64>) {
         assert_eq!(b.len(), self.n);
         x.clear();
         x.extend_from_slice(b);
-        with_width!(self.w, |w| solve_kernel(&self.band, x, w));
+        with_width!(
+            self.w,
+            |w, const W| solve_kernel::<W>(&self.band, x, w),
+            else panic!("solve: half-bandwidth {} > {MAX_WINDOW}", self.w)
+        );
     }
 
     /// `log det A = Σ log d_i` (for the Laplace evidence the tests check
@@ -237,25 +277,17 @@ impl Factor {
     /// `Σ_ij = δ_ij / d_i − Σ_{k>i} L_ki Σ_kj`, run from the last row up:
     /// every entry it reads lies inside the band.
     ///
-    /// Half-bandwidths up to [`MAX_INVERSE_WIDTH`] (the fits use at most
-    /// 10); panics beyond.
+    /// Half-bandwidths up to [`MAX_WINDOW`] (the fits use at most 10);
+    /// panics beyond.
     pub(crate) fn inverse_band(&self) -> SymBanded {
         let mut s = SymBanded::zeros(self.n, self.w);
-        let (l, n, w) = (&self.band, self.n, self.w);
+        let (l, n) = (&self.band, self.n);
         let out = &mut s.band;
-        // The window is a `W × W` array on the stack: the widths the fits
-        // use exactly, any other in the next size up.
-        match w {
-            2 => inverse_kernel::<2>(l, out, n, 2),
-            3 => inverse_kernel::<3>(l, out, n, 3),
-            4 => inverse_kernel::<4>(l, out, n, 4),
-            6 => inverse_kernel::<6>(l, out, n, 6),
-            8 => inverse_kernel::<8>(l, out, n, 8),
-            10 => inverse_kernel::<10>(l, out, n, 10),
-            w if w <= 16 => inverse_kernel::<16>(l, out, n, w),
-            w if w <= MAX_INVERSE_WIDTH => inverse_kernel::<MAX_INVERSE_WIDTH>(l, out, n, w),
-            w => panic!("inverse_band: half-bandwidth {w} > {MAX_INVERSE_WIDTH}"),
-        }
+        with_width!(
+            self.w,
+            |w, const W| inverse_kernel::<W>(l, out, n, w),
+            else panic!("inverse_band: half-bandwidth {} > {MAX_WINDOW}", self.w)
+        );
         s
     }
 }
@@ -319,77 +351,124 @@ fn mul_kernel(band: &[f64], x: &[f64], y: &mut [f64], w: usize) {
     });
 }
 
-/// `L D Lᵀ` in place; `false` at a pivot that is not positive.
+/// `L D Lᵀ` in place, `w ≤ W`; `false` at a pivot that is not positive.
+///
+/// Right-looking: step `j` takes `d_j` and column `j` of `L` from the
+/// block of rows `j ..= j + w` that the columns before it have updated,
+/// then updates the rest of that block, `a_ik −= L_ij L_kj d_j`. The block
+/// is kept as a window (in registers, for a literal `W`: `diagonal`, the
+/// column below it, the `w × w` lower triangle beyond) and moves down a
+/// row a step, taking the next row's entries from the band once; the band
+/// is only written. (Left-looking, reading back the `L` entries just
+/// stored, a pair loaded as one vector waited for the two stores still in
+/// flight, as in [`solve_kernel`].)
 #[inline(always)]
-fn factor_kernel(f: &mut [f64], n: usize, w: usize) -> bool {
+fn factor_kernel<const W: usize>(f: &mut [f64], n: usize, w: usize) -> bool {
+    debug_assert!(w <= W);
     let stride = w + 1;
     let scale = (0..n)
         .map(|i| f[i * stride].abs())
         .fold(0.0_f64, f64::max)
         .max(f64::MIN_POSITIVE);
-    // Row j's `L_jk d_k` at t = j − k, computed once for the w rows below.
-    let mut ld = vec![0.0; stride];
-    let ld = &mut ld[..stride];
-    rows!(n, w, |j, up, down| {
-        // d_j = a_jj − Σ_k L_jk² d_k
-        let mut d = f[j * stride];
-        for t in 1..=up {
-            let l = f[j * stride + t];
-            let v = l * f[(j - t) * stride];
-            ld[t] = v;
-            d -= l * v;
+    // Entry (i, k), i ≥ k, of the band as given; zero past the last row.
+    let entry = |f: &[f64], i: usize, k: usize| if i < n { f[i * stride + (i - k)] } else { 0.0 };
+    // At step j: diagonal = a_jj, column[a] = a_{j+1+a, j}, and
+    // block[a][b] = a_{j+1+a, j+1+b} (b ≤ a), as updated so far.
+    let mut diagonal = if n > 0 { f[0] } else { 0.0 };
+    let mut column = [0.0; W];
+    let mut block = [[0.0; W]; W];
+    for a in 0..w {
+        column[a] = entry(f, 1 + a, 0);
+        for b in 0..=a {
+            block[a][b] = entry(f, 1 + a, 1 + b);
         }
+    }
+    for j in 0..n {
+        let d = diagonal;
         if d.is_nan() || d <= 1e-300 * scale || !d.is_finite() {
             return false;
         }
         f[j * stride] = d;
-        // L_ij = (a_ij − Σ_k L_ik L_jk d_k) / d_j for i ∈ (j, j + w]: k runs
-        // over [i − w, j), at offset i − k in row i and j − k in `ld`.
-        for a in 1..=down {
-            let i = j + a;
-            let row = &mut f[i * stride..(i + 1) * stride];
-            let mut s = row[a];
-            // t ≤ min(w − a, up), as a test in a loop of constant length
-            // (unrolled with the loop over a, the test goes).
-            for t in 1..w {
-                if t <= up && a + t <= w {
-                    s -= row[a + t] * ld[t];
+        let mut l = [0.0; W];
+        for a in 0..w {
+            l[a] = column[a] / d;
+        }
+        for a in 0..w {
+            for b in 0..=a {
+                block[a][b] -= l[a] * column[b];
+            }
+        }
+        for (a, v) in l.iter().enumerate().take(w.min(n - 1 - j)) {
+            f[(j + 1 + a) * stride + 1 + a] = *v;
+        }
+        // Down a row: row j + 1 + w enters.
+        let next = j + 1 + w;
+        if w > 0 {
+            diagonal = block[0][0];
+            for a in 0..w - 1 {
+                column[a] = block[a + 1][0];
+                for b in 0..=a {
+                    block[a][b] = block[a + 1][b + 1];
                 }
             }
-            row[a] = s / d;
+            column[w - 1] = entry(f, next, j + 1);
+            for b in 0..w {
+                block[w - 1][b] = entry(f, next, j + 2 + b);
+            }
+        } else {
+            diagonal = entry(f, next, next);
         }
-    });
+    }
     true
 }
 
+/// `L y = b`, then `D`, then `Lᵀ x = y`, `w ≤ W`. Each row needs the `w`
+/// unknowns found just before it: they are kept in a window (in
+/// registers, for a literal `W`) rather than read back from `x`, where
+/// they had just been stored. (Read back, a pair of them loaded as one
+/// vector could not be forwarded from the two stores still in flight,
+/// and waited for them: this window made the noisy example tracks' `track`
+/// solves 4-8 % faster in time, on a kernel of 8 % of their instructions.)
 #[inline(always)]
-fn solve_kernel(band: &[f64], x: &mut [f64], w: usize) {
+fn solve_kernel<const W: usize>(band: &[f64], x: &mut [f64], w: usize) {
+    debug_assert!(w <= W);
     let stride = w + 1;
     let n = x.len();
-    // L y = b, then D, then Lᵀ x = y.
+    // window[t − 1] = y_{i−t} (forward), x_{i+t} (backward).
+    let mut window = [0.0; W];
+    let shift = |window: &mut [f64; W], v: f64| {
+        for t in (1..w).rev() {
+            window[t] = window[t - 1];
+        }
+        if w > 0 {
+            window[0] = v;
+        }
+    };
     rows!(n, w, |i, up, _down| {
         let row = &band[i * stride..(i + 1) * stride];
         let mut v = x[i];
         for t in 1..=up {
-            v -= row[t] * x[i - t];
+            v -= row[t] * window[t - 1];
         }
         x[i] = v;
+        shift(&mut window, v);
     });
-    for i in 0..n {
-        x[i] /= band[i * stride];
-    }
+    window = [0.0; W];
     rows!(rev n, w, |i, _up, down| {
-        let mut v = x[i];
+        let mut v = x[i] / band[i * stride];
         for t in 1..=down {
-            v -= band[(i + t) * stride + t] * x[i + t];
+            v -= band[(i + t) * stride + t] * window[t - 1];
         }
         x[i] = v;
+        shift(&mut window, v);
     });
 }
 
-/// The widest band [`Factor::inverse_band`] takes: its kernel keeps a
-/// `w × w` window of the inverse on the stack (32 KiB at this width).
-pub(crate) const MAX_INVERSE_WIDTH: usize = 64;
+/// The widest band [`SymBanded::into_factor`], [`Factor::solve_into`] and
+/// [`Factor::inverse_band`] take: their kernels keep a window of it on
+/// the stack (`W` values for the solve, a `W × W` block for the factor and
+/// the inverse: 32 KiB at this width).
+pub(crate) const MAX_WINDOW: usize = 64;
 
 /// Takahashi's recurrence from the last row up, `w ≤ W`. Row `i` needs
 /// `Σ` on rows `i + 1 ..= i + w` only, all of it inside the band: that
@@ -472,9 +551,18 @@ mod tests {
 
     #[test]
     fn factor_solve_log_det_and_inverse_band_match_dense_algebra() {
-        // Widths with a specialised kernel (2, 4, 6) and without (3, 12),
-        // and a band wider than the matrix.
-        for (n, w) in [(23, 4), (40, 2), (31, 6), (23, 3), (30, 12), (5, 6)] {
+        // Widths with kernels of their own (2, 3, 4, 6), others in the
+        // 16-wide window (0: a diagonal, 12), bands wider than the matrix.
+        for (n, w) in [
+            (23, 4),
+            (40, 2),
+            (31, 6),
+            (23, 3),
+            (30, 12),
+            (5, 6),
+            (9, 0),
+            (1, 3),
+        ] {
             let (a, dense) = sample(n, w);
             let f = a.factor().expect("positive definite");
             let b: Vec<f64> = (0..n).map(|i| (i as f64).sin()).collect();
