@@ -43,10 +43,14 @@ pub(crate) struct Factor {
 /// window, and `wide` beyond.
 macro_rules! with_width {
     ($width:expr, |$w:ident| $kernel:expr) => {
-        with_width!(@literals $width, $w, $kernel, 2, 3, 4, 6, 8, 10)
+        with_width!(@widths [@literals $width, $w, $kernel])
     };
     ($width:expr, |$w:ident, const $W:ident| $kernel:expr, else $wide:expr) => {
-        with_width!(@windows $width, $w, $W, $kernel, $wide, 2, 3, 4, 6, 8, 10)
+        with_width!(@widths [@windows $width, $w, $W, $kernel, $wide])
+    };
+    // The literal widths, listed once for both forms.
+    (@widths [$($form:tt)*]) => {
+        with_width!($($form)*, 2, 3, 4, 6, 8, 10)
     };
     (@literals $width:expr, $w:ident, $kernel:expr, $($literal:literal),*) => {
         match $width {
