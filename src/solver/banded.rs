@@ -299,43 +299,30 @@ impl Factor {
 // The kernels. Row `i` of a band holds `(i, j)`, `j ∈ [i − w, i]`, at
 // `i (w + 1) + (i − j)`: the diagonal first, then leftwards.
 
-/// Runs `body` for every row `i` of an `n`-row band of half-bandwidth `w`
-/// (`rev`: from the last), with `up = min(w, i)` and
-/// `down = min(w, n − 1 − i)` the rows it reaches above and below. The
-/// rows whose band is whole (all but the first and last `w`) run in a loop
-/// of their own with `up = down = w`, so that with a literal `w` (see
-/// `with_width!`) the body's inner loops there have a constant trip
-/// count and are unrolled; the arithmetic, and its order, is the same in
-/// every row. A macro, not a closure: a closure called from three loops
-/// is not inlined, and its loops would keep their runtime bounds.
+/// Runs `body` for every row `i` of an `n`-row band of half-bandwidth `w`,
+/// with `up = min(w, i)` and `down = min(w, n − 1 − i)` the rows it
+/// reaches above and below. The rows whose band is whole (all but the
+/// first and last `w`) run in a loop of their own with `up = down = w`, so
+/// that with a literal `w` (see `with_width!`) the body's inner loops
+/// there have a constant trip count and are unrolled; the arithmetic, and
+/// its order, is the same in every row. A macro, not a closure: a closure
+/// called from three loops is not inlined, and its loops would keep their
+/// runtime bounds.
 macro_rules! rows {
     ($n:expr, $w:expr, |$i:ident, $up:ident, $down:ident| $body:block) => {{
         let (n, w): (usize, usize) = ($n, $w);
         let head = w.min(n);
         let tail = n.saturating_sub(w).max(head);
-        let (edge, whole, other) = (0..head, head..tail, tail..n);
-        rows!(@loops n, w, [edge, whole, other], |$i, $up, $down| $body)
-    }};
-    (rev $n:expr, $w:expr, |$i:ident, $up:ident, $down:ident| $body:block) => {{
-        let (n, w): (usize, usize) = ($n, $w);
-        let head = w.min(n);
-        let tail = n.saturating_sub(w).max(head);
-        let (edge, whole, other) = ((tail..n).rev(), (head..tail).rev(), (0..head).rev());
-        rows!(@loops n, w, [edge, whole, other], |$i, $up, $down| $body)
-    }};
-    // The edge rows, the whole-band rows, the edge rows on the other side.
-    (@loops $n:ident, $w:ident, [$edge:expr, $whole:expr, $other:expr],
-        |$i:ident, $up:ident, $down:ident| $body:block) => {{
-        for $i in $edge {
-            let ($up, $down) = ($w.min($i), $w.min($n - 1 - $i));
+        for $i in 0..head {
+            let ($up, $down) = (w.min($i), w.min(n - 1 - $i));
             $body
         }
-        for $i in $whole {
-            let ($up, $down) = ($w, $w);
+        for $i in head..tail {
+            let ($up, $down) = (w, w);
             $body
         }
-        for $i in $other {
-            let ($up, $down) = ($w.min($i), $w.min($n - 1 - $i));
+        for $i in tail..n {
+            let ($up, $down) = (w.min($i), w.min(n - 1 - $i));
             $body
         }
     }};
@@ -432,7 +419,8 @@ fn factor_kernel<const W: usize>(f: &mut [f64], n: usize, w: usize) -> bool {
 /// they had just been stored. (Read back, a pair of them loaded as one
 /// vector could not be forwarded from the two stores still in flight,
 /// and waited for them: this window made the noisy example tracks' `track`
-/// solves 4-8 % faster in time, on a kernel of 8 % of their instructions.)
+/// solves 4-8 % faster in time, on a kernel of 8 % of their instructions,
+/// and constant loops over it another 4-5 %.)
 #[inline(always)]
 fn solve_kernel<const W: usize>(band: &[f64], x: &mut [f64], w: usize) {
     debug_assert!(w <= W);
@@ -448,24 +436,35 @@ fn solve_kernel<const W: usize>(band: &[f64], x: &mut [f64], w: usize) {
             window[0] = v;
         }
     };
-    rows!(n, w, |i, up, _down| {
+    // Every row loops over all w terms (a constant for a literal width),
+    // the terms past the matrix's edge tested out: split into edge and
+    // inner rows as elsewhere, the edge rows index the window by a
+    // variable, which puts it in memory (where its pairs, loaded as
+    // vectors, waited for their stores again). The backward pass needs no
+    // fresh window: its last row reads none of it.
+    for i in 0..n {
         let row = &band[i * stride..(i + 1) * stride];
+        let up = w.min(i);
         let mut v = x[i];
-        for t in 1..=up {
-            v -= row[t] * window[t - 1];
+        for t in 1..=w {
+            if t <= up {
+                v -= row[t] * window[t - 1];
+            }
         }
         x[i] = v;
         shift(&mut window, v);
-    });
-    window = [0.0; W];
-    rows!(rev n, w, |i, _up, down| {
+    }
+    for i in (0..n).rev() {
+        let down = w.min(n - 1 - i);
         let mut v = x[i] / band[i * stride];
-        for t in 1..=down {
-            v -= band[(i + t) * stride + t] * window[t - 1];
+        for t in 1..=w {
+            if t <= down {
+                v -= band[(i + t) * stride + t] * window[t - 1];
+            }
         }
         x[i] = v;
         shift(&mut window, v);
-    });
+    }
 }
 
 /// The widest band [`SymBanded::into_factor`], [`Factor::solve_into`] and
