@@ -77,17 +77,16 @@
 
 use std::ops::ControlFlow;
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::active_set::{self, Dense};
 use super::banded::{Factor, SymBanded};
 use super::constraints::{self, BendDirection, FrameConstraints};
 use super::smoothing::{self, TipSmoothing};
 use super::{
-    dot, Checkpoint, FrameFit, FrameSolution, FrameStatus, Method, SolveOptions, TrackSolution,
-    REACHED_MM,
+    dot, AngleOpt, AngleOptOptions, Checkpoint, FrameFit, FrameSolution, FrameStatus, Method,
+    SolveOptions, TrackSolution, REACHED_MM,
 };
 use crate::error::InputError;
 use crate::kinematics::{Chain, Heading, Point, NEUTRAL_ANGLE};
@@ -174,8 +173,8 @@ pub struct TrackSummary {
     pub profile_terms: usize,
     /// Frames left out as outliers.
     pub outliers: usize,
-    /// Frames whose fitted shape broke a constraint and was moved onto the
-    /// nearest admissible one.
+    /// Frames whose fitted shape broke a constraint and gave way to an
+    /// admissible one (the smoothest through its tip).
     pub projected: usize,
     /// Gauss-Newton iterations over all passes.
     pub iterations: u32,
@@ -236,13 +235,19 @@ pub(crate) fn solve(
     };
 
     // Every AngleOPT constraint on every output frame: a fitted shape that
-    // breaks one is replaced by the nearest admissible shape.
+    // breaks one gives way to the smoothest admissible shape through its
+    // tip (on a noise-free track the measured one, else the fitted one;
+    // where none reaches it, the one whose tip comes closest): AngleOPT's
+    // own answer for that tip. Where its SQPs do not settle, the
+    // admissible shape nearest the fitted angles.
     let c = &options.angleopt.constraints;
     let user_rows = constraints::user_rows(c);
     let mut projected = 0;
     let mut sign = -1.0;
     let mut frames: Vec<FrameSolution> = Vec::with_capacity(total);
     let outliers = fit.frames.iter().filter(|f| f.outlier).count();
+    // AngleOPT for the exact problem, made when a frame first needs it.
+    let mut smoothest: Option<Option<AngleOpt>> = None;
     for (k, f) in fit.frames.into_iter().enumerate() {
         sign = match c.bend {
             BendDirection::Clockwise => -1.0,
@@ -257,12 +262,24 @@ pub(crate) fn solve(
         let set = FrameConstraints::for_frame(chain, c, sign, previous, user_rows.as_ref());
         let mut angles = f.angles;
         if set.violation(&angles) > 1e-12 {
-            // On a noise-free track the tip stays a hard condition.
-            let onto = if fit.noise_free && !f.outlier {
-                nearest_admissible_at(chain, &angles, &set, z[k])
-            } else {
-                None
+            let exact = || {
+                let options = AngleOptOptions {
+                    tip_tolerance_mm: 0.0,
+                    temporal_weight: Some(0.0),
+                    ..options.angleopt.clone()
+                };
+                AngleOpt::new(chain, &options).ok()
             };
+            let tip = if fit.noise_free && !f.outlier {
+                z[k]
+            } else {
+                chain.tip(&angles)
+            };
+            let onto = smoothest
+                .get_or_insert_with(exact)
+                .as_ref()
+                .and_then(|a| a.smoothest_through(tip, &angles, &set))
+                .filter(|a| set.violation(a) <= 1e-9);
             let nearest = || set.nearest(&angles).map(|x| x.as_slice().to_vec());
             if let Some(a) = onto.or_else(nearest) {
                 angles = a;
@@ -312,65 +329,6 @@ pub(crate) fn solve(
         frames,
         fit: Some(summary),
     })
-}
-
-/// The admissible shape nearest `angles` whose tip is `target`: SQP, each
-/// step the QP `min ½‖θ − angles‖²` under the constraints and the tip
-/// condition linearised at the current shape (dual active-set QPs, as in
-/// AngleOPT's quick SQP). `None` when no admissible shape reaches the tip
-/// (or the steps do not converge).
-fn nearest_admissible_at(
-    chain: &Chain,
-    angles: &[f64],
-    set: &FrameConstraints,
-    target: Point,
-) -> Option<Vec<f64>> {
-    let n = angles.len();
-    let identity = DMatrix::identity(n, n);
-    let q = -DVector::from_column_slice(angles);
-    let (c, d) = set.as_matrix();
-    let tolerance = 1e-12 * chain.length_mm();
-    let mut theta = angles.to_vec();
-    let mut jac = DMatrix::zeros(2, n);
-    let mut binding = Vec::new();
-    for _ in 0..20 {
-        let tip = chain.tip_and_jacobian_into(&theta, &mut jac);
-        let r = target - tip;
-        if r.norm() <= tolerance && set.violation(&theta) <= 1e-9 {
-            return Some(theta);
-        }
-        // dᵀ J θ_new = dᵀ (J θ + r) along each direction d the tip can move
-        // in to first order (at the straight chain only sideways).
-        let jjt = nalgebra::Matrix2::from_fn(|a, b| jac.row(a).dot(&jac.row(b)));
-        let eigen = jjt.symmetric_eigen();
-        let largest = eigen.eigenvalues.max();
-        let mut eq_rows = Vec::new();
-        let mut eq_rhs = Vec::new();
-        for (value, dir) in eigen
-            .eigenvalues
-            .iter()
-            .zip(eigen.eigenvectors.column_iter())
-        {
-            if *value <= 1e-8 * largest {
-                continue;
-            }
-            let row: Vec<f64> = (0..n)
-                .map(|i| dir[0] * jac[(0, i)] + dir[1] * jac[(1, i)])
-                .collect();
-            let lhs = dot(&row, &theta);
-            eq_rows.extend(row);
-            eq_rhs.push(lhs + dir[0] * r.x + dir[1] * r.y);
-        }
-        let eq = DMatrix::from_row_slice(eq_rhs.len(), n, &eq_rows);
-        match active_set::solve(&identity, &q, (&eq, &eq_rhs), (&c, &d), &binding) {
-            Dense::Solved { x, binding: b, .. } => {
-                theta = x.as_slice().to_vec();
-                binding = b;
-            }
-            _ => return None,
-        }
-    }
-    None
 }
 
 /// Largest number of frames the prior's strength is chosen on; longer

@@ -117,7 +117,7 @@ fn cases() -> Vec<Case> {
         ),
         case(
             "tip load",
-            (0.03, 0.03),
+            (0.015, 0.03),
             grid(2.0, 30.0),
             Box::new(|t| {
                 let f = 0.0075 * rise(t, 5.0);
@@ -126,7 +126,7 @@ fn cases() -> Vec<Case> {
         ),
         case(
             "gravity",
-            (0.025, 0.06),
+            (0.02, 0.06),
             grid(2.0, 30.0),
             Box::new(|t| {
                 let a = rise(t, 6.0);
@@ -237,12 +237,6 @@ fn run(
     let targets: Vec<Point> = (0..track.len()).map(|k| track.point(k)).collect();
     let report = ShapeReport::build(&chain, track.times(), &targets, &solution, None);
 
-    let sq: f64 = solution
-        .frames
-        .iter()
-        .zip(truth)
-        .map(|(f, b)| backbone_rms(&chain, &f.angles, b.as_ref(), 41).powi(2))
-        .sum();
     // True angular velocity of the chain's chords, by central differences
     // of the truth in time (δ = 1 ms).
     let delta = 1e-3;
@@ -258,7 +252,7 @@ fn run(
         }
     }
     let outcome = Outcome {
-        backbone_rms: (sq / truth.len() as f64).sqrt(),
+        backbone_rms: track_backbone_rms(&solution, truth),
         omega_error: (err / sig).sqrt(),
         noise_mm: report.noise_mm.unwrap(),
         outliers: solution
@@ -277,23 +271,55 @@ fn run(
     (outcome, report)
 }
 
+/// Per-frame AngleOPT's backbone RMS on the clean track of `truth`: what
+/// `track` must equal on clean tracks ("as exact as today").
+fn per_frame_clean_rms(case: &Case, truth: &[Box<dyn Backbone>]) -> f64 {
+    let tips: Vec<Point> = truth.iter().map(|b| b.at(L)).collect();
+    let options = SolveOptions {
+        method: Method::AngleOpt,
+        ..SolveOptions::default()
+    };
+    let solution = solve(&track_of_tips(case.times.clone(), &tips), &options);
+    track_backbone_rms(&solution, truth)
+}
+
+/// Backbone RMS over all frames of `solution` and 41 arc lengths each.
+fn track_backbone_rms(
+    solution: &eapshape::solver::TrackSolution,
+    truth: &[Box<dyn Backbone>],
+) -> f64 {
+    let chain = Chain::uniform(16, L).unwrap();
+    let sq: f64 = solution
+        .frames
+        .iter()
+        .zip(truth)
+        .map(|(f, b)| backbone_rms(&chain, &f.angles, b.as_ref(), 41).powi(2))
+        .sum();
+    (sq / truth.len() as f64).sqrt()
+}
+
 #[test]
 fn track_method_recovers_every_case_against_independent_truth() {
     let options = SolveOptions::default();
     assert_eq!(options.method, Method::Track, "track is the default");
-    eprintln!("case | backbone RMS clean, noisy (mm) | ω RMS error noisy (% of signal) | noise_mm");
+    eprintln!(
+        "case | backbone RMS clean, noisy (mm) | ω RMS error noisy (% of signal) | noise_mm \
+         | per-frame AngleOPT clean (mm)"
+    );
     let mut failures = Vec::new();
     for case in cases() {
         let truth: Vec<Box<dyn Backbone>> = case.times.iter().map(|&t| (case.motion)(t)).collect();
         let (clean, _) = run(&case, &truth, false, &options);
         let (noisy, report) = run(&case, &truth, true, &options);
+        let per_frame = per_frame_clean_rms(&case, &truth);
         eprintln!(
-            "{:<26} | {:.4} {:.4} | {:>5.1} % | {:.4}",
+            "{:<26} | {:.4} {:.4} | {:>5.1} % | {:.4} | {:.4}",
             case.name,
             clean.backbone_rms,
             noisy.backbone_rms,
             100.0 * noisy.omega_error,
-            noisy.noise_mm
+            noisy.noise_mm,
+            per_frame
         );
         let mut check = |ok: bool, what: String| {
             if !ok {
@@ -305,6 +331,15 @@ fn track_method_recovers_every_case_against_independent_truth() {
             clean.backbone_rms <= clean_bound,
             format!(
                 "clean backbone {:.4} mm > {clean_bound}",
+                clean.backbone_rms
+            ),
+        );
+        // As exact as per-frame AngleOPT on clean tracks (the 16-link
+        // discretisations of the two families differ by a few µm).
+        check(
+            clean.backbone_rms <= 1.05 * per_frame + 1e-4,
+            format!(
+                "clean backbone {:.4} mm, per-frame AngleOPT {per_frame:.4}",
                 clean.backbone_rms
             ),
         );

@@ -505,6 +505,34 @@ impl AngleOpt {
         self.finish(t_s, outcome.theta, None, target, outcome.iterations, status)
     }
 
+    /// The smoothest shape under `set` whose tip is as close to `target`
+    /// as the set allows (AngleOPT's exact problem, from `start`), or
+    /// `None` when neither SQP settles. The `track` method's frames take it
+    /// where their fitted shape breaks a constraint, through the fitted
+    /// tip (the measured one on a noise-free track): among the admissible
+    /// shapes that meet a tip, the smoothest is the one AngleOPT itself
+    /// gives, which the admissible shape nearest the fitted angles is not
+    /// (tip-loaded elastica, whose fitted profile turns its curvature
+    /// round near the tip: 16-link shapes 0.022 mm RMS from the truth
+    /// projected that way on the clean track, 0.012 mm this way; noisy,
+    /// 0.030 and 0.026 mm). Needs an exact tip and no temporal term
+    /// (`τ = 0`, `μ = 0`), and reads no previous frame: `set` carries what
+    /// the frames before imply.
+    pub(crate) fn smoothest_through(
+        &self,
+        target: Point,
+        start: &[f64],
+        set: &FrameConstraints,
+    ) -> Option<Vec<f64>> {
+        debug_assert!(
+            self.options.tip_tolerance_mm == 0.0 && self.options.effective_temporal_weight() == 0.0
+        );
+        let outcome = self
+            .quick_sqp(target, start, set)
+            .unwrap_or_else(|| self.sqp(target, start.to_vec(), set));
+        (outcome.state != SqpState::IterationLimit).then_some(outcome.theta)
+    }
+
     /// The straight chain pointing at a target beyond its length, if it
     /// satisfies `set`: `unreachable` (or `ok` on the circle of reach
     /// itself). A target within the tip tolerance τ of that circle is left
