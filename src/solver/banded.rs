@@ -300,29 +300,23 @@ impl Factor {
 // `i (w + 1) + (i − j)`: the diagonal first, then leftwards.
 
 /// Runs `body` for every row `i` of an `n`-row band of half-bandwidth `w`,
-/// with `up = min(w, i)` and `down = min(w, n − 1 − i)` the rows it
-/// reaches above and below. The rows whose band is whole (all but the
-/// first and last `w`) run in a loop of their own with `up = down = w`, so
-/// that with a literal `w` (see `with_width!`) the body's inner loops
-/// there have a constant trip count and are unrolled; the arithmetic, and
-/// its order, is the same in every row. A macro, not a closure: a closure
-/// called from three loops is not inlined, and its loops would keep their
-/// runtime bounds.
+/// with `up = min(w, i)` the rows it reaches above. The rows whose band
+/// is whole on that side (all but the first `w`) run in a loop of their
+/// own with `up = w`, so that with a literal `w` (see `with_width!`) the
+/// body's inner loops there have a constant trip count and are unrolled;
+/// the arithmetic, and its order, is the same in every row. A macro, not a
+/// closure: a closure called from two loops is not inlined, and its loops
+/// would keep their runtime bounds.
 macro_rules! rows {
-    ($n:expr, $w:expr, |$i:ident, $up:ident, $down:ident| $body:block) => {{
+    ($n:expr, $w:expr, |$i:ident, $up:ident| $body:block) => {{
         let (n, w): (usize, usize) = ($n, $w);
         let head = w.min(n);
-        let tail = n.saturating_sub(w).max(head);
         for $i in 0..head {
-            let ($up, $down) = (w.min($i), w.min(n - 1 - $i));
+            let $up = $i;
             $body
         }
-        for $i in head..tail {
-            let ($up, $down) = (w, w);
-            $body
-        }
-        for $i in tail..n {
-            let ($up, $down) = (w.min($i), w.min(n - 1 - $i));
+        for $i in head..n {
+            let $up = w;
             $body
         }
     }};
@@ -331,7 +325,7 @@ macro_rules! rows {
 #[inline(always)]
 fn mul_kernel(band: &[f64], x: &[f64], y: &mut [f64], w: usize) {
     let stride = w + 1;
-    rows!(x.len(), w, |i, up, _down| {
+    rows!(x.len(), w, |i, up| {
         let row = &band[i * stride..(i + 1) * stride];
         let mut yi = row[0] * x[i];
         for t in 1..=up {

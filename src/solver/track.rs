@@ -248,6 +248,14 @@ pub(crate) fn solve(
     let outliers = fit.frames.iter().filter(|f| f.outlier).count();
     // AngleOPT for the exact problem, made when a frame first needs it.
     let mut smoothest: Option<Option<AngleOpt>> = None;
+    let exact = || {
+        let options = AngleOptOptions {
+            tip_tolerance_mm: 0.0,
+            temporal_weight: Some(0.0),
+            ..options.angleopt.clone()
+        };
+        AngleOpt::new(chain, &options).ok()
+    };
     for (k, f) in fit.frames.into_iter().enumerate() {
         sign = match c.bend {
             BendDirection::Clockwise => -1.0,
@@ -262,14 +270,6 @@ pub(crate) fn solve(
         let set = FrameConstraints::for_frame(chain, c, sign, previous, user_rows.as_ref());
         let mut angles = f.angles;
         if set.violation(&angles) > 1e-12 {
-            let exact = || {
-                let options = AngleOptOptions {
-                    tip_tolerance_mm: 0.0,
-                    temporal_weight: Some(0.0),
-                    ..options.angleopt.clone()
-                };
-                AngleOpt::new(chain, &options).ok()
-            };
             let tip = if fit.noise_free && !f.outlier {
                 z[k]
             } else {
