@@ -81,6 +81,7 @@ use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::angleopt::Finish;
 use super::banded::{Factor, SymBanded};
 use super::constraints::{self, BendDirection, FrameConstraints};
 use super::smoothing::{self, TipSmoothing};
@@ -236,10 +237,11 @@ pub(crate) fn solve(
 
     // Every AngleOPT constraint on every output frame: a fitted shape that
     // breaks one gives way to the smoothest admissible shape through its
-    // tip (on a noise-free track the measured one, else the fitted one;
-    // where none reaches it, the one whose tip comes closest): AngleOPT's
-    // own answer for that tip. Where its SQPs do not settle, the
-    // admissible shape nearest the fitted angles.
+    // tip (on a noise-free track the measured one, met to rounding; else
+    // the fitted one, an estimate, met to first order; where none reaches
+    // it, the one whose tip comes closest): AngleOPT's own answer for that
+    // tip. Where its SQPs do not settle, the admissible shape nearest the
+    // fitted angles.
     let c = &options.angleopt.constraints;
     let user_rows = constraints::user_rows(c);
     let mut projected = 0;
@@ -270,15 +272,15 @@ pub(crate) fn solve(
         let set = FrameConstraints::for_frame(chain, c, sign, previous, user_rows.as_ref());
         let mut angles = f.angles;
         if set.violation(&angles) > 1e-12 {
-            let tip = if fit.noise_free && !f.outlier {
-                z[k]
+            let (tip, finish) = if fit.noise_free && !f.outlier {
+                (z[k], Finish::Settled)
             } else {
-                chain.tip(&angles)
+                (chain.tip(&angles), Finish::FirstAdmissible)
             };
             let onto = smoothest
                 .get_or_insert_with(exact)
                 .as_ref()
-                .and_then(|a| a.smoothest_through(tip, &angles, &set))
+                .and_then(|a| a.smoothest_through(tip, &angles, &set, finish))
                 .filter(|a| set.violation(a) <= 1e-9);
             let nearest = || set.nearest(&angles).map(|x| x.as_slice().to_vec());
             if let Some(a) = onto.or_else(nearest) {

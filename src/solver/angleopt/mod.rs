@@ -486,7 +486,7 @@ impl AngleOpt {
                 if self.options.fast_path && self.options.tip_tolerance_mm > 0.0 {
                     tests::HANDED_OVER.with(|n| n.set(n.get() + 1));
                 }
-                self.quick_sqp(target, &theta, &set)
+                self.quick_sqp(target, &theta, &set, Finish::Settled)
             })
             .unwrap_or_else(|| {
                 #[cfg(test)]
@@ -508,27 +508,31 @@ impl AngleOpt {
     /// The smoothest shape under `set` whose tip is as close to `target`
     /// as the set allows (AngleOPT's exact problem, from `start`), or
     /// `None` when neither SQP settles. The `track` method's frames take it
-    /// where their fitted shape breaks a constraint, through the fitted
-    /// tip (the measured one on a noise-free track): among the admissible
+    /// where their fitted shape breaks a constraint: among the admissible
     /// shapes that meet a tip, the smoothest is the one AngleOPT itself
     /// gives, which the admissible shape nearest the fitted angles is not
     /// (tip-loaded elastica, whose fitted profile turns its curvature
     /// round near the tip: 16-link shapes 0.022 mm RMS from the truth
     /// projected that way on the clean track, 0.012 mm this way; noisy,
-    /// 0.030 and 0.026 mm). Needs an exact tip and no temporal term
-    /// (`τ = 0`, `μ = 0`), and reads no previous frame: `set` carries what
-    /// the frames before imply.
+    /// 0.030 and 0.026 mm). `finish` says how exactly the tip is to be met:
+    /// to rounding (a noise-free track's measured tip), or to first order
+    /// (a noisy frame's fitted tip, itself an estimate: the first
+    /// admissible step from the fitted shape moves it by the step's
+    /// square, and costs a third of settling). Needs an exact tip and no
+    /// temporal term (`τ = 0`, `μ = 0`), and reads no previous frame: `set`
+    /// carries what the frames before imply.
     pub(crate) fn smoothest_through(
         &self,
         target: Point,
         start: &[f64],
         set: &FrameConstraints,
+        finish: Finish,
     ) -> Option<Vec<f64>> {
         debug_assert!(
             self.options.tip_tolerance_mm == 0.0 && self.options.effective_temporal_weight() == 0.0
         );
         let outcome = self
-            .quick_sqp(target, start, set)
+            .quick_sqp(target, start, set, finish)
             .unwrap_or_else(|| self.sqp(target, start.to_vec(), set));
         (outcome.state != SqpState::IterationLimit).then_some(outcome.theta)
     }
@@ -619,6 +623,17 @@ fn along_link(jacobian: &DMatrix<f64>, i: usize, v: Point) -> f64 {
     v.x * jacobian[(1, i)] - v.y * jacobian[(0, i)]
 }
 
+/// How far the quick SQP goes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Finish {
+    /// Until its steps settle: the tip met to rounding, the optimality
+    /// conditions to the steps' tolerance.
+    Settled,
+    /// At the first admissible iterate that held the tip's linearised
+    /// equalities: the tip met to first order in the step.
+    FirstAdmissible,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum SqpState {
     Converged,
@@ -647,6 +662,11 @@ mod tests {
         /// Noise-aware frames this thread's solvers' fast path handed to
         /// the quick SQP.
         pub(super) static HANDED_OVER: Cell<usize> = const { Cell::new(0) };
+    }
+
+    /// The largest difference between two shapes' angles, rad.
+    fn max_apart(a: &[f64], b: &[f64]) -> f64 {
+        a.iter().zip(b).fold(0.0, |m, (x, y)| m.max((x - y).abs()))
     }
 
     /// Arcs bending both ways through neutral at 4 Hz with 0.05 mm tip
@@ -750,13 +770,9 @@ mod tests {
                         let (c, d) = set.as_matrix();
                         let lhs = &c * DVector::from_column_slice(&fast.theta);
                         binding += usize::from(lhs.iter().zip(&d).any(|(l, r)| r - l < 1e-9));
-                        match solver.quick_sqp(target, &start, &set) {
+                        match solver.quick_sqp(target, &start, &set, Finish::Settled) {
                             Some(quick) => {
-                                let apart = fast
-                                    .theta
-                                    .iter()
-                                    .zip(&quick.theta)
-                                    .fold(0.0, |m: f64, (a, b)| m.max((a - b).abs()));
+                                let apart = max_apart(&fast.theta, &quick.theta);
                                 assert!(apart <= 1e-6, "frame {k}: {apart} rad apart");
                             }
                             // Where the quick SQP gives up (the first
@@ -834,6 +850,47 @@ mod tests {
     /// crawled along the tip's level set for 22 steps at a miss of 1e-4
     /// mm (26 in all); on frames a little harder they had settled short
     /// of the tip and called it unreachable.
+    /// A shape whose curvature turns round just before the tip (as a
+    /// tip-loaded actuator's fitted profile does) breaks the monotone
+    /// deflection; the smoothest admissible shape through its tip is
+    /// found settled to rounding, or after the first admissible step with
+    /// the tip met to first order: nearly the same shape, sooner.
+    #[test]
+    fn the_first_admissible_step_is_nearly_the_settled_answer() {
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let options = AngleOptOptions {
+            temporal_weight: Some(0.0),
+            ..AngleOptOptions::default()
+        };
+        let solver = AngleOpt::new(&chain, &options).unwrap();
+        let mut start = vec![0.0; 16];
+        // κ(s) = −0.05 + 0.055 s / L rad/mm: +0.005 at the tip.
+        solver
+            .family
+            .angles_into(Vector2::new(-0.05, 0.055), &mut start);
+        let target = chain.tip(&start);
+        let set = solver.constraints_for(0.0, target);
+        assert!(set.violation(&start) > 1e-6, "the start breaks a row");
+        let run = |finish| solver.quick_sqp(target, &start, &set, finish).unwrap();
+        let (settled, first) = (run(Finish::Settled), run(Finish::FirstAdmissible));
+        for outcome in [&settled, &first] {
+            assert_eq!(outcome.state, SqpState::Converged);
+            assert!(set.violation(&outcome.theta) <= QUICK_SLACK);
+        }
+        assert!(settled.residual <= 1e-9, "{}", settled.residual);
+        assert!(first.residual <= 1e-4, "{}", first.residual);
+        let apart = max_apart(&settled.theta, &first.theta);
+        assert!(apart <= 1e-4, "{apart} rad apart");
+        assert!(
+            first.iterations < settled.iterations,
+            "{} steps against {}",
+            first.iterations,
+            settled.iterations
+        );
+        let exact = solver.smoothest_through(target, &start, &set, Finish::Settled);
+        assert_eq!(exact.as_deref(), Some(settled.theta.as_slice()));
+    }
+
     #[test]
     fn a_tip_in_reach_after_straight_frames_is_met_once_the_rows_hold() {
         let chain = Chain::uniform(16, 20.0).unwrap();

@@ -8,8 +8,8 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::{
-    along_link, next_step_only_confirms, AngleOpt, SqpOutcome, SqpState, ELASTIC_SETTLED_STEP,
-    QUICK_FLOOR_STEP, QUICK_ITERATIONS, QUICK_SLACK, QUICK_STEP_TOLERANCE,
+    along_link, next_step_only_confirms, AngleOpt, Finish, SqpOutcome, SqpState,
+    ELASTIC_SETTLED_STEP, QUICK_FLOOR_STEP, QUICK_ITERATIONS, QUICK_SLACK, QUICK_STEP_TOLERANCE,
 };
 use crate::kinematics::Point;
 use crate::solver::active_set::{self, Dense};
@@ -43,6 +43,7 @@ impl AngleOpt {
         target: Point,
         start: &[f64],
         set: &FrameConstraints,
+        finish: Finish,
     ) -> Option<SqpOutcome> {
         if !self.options.fast_path {
             return None;
@@ -240,6 +241,9 @@ impl AngleOpt {
             // more; the next step (whose rows start from the breach)
             // repairs it, and only an admissible iterate is an answer.
             admissible = set.violation(theta.as_slice()) <= QUICK_SLACK;
+            if finish == Finish::FirstAdmissible && admissible && !elastic {
+                return Some(self.outcome(theta, target, SqpState::Converged, iterations));
+            }
             // Steps end at the subproblems' precision; where the tip's
             // weight dwarfs E (elastic steps, a large multiplier of the
             // disc) their last digits are noise, and they end once they
