@@ -517,8 +517,9 @@ impl AngleOpt {
     /// 0.030 and 0.026 mm). `finish` says how exactly the tip is to be met:
     /// to rounding (a noise-free track's measured tip), or to first order
     /// (a noisy frame's fitted tip, itself an estimate: the first
-    /// admissible step from the fitted shape moves it by the step's
-    /// square, and costs a third of settling). Needs an exact tip and no
+    /// admissible step from the fitted shape misses it by the order of the
+    /// step's square; the noisy tip-load track's solve took 10.4 M
+    /// instructions so, 16.6 M settling every frame). Needs an exact tip and no
     /// temporal term (`τ = 0`, `μ = 0`), and reads no previous frame: `set`
     /// carries what the frames before imply.
     pub(crate) fn smoothest_through(
@@ -842,14 +843,6 @@ mod tests {
         assert_eq!(handed, 0, "{handed} of {} frames handed over", track.len());
     }
 
-    /// The noisy taper example's first three tips: two beyond reach
-    /// (straight chains), then one within reach whose linear-curvature
-    /// candidate breaks the monotone rows, and from which the first
-    /// linearised tip equalities admit no step: elastic steps mend the
-    /// rows, and from there the equalities hold. Elastic steps alone had
-    /// crawled along the tip's level set for 22 steps at a miss of 1e-4
-    /// mm (26 in all); on frames a little harder they had settled short
-    /// of the tip and called it unreachable.
     /// A shape whose curvature turns round just before the tip (as a
     /// tip-loaded actuator's fitted profile does) breaks the monotone
     /// deflection; the smoothest admissible shape through its tip is
@@ -891,6 +884,14 @@ mod tests {
         assert_eq!(exact.as_deref(), Some(settled.theta.as_slice()));
     }
 
+    /// The noisy taper example's first three tips: two beyond reach
+    /// (straight chains), then one within reach whose linear-curvature
+    /// candidate breaks the monotone rows, and from which the first
+    /// linearised tip equalities admit no step: elastic steps mend the
+    /// rows, and from there the equalities hold. Elastic steps alone had
+    /// crawled along the tip's level set for 22 steps at a miss of 1e-4
+    /// mm (26 in all); on frames a little harder they had settled short
+    /// of the tip and called it unreachable.
     #[test]
     fn a_tip_in_reach_after_straight_frames_is_met_once_the_rows_hold() {
         let chain = Chain::uniform(16, 20.0).unwrap();
