@@ -518,10 +518,10 @@ impl AngleOpt {
     /// to rounding (a noise-free track's measured tip), or to first order
     /// (a noisy frame's fitted tip, itself an estimate: the first
     /// admissible step from the fitted shape misses it by the order of the
-    /// step's square; the noisy tip-load track's solve took 10.4 M
-    /// instructions so, 16.6 M settling every frame). Needs an exact tip and no
-    /// temporal term (`τ = 0`, `μ = 0`), and reads no previous frame: `set`
-    /// carries what the frames before imply.
+    /// step's square; the noisy tip-load track's whole solve took 10.4 M
+    /// instructions stopping there, 16.6 M settling every frame). Needs an
+    /// exact tip and no temporal term (`τ = 0`, `μ = 0`), and reads no
+    /// previous frame: `set` carries what the frames before imply.
     pub(crate) fn smoothest_through(
         &self,
         target: Point,
