@@ -8,6 +8,10 @@
 //! - `links/N`: the 81-frame example on chains of 8..128 links;
 //! - `frame/angleopt-16-general`: the same warm frame on the general SQP
 //!   path, for the fast path's speed-up as a ratio in one run;
+//! - `frame/angleopt-16-beyond-reach*`, `frame/angleopt-16-just-inside-reach*`:
+//!   tips no admissible shape reaches (beyond the chain's length; within
+//!   it, below the straight chain's tip), by their fast paths and by the
+//!   general path;
 //! - `result-9000/*`: storing and loading a 9,000-frame job's result.
 
 use std::hint::black_box;
@@ -17,7 +21,7 @@ use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughpu
 use eapshape::job::{JobInput, SolvedJob};
 use eapshape::solver::{solve_track, AngleOpt, AngleOptOptions, Method, SolveOptions};
 use eapshape::storage::codec;
-use eapshape::{Chain, TipTrack};
+use eapshape::{Chain, Point, TipTrack};
 
 fn example() -> TipTrack {
     let path = concat!(
@@ -60,32 +64,55 @@ fn solve(chain: &Chain, track: &TipTrack, options: &SolveOptions) -> usize {
         .len()
 }
 
+/// Which tip a `frame/…` benchmark solves.
+#[derive(Clone, Copy, PartialEq)]
+enum Target {
+    /// The example's frame 41, from the state after frame 40.
+    Warm,
+    /// Frame 41's direction, 0.03 mm beyond the chain's length.
+    Beyond,
+    /// A given tip, as a track's first frame.
+    At(Point),
+}
+
 fn frame(c: &mut Criterion) {
     let chain = Chain::uniform(16, 20.0).unwrap();
     let track = example();
     let mut group = c.benchmark_group("frame");
     // The example's frame 41, and the same direction 0.03 mm beyond reach
     // (a noisy tip near the straight pose): by the straight chain's fast
-    // path, and by the general path.
-    for (name, fast_path, beyond) in [
-        ("angleopt-16-warm", true, false),
-        ("angleopt-16-general", false, false),
-        ("angleopt-16-beyond-reach", true, true),
-        ("angleopt-16-beyond-reach-general", false, true),
+    // path, and by the general path. Then a noisy tip just below the
+    // straight one and a little to the side, inside the circle of the
+    // last link (none of the shapes bent one way reaches it), as a first
+    // frame: by the last link's fast path, and by the general path.
+    let inside = Target::At(Point::new(0.039569, 19.955636));
+    for (name, fast_path, which) in [
+        ("angleopt-16-warm", true, Target::Warm),
+        ("angleopt-16-general", false, Target::Warm),
+        ("angleopt-16-beyond-reach", true, Target::Beyond),
+        ("angleopt-16-beyond-reach-general", false, Target::Beyond),
+        ("angleopt-16-just-inside-reach", true, inside),
+        ("angleopt-16-just-inside-reach-general", false, inside),
     ] {
         let options = AngleOptOptions {
             fast_path,
             ..AngleOptOptions::default()
         };
-        // Solve up to frame 40, then time frame 41 from that warm state.
-        let mut solver = AngleOpt::new(&chain, &options).unwrap();
-        for k in 0..41 {
-            solver.solve_frame(track.times()[k], track.point(k));
-        }
-        let (t, mut target) = (track.times()[41], track.point(41));
-        if beyond {
-            target *= (chain.length_mm() + 0.03) / target.norm();
-        }
+        let (solver, t, target) = match which {
+            // Solve up to frame 40, then time frame 41 from that warm state.
+            Target::Warm | Target::Beyond => {
+                let mut solver = AngleOpt::new(&chain, &options).unwrap();
+                for k in 0..41 {
+                    solver.solve_frame(track.times()[k], track.point(k));
+                }
+                let (t, mut target) = (track.times()[41], track.point(41));
+                if which == Target::Beyond {
+                    target *= (chain.length_mm() + 0.03) / target.norm();
+                }
+                (solver, t, target)
+            }
+            Target::At(target) => (AngleOpt::new(&chain, &options).unwrap(), 0.0, target),
+        };
         group.bench_function(name, |b| {
             b.iter_batched(
                 || solver.clone(),

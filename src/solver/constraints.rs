@@ -499,6 +499,25 @@ impl FrameConstraints {
         (c, rhs)
     }
 
+    /// The normals of the rows of [`Self::as_matrix`] that `theta` holds
+    /// with equality (slack at most `tolerance` times the row's normal
+    /// plus its right-hand side), as the columns of an `n × q` matrix: the
+    /// binding part of `C`, transposed.
+    pub(crate) fn binding_normals(&self, theta: &[f64], tolerance: f64) -> DMatrix<f64> {
+        let n = self.lower.len();
+        let mut normal = vec![0.0; n];
+        let mut columns = Vec::new();
+        for row in self.rows() {
+            let d = self.row(row, &mut normal);
+            let norm = normal.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let slack = d - super::dot(&normal, theta);
+            if norm > 0.0 && slack <= tolerance * (norm + d.abs()) {
+                columns.extend_from_slice(&normal);
+            }
+        }
+        DMatrix::from_vec(n, columns.len() / n, columns)
+    }
+
     /// Every row of the set, in [`Self::as_matrix`]'s order: upper and
     /// lower bounds link by link (infinite ones left out, and those the
     /// monotone rows imply: [`NeutralSide`]), the monotone rows, the

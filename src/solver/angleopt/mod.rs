@@ -58,6 +58,14 @@
 //! chain is admissible it is the answer, and the frame is `unreachable`
 //! without an SQP; noisy tips near the straight pose land there often.
 //!
+//! *Just inside reach* (τ = 0, μ = 0; a target within L of the clamp but
+//! inside the circle the last link's tip sweeps about its joint when the
+//! rest of the chain is straight): no shape bent one way with a monotone
+//! deflection reaches it, and the closest tip is that link's, turned
+//! towards the target. Where the optimality conditions certify that shape
+//! under the frame's rows (`last_link.rs`), it is the answer, `unreachable`,
+//! without an SQP.
+//!
 //! *Noise-aware fast path* (τ > 0): Newton's method on the quick SQP's
 //! problem below with the tip's disc kept exactly (not as a polygon) and
 //! the linear rows a step would break held as equalities (a working set),
@@ -113,6 +121,7 @@
 
 mod disc;
 mod general;
+mod last_link;
 mod quick;
 
 use nalgebra::{DMatrix, DVector, Vector2};
@@ -477,6 +486,15 @@ impl AngleOpt {
                     t
                 });
             theta = start;
+        }
+
+        // Within reach of the chain, beyond the admissible shapes: a tip
+        // just below the straight chain's, where only the last link turned
+        // comes closest (`last_link.rs`).
+        if fast_applies {
+            if let Some(theta) = self.last_link_turned(target, &set) {
+                return self.finish(t_s, theta, None, target, 0, FrameStatus::Unreachable);
+            }
         }
 
         let outcome = self
