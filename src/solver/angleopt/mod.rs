@@ -476,10 +476,17 @@ impl AngleOpt {
                 return self.finish(t_s, theta, Some(p), target, iterations, FrameStatus::Ok);
             }
         } else {
+            // The previous shape, unless it is the straight chain (a frame
+            // beyond reach): its tip Jacobian has rank one, so the quick
+            // SQP's linearised tip equalities are dependent there and its
+            // first QP fails, which had handed such frames to the
+            // trust-region SQP. The arc through the target, as for a
+            // first frame, is a regular start.
             let start = self
                 .previous
                 .as_ref()
                 .map(|p| p.theta.clone())
+                .filter(|theta| !is_straight(theta))
                 .unwrap_or_else(|| {
                     let mut t = vec![0.0; self.chain.links()];
                     self.family.angles_into(arc, &mut t);
@@ -632,6 +639,17 @@ impl AngleOpt {
             iterations,
         }
     }
+}
+
+/// Whether every link of `theta` points the same way (to 1e-12 rad): the
+/// straight chain, where the tip Jacobian's columns are all parallel.
+fn is_straight(theta: &[f64]) -> bool {
+    let (low, high) = theta
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &t| {
+            (l.min(t), h.max(t))
+        });
+    high - low <= 1e-12
 }
 
 /// `l_i (cos θ_i, sin θ_i) · v`, link `i`'s length times its direction
@@ -930,6 +948,31 @@ mod tests {
         assert_eq!(sol.status, FrameStatus::Ok);
         assert!(sol.residual_mm <= 1e-9, "{}", sol.residual_mm);
         assert!(sol.iterations <= 12, "{} quick-SQP steps", sol.iterations);
+    }
+
+    /// Two frames of a noisy 30 fps track near neutral: the first beyond
+    /// reach (the straight chain), the second within it, where the
+    /// linear-curvature family finds no member. From the straight chain
+    /// the quick SQP's tip equalities had been dependent (a tip Jacobian of
+    /// rank one), its first QP failed and the frame went to the
+    /// trust-region SQP (59 M instructions for one such frame, 19 % of a
+    /// 900-frame track's solve between two of them); from the arc through
+    /// the target the quick SQP meets the tip.
+    #[test]
+    fn a_frame_after_a_straight_one_is_not_left_to_the_trust_region_sqp() {
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let mut solver = AngleOpt::new(&chain, &AngleOptOptions::default()).unwrap();
+        FALLBACKS.with(|n| n.set(0));
+        let first = solver.solve_frame(3.3, Point::new(2.203912, 19.915904));
+        assert_eq!(first.status, FrameStatus::Unreachable);
+        assert!(is_straight(&first.angles));
+        let (t, target) = (3.333333, Point::new(2.192374, 19.879172));
+        let set = solver.constraints_for(t, target);
+        let sol = solver.solve_frame(t, target);
+        assert_eq!(FALLBACKS.with(Cell::get), 0, "left to the trust-region SQP");
+        assert_eq!(sol.status, FrameStatus::Ok);
+        assert!(sol.residual_mm <= 1e-9, "{}", sol.residual_mm);
+        assert!(set.violation(&sol.angles) <= 1e-9);
     }
 
     #[test]

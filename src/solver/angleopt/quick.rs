@@ -269,14 +269,20 @@ impl AngleOpt {
             // 1e-4 against the tip, only chooses among near-ties): once the
             // tip distance stops changing, the shape is polished onto the
             // rows by a well-conditioned projection, which moves it by
-            // the breach (≤ 1e-7 rad) and is the answer. So are disc steps
-            // that stop shrinking at that size: a multiplier that dwarfs E
-            // (a tip the constraints barely let onto the rim) leaves their
-            // last digits, and the tip's last nanometres, to rounding.
+            // the breach (≤ 1e-7 rad) and is the answer. So are elastic
+            // and disc steps that stop shrinking at that size: the tip's
+            // weight dwarfing E (elastic steps; a disc multiplier where the
+            // constraints barely let the tip onto the rim) leaves their
+            // last digits, and the tip's last nanometres, to rounding. (An
+            // elastic step that leaves a row broken by ~1e-9 rad moves the
+            // tip distance at first order, so such steps need not keep it
+            // steady: on a noisy 30 fps track near neutral, frames held off
+            // their tips by the adaptive bounds had settled in 5 steps and
+            // then jittered at 1e-9 to 1e-8 rad to the 30-step limit.)
             let miss = r.norm();
             let small = step <= ELASTIC_SETTLED_STEP;
             let steady = (miss - last_miss).abs() <= 1e-12 * self.chain.length_mm();
-            let settled = small && ((elastic && steady) || (tau > 0.0 && !shrinking));
+            let settled = small && ((elastic && steady) || ((elastic || tau > 0.0) && !shrinking));
             // An admissible elastic iterate whose miss stopped halving (or
             // grew, as where the first elastic step leaves a candidate that
             // met the tip to mend its rows) may be crawling: the tip
