@@ -955,9 +955,9 @@ mod tests {
     /// linear-curvature family finds no member. From the straight chain
     /// the quick SQP's tip equalities had been dependent (a tip Jacobian of
     /// rank one), its first QP failed and the frame went to the
-    /// trust-region SQP (59 M instructions for one such frame, 19 % of a
-    /// 900-frame track's solve between two of them); from the arc through
-    /// the target the quick SQP meets the tip.
+    /// trust-region SQP (this frame 24 M instructions, and with one more
+    /// such frame 19 % of its 900-frame track's solve); from the arc
+    /// through the target the quick SQP meets the tip.
     #[test]
     fn a_frame_after_a_straight_one_is_not_left_to_the_trust_region_sqp() {
         let chain = Chain::uniform(16, 20.0).unwrap();
@@ -989,7 +989,7 @@ mod tests {
         let mut solver = AngleOpt::new(&chain, &AngleOptOptions::default()).unwrap();
         let mut seed = 11u64;
         FALLBACKS.with(|n| n.set(0));
-        let (mut unreachable, frames) = (0, 900);
+        let (mut unreachable, mut at_limit, frames) = (0, 0, 900);
         for k in 0..frames {
             let t = k as f64 / 30.0;
             let level = 0.55 - 0.45 * (2.0 * std::f64::consts::PI * t / 20.0).cos();
@@ -1008,14 +1008,22 @@ mod tests {
             let sol = solver.solve_frame(t, target);
             assert!(set.violation(&sol.angles) <= 1e-9, "frame {k}");
             unreachable += usize::from(sol.status == FrameStatus::Unreachable);
+            at_limit += usize::from(sol.iterations >= QUICK_ITERATIONS);
         }
         // 205 of the 900 are unreachable (215 before stalled elastic
         // steps tried the equalities again: 10 of them meet their tips);
         // 9 went to the trust-region SQP before elastic steps at rounding
         // level counted as settled, then 3 (a subproblem the dual
         // active-set method fails on), none since the stalled steps' retry.
+        // Elastic steps that stop shrinking at rounding level count as
+        // settled: before, 6 of these frames jittered at 1e-9 to 1e-8 rad up
+        // to the step limit, none since.
         let fallbacks = FALLBACKS.with(Cell::get);
         assert!(unreachable >= 100, "only {unreachable} unreachable frames");
         assert!(fallbacks <= 3, "{fallbacks} of {frames} frames fell back");
+        assert_eq!(
+            at_limit, 0,
+            "{at_limit} frames took the quick SQP's step limit"
+        );
     }
 }
