@@ -156,6 +156,7 @@ fn certify(chain: &Chain, theta: &[f64], target: Point, set: &FrameConstraints) 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::solver::angleopt::tests::max_apart;
     use crate::solver::angleopt::AngleOptOptions;
     use crate::solver::FrameStatus;
 
@@ -188,11 +189,7 @@ mod tests {
             let mut slow = AngleOpt::new(&chain, &general).unwrap();
             let sol = slow.solve_frame(0.0, target);
             assert_eq!(sol.status, FrameStatus::Unreachable);
-            let apart = sol
-                .angles
-                .iter()
-                .zip(&theta)
-                .fold(0.0, |m: f64, (a, b)| m.max((a - b).abs()));
+            let apart = max_apart(&sol.angles, &theta);
             // The general path weighs E against the tip by a large finite
             // factor, which leaves its shape up to 1.0e-5 rad from the
             // exact one here (at the 0.2 mm offset), and its tip no closer.
@@ -205,8 +202,9 @@ mod tests {
     }
 
     /// Where the rows would let some shape reach the target (no monotone
-    /// deflection, no one-way bend), or a bound forbids the turn, the
-    /// certificate does not hold and the frame is left to the quick SQP.
+    /// deflection, no one-way bend) the certificate does not hold, and
+    /// where a bound forbids the turn the shape is not admissible: either
+    /// way the frame is left to the quick SQP.
     #[test]
     fn without_the_rows_that_make_it_closest_the_shape_is_not_taken() {
         let chain = Chain::uniform(16, 20.0).unwrap();

@@ -702,7 +702,7 @@ mod tests {
     }
 
     /// The largest difference between two shapes' angles, rad.
-    fn max_apart(a: &[f64], b: &[f64]) -> f64 {
+    pub(super) fn max_apart(a: &[f64], b: &[f64]) -> f64 {
         a.iter().zip(b).fold(0.0, |m, (x, y)| m.max((x - y).abs()))
     }
 
