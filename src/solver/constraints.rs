@@ -509,7 +509,7 @@ impl FrameConstraints {
         let mut columns = Vec::new();
         for row in self.rows() {
             let d = self.row(row, &mut normal);
-            let norm = normal.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let norm = super::dot(&normal, &normal).sqrt();
             let slack = d - super::dot(&normal, theta);
             if norm > 0.0 && slack <= tolerance * (norm + d.abs()) {
                 columns.extend_from_slice(&normal);
