@@ -23,14 +23,22 @@
 //!
 //! The noise level is the classical estimate from the smoother's residuals,
 //! `σ̂² = RSS / (2 (K' − tr H))` over the `K'` frames in use (two coordinates
-//! each). A frame is an **outlier** when its standardised residual
+//! each), checked against an estimate from second differences that steps
+//! of the drive and glitches do not reach: where one global λ has missed
+//! the motion (interpolated a step, noise and all, or smoothed through a
+//! train of them) the two disagree, and the smoother's estimates on short
+//! windows, each with its own λ, decide (`checked_against_differences`).
+//! A frame is an **outlier** when its standardised residual
 //! `‖r_k‖ / √(1 − H_kk)` exceeds `T σ̂` with `T = √(−2 ln p)`: the radius a
 //! 2-D Gaussian error exceeds with probability `p = 10⁻⁶` (T ≈ 5.26), so a
 //! 100,000-frame track of pure noise flags about one frame in ten. Outlier
 //! frames get weight 0 and the fit is repeated until the set is stable; a
 //! tracking glitch thus stops pulling on its neighbours, and during the
 //! robust passes `σ̂` comes from the median absolute residual, which the
-//! glitches themselves cannot inflate.
+//! glitches themselves cannot inflate. A flag stands only where the frame
+//! also disagrees with its neighbours on both sides and with each side on
+//! its own (`local_outlier`): the frames beside a step are explained by
+//! their own side.
 
 use crate::kinematics::Point;
 
@@ -232,9 +240,20 @@ fn decimated_lambda(t: &[f64], x: &[f64], y: &[f64], unit: f64) -> Option<f64> {
     Some(best_lambda(&curvature_penalty(&ts, unit), &w, &xs, &ys, None).0)
 }
 
-/// Whether frame `k` is farther than `threshold` (scaled by the prediction's
-/// own noise gain) from the cubic through its nearest two `kept`
-/// neighbours on each side (fewer on one side near the ends of the track).
+/// Whether frame `k` disagrees with its neighbours as a tracking glitch
+/// does: farther than `threshold` (scaled by each prediction's own noise
+/// gain) from the cubic through its nearest two `kept` neighbours on each
+/// side (fewer on one side near the ends of the track), *and* from the
+/// quadratics through its nearest three on either side alone.
+///
+/// A glitch is a frame that neither side explains. A step of the drive (a
+/// voltage switched on or off, filmed at 1-2 frames a second) is not: the
+/// frames on each side of the jump agree with their own side, though not
+/// with the cubic across it, which had flagged every frame at every step of
+/// a square-wave drive as a glitch and left their shapes to the model,
+/// 0.6-1.7 mm from the truth. The one-sided quadratic (noise gain √20 on an
+/// even grid) still flags a 2 mm jump at σ = 0.05 mm (radius 5.26 σ: 1.2
+/// mm). `None` where fewer than four neighbours are kept.
 fn local_outlier(
     t: &[f64],
     x: &[f64],
@@ -242,10 +261,13 @@ fn local_outlier(
     kept: &[usize],
     k: usize,
     threshold: f64,
-) -> bool {
+) -> Option<bool> {
+    // The kept frames before `k` end at `at`, those after it start at
+    // `next` (`k` itself, if kept, is neither).
     let at = kept.partition_point(|&j| j < k);
+    let next = at + usize::from(kept.get(at) == Some(&k));
     let mut picked: Vec<usize> = Vec::with_capacity(4);
-    let (mut left, mut right) = (at, at);
+    let (mut left, mut right) = (at, next);
     while picked.len() < 4 && (left > 0 || right < kept.len()) {
         let take_left =
             left > 0 && (right >= kept.len() || picked.iter().filter(|&&j| j < k).count() < 2);
@@ -258,12 +280,33 @@ fn local_outlier(
         }
     }
     if picked.len() < 4 {
-        return true;
+        return None;
     }
-    let weights: Vec<f64> = picked
+    let before = &kept[at.saturating_sub(3)..at];
+    let after = &kept[next..(next + 3).min(kept.len())];
+    let sides = [picked.as_slice(), before, after];
+    Some(
+        sides.iter().all(|through| {
+            through.len() < 3 || far_from_prediction(t, x, y, through, k, threshold)
+        }),
+    )
+}
+
+/// Whether frame `k` is farther than `threshold` times the prediction's
+/// noise gain from the polynomial through the frames `through` (Lagrange
+/// interpolation, or extrapolation where they all lie on one side).
+fn far_from_prediction(
+    t: &[f64],
+    x: &[f64],
+    y: &[f64],
+    through: &[usize],
+    k: usize,
+    threshold: f64,
+) -> bool {
+    let weights: Vec<f64> = through
         .iter()
         .map(|&j| {
-            picked
+            through
                 .iter()
                 .filter(|&&i| i != j)
                 .map(|&i| (t[k] - t[i]) / (t[j] - t[i]))
@@ -271,9 +314,158 @@ fn local_outlier(
         })
         .collect();
     let gain = (1.0 + weights.iter().map(|c| c * c).sum::<f64>()).sqrt();
-    let px: f64 = picked.iter().zip(&weights).map(|(&j, c)| c * x[j]).sum();
-    let py: f64 = picked.iter().zip(&weights).map(|(&j, c)| c * y[j]).sum();
+    let px: f64 = through.iter().zip(&weights).map(|(&j, c)| c * x[j]).sum();
+    let py: f64 = through.iter().zip(&weights).map(|(&j, c)| c * y[j]).sum();
     Point::new(x[k] - px, y[k] - py).norm() > threshold * gain
+}
+
+/// The noise σ from second differences (Rice 1984; Gasser, Sroka &
+/// Jennen-Steinmetz 1986 for uneven steps): each interior frame's distance
+/// from the line through its two neighbours, scaled to unit noise gain,
+/// over both coordinates; robustly, the root mean square of the smallest
+/// [`DIFFERENCE_KEPT`] of them, corrected for that truncation of a
+/// Gaussian. A jump of the drive or a glitch spoils the two or three
+/// values beside it, which fall in the discarded tail; a motion too fast
+/// for its frame rate adds its own second differences, so the estimate
+/// errs high there, and low only by its sampling error: a relative
+/// standard deviation of [`DIFFERENCE_SPREAD`]`/√K` over `K` values
+/// (simulated white noise, 20 to 300 frames: 1.11-1.15; the median
+/// absolute value's is 1.35-1.39).
+fn difference_sigma(t: &[f64], x: &[f64], y: &[f64]) -> Differences {
+    let mut e2 = Vec::with_capacity(2 * t.len());
+    for k in 1..t.len().saturating_sub(1) {
+        let a = (t[k + 1] - t[k]) / (t[k + 1] - t[k - 1]);
+        let b = 1.0 - a;
+        let gain2 = 1.0 + a * a + b * b;
+        for z in [x, y] {
+            e2.push((z[k] - a * z[k - 1] - b * z[k + 1]).powi(2) / gain2);
+        }
+    }
+    let kept = ((DIFFERENCE_KEPT * e2.len() as f64) as usize).clamp(1, e2.len().max(1));
+    let sigma_mm = if e2.is_empty() {
+        0.0
+    } else {
+        // The smallest `kept` first (in no order): a selection, not a sort.
+        e2.select_nth_unstable_by(kept - 1, f64::total_cmp);
+        let mean = e2[..kept].iter().sum::<f64>() / kept as f64;
+        (mean / truncated_variance(DIFFERENCE_KEPT)).sqrt()
+    };
+    Differences {
+        values: e2.len(),
+        sigma_mm,
+    }
+}
+
+/// The share of the second differences [`difference_sigma`] keeps.
+const DIFFERENCE_KEPT: f64 = 0.8;
+
+/// The variance of a standard Gaussian truncated to its central `share`:
+/// `1 − 2 q φ(q) / share` with `P(|Z| < q) = share`.
+fn truncated_variance(share: f64) -> f64 {
+    // q by bisection on the Gaussian's central share erf(q / √2).
+    let (mut lo, mut hi) = (0.0_f64, 10.0_f64);
+    for _ in 0..100 {
+        let q = 0.5 * (lo + hi);
+        if erf(q / std::f64::consts::SQRT_2) < share {
+            lo = q;
+        } else {
+            hi = q;
+        }
+    }
+    let q = 0.5 * (lo + hi);
+    let density = (-0.5 * q * q).exp() / (2.0 * std::f64::consts::PI).sqrt();
+    1.0 - 2.0 * q * density / share
+}
+
+/// The error function (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7).
+fn erf(x: f64) -> f64 {
+    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
+    let poly = t
+        * (0.254_829_592
+            + t * (-0.284_496_736
+                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+    (1.0 - poly * (-x * x).exp()).copysign(x)
+}
+
+/// The difference estimate of the noise and how many values it has.
+#[derive(Debug, Clone, Copy)]
+struct Differences {
+    sigma_mm: f64,
+    values: usize,
+}
+
+/// The difference estimate's relative standard deviation times `√K`.
+const DIFFERENCE_SPREAD: f64 = 1.15;
+
+/// Frames a window of [`checked_against_differences`] spans.
+const NOISE_WINDOW_FRAMES: usize = 16;
+
+/// The smoother's noise estimate `global`, checked against the difference
+/// estimate. Where the two agree the smoother's stands: it is the
+/// efficient one. They disagree where one global λ has missed the motion:
+/// a sharp transient (a voltage step filmed at 2 frames a second) is
+/// interpolated, leaving residuals of nothing (σ̂ 10⁻⁵ mm on a 0.05 mm
+/// track, which then counted as noise-free and had its noise bent into
+/// the shapes), or a train of steps is smoothed through, its misfit read
+/// as noise (+45 %). Below, only a shortfall to half the difference
+/// estimate counts (that one errs high on a fast motion); above, three
+/// of its standard errors. Then σ is the median of the smoother's own
+/// estimates on consecutive windows of about [`NOISE_WINDOW_FRAMES`]
+/// frames, each with its own λ (a transient spoils only its own window;
+/// one above the band smoothed through a step, one without residual
+/// freedom interpolated, and both are left out), never above the
+/// difference estimate; where steps spoil every window, the difference
+/// estimate itself. Measured on step-driven tracks at σ = 0.05 mm
+/// (square waves, 0.02-0.8 s responses at 2 frames a second, a 0.4 s rise
+/// then rest): 0.036-0.069 mm, against 10⁻⁵ mm before.
+fn checked_against_differences(
+    t: &[f64],
+    x: &[f64],
+    y: &[f64],
+    outlier: &[bool],
+    global: f64,
+    differences: Differences,
+) -> f64 {
+    let d = differences.sigma_mm;
+    let spread = DIFFERENCE_SPREAD / (differences.values.max(1) as f64).sqrt();
+    let high = d * (1.0 + 3.0 * spread);
+    if (0.5 * d..=high).contains(&global) {
+        return global;
+    }
+    let n = t.len();
+    let windows = (n / NOISE_WINDOW_FRAMES).max(1);
+    let mut local = Vec::with_capacity(windows);
+    let mut spoiled = 0;
+    for i in 0..windows {
+        let (a, b) = (i * n / windows, (i + 1) * n / windows);
+        let w: Vec<f64> = outlier[a..b]
+            .iter()
+            .map(|&o| if o { 0.0 } else { 1.0 })
+            .collect();
+        let ts = &t[a..b];
+        let penalty = curvature_penalty(ts, median_step(ts));
+        if let (_, Some(f)) = best_lambda(&penalty, &w, &x[a..b], &y[a..b], None) {
+            let free = f.used - f.trace;
+            let sigma = (f.rss / (2.0 * free)).sqrt();
+            // A window above the band smoothed through a step; one with no
+            // residual freedom interpolated its frames: neither says what
+            // the noise is.
+            if free > 0.5 && sigma <= high {
+                local.push(sigma);
+            } else if free > 0.5 {
+                spoiled += 1;
+            }
+        }
+    }
+    match (local.is_empty(), spoiled > 0) {
+        // Steps in every window: the difference estimate, which they spoil
+        // least.
+        (true, true) => d,
+        // Every window interpolated: a motion too fast for its frame rate
+        // everywhere, whose second differences are its own, not noise.
+        (true, false) => global.min(d),
+        (false, _) => median(local).min(d),
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -305,6 +497,10 @@ pub fn smooth_tips(
     let mut outlier = vec![false; n];
     let mut lambda = 1.0;
     let mut robust_sigma = floor;
+    // The flags' scale never falls below half the difference estimate: a
+    // smoother that interpolates a step has residuals of nothing, against
+    // which every frame of the noise would be a glitch.
+    let differences = difference_sigma(t, x, y);
     // The last fit, while the weights are still the ones it was made with.
     let mut current: Option<Fit> = None;
     for pass in 0..6 {
@@ -332,7 +528,7 @@ pub fn smooth_tips(
             .collect();
         robust_sigma = (1.4826 * median(components)).max(floor);
         let sigma = given_sigma_mm
-            .unwrap_or(robust_sigma)
+            .unwrap_or(robust_sigma.max(0.5 * differences.sigma_mm))
             .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
         let flags: Vec<bool> = (0..n)
             .map(|k| standardised(k).norm() > radius * sigma)
@@ -348,19 +544,31 @@ pub fn smooth_tips(
         }
     }
     // A global λ may miss a sharp feature of the motion (the start of a
-    // step) by more than the noise; a glitch, unlike that, disagrees with
-    // its own neighbours. Keep a flag only where the frame is also far from
-    // the cubic through its nearest two unflagged neighbours on each side.
+    // step) by more than the noise, or interpolate it and every frame with
+    // it (a drive switched on and off faster than its frame rate follows),
+    // leaving even a glitch a residual of nothing; a glitch, unlike either,
+    // disagrees with its own neighbours. So the passes' flags only keep
+    // suspects out of the λ choice and out of one another's neighbourhoods:
+    // a frame is a glitch where it is far from the cubic through its
+    // nearest two unflagged neighbours on each side and from each side's
+    // own quadratic (`local_outlier`), measured against the difference
+    // estimate where that is larger (the passes' median, taken without the
+    // frames they flagged, both frames of every step of a square-wave
+    // drive, fell to 0.6 σ there).
     let sigma = given_sigma_mm
-        .unwrap_or(robust_sigma)
+        .unwrap_or(robust_sigma.max(differences.sigma_mm))
         .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
     let kept: Vec<usize> = (0..n).filter(|&k| !outlier[k]).collect();
-    for k in 0..n {
-        if outlier[k] && !local_outlier(t, x, y, &kept, k, radius * sigma) {
-            outlier[k] = false;
-            w[k] = 1.0;
-            current = None;
+    let judged: Vec<bool> = (0..n)
+        .map(|k| outlier[k] && local_outlier(t, x, y, &kept, k, radius * sigma).unwrap_or(true))
+        .collect();
+    // Never so many that the rest cannot be smoothed.
+    if judged != outlier && judged.iter().filter(|o| !**o).count() >= 4 {
+        outlier = judged;
+        for k in 0..n {
+            w[k] = if outlier[k] { 0.0 } else { 1.0 };
         }
+        current = None;
     }
     let f = match current {
         Some(f) => f,
@@ -370,11 +578,12 @@ pub fn smooth_tips(
     let classical = (f.rss / (2.0 * free)).sqrt();
     // The classical estimate is the efficient one; the robust one guards
     // against a tail of near-outliers the flags let through.
-    let estimated = if classical.is_finite() {
-        classical.min(2.0 * robust_sigma).max(floor)
+    let global = if classical.is_finite() {
+        classical.min(2.0 * robust_sigma)
     } else {
         robust_sigma
     };
+    let estimated = checked_against_differences(t, x, y, &outlier, global, differences).max(floor);
     Some(TipSmoothing {
         sigma_mm: given_sigma_mm.unwrap_or(estimated).max(floor),
         lambda,
@@ -429,6 +638,106 @@ pub(crate) mod tests {
             "λ {refined} (from the copy's {near}) against {everywhere}"
         );
         assert!((refined / everywhere).log10().abs() < 0.2);
+    }
+
+    /// A bend switched on and off every 10 s (a square-wave voltage),
+    /// filmed at 2 frames a second: the tip jumps 7 mm between two frames
+    /// and rests between the jumps; `rise_s` is the actuator's response
+    /// time.
+    fn step_drive(rise_s: f64, sigma: f64, seed: &mut u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let t: Vec<f64> = (0..80).map(|k| k as f64 * 0.5).collect();
+        // Switched on at 9.9 s, off at 19.9 s, on at 29.9 s.
+        let level = |t: f64| -> f64 {
+            [(9.9, 1.0), (19.9, -1.0), (29.9, 1.0)]
+                .iter()
+                .filter(|(at, _)| t >= *at)
+                .map(|(at, sign)| sign * (1.0 - (-(t - at) / rise_s).exp()))
+                .sum()
+        };
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        for &tk in &t {
+            let a = level(tk);
+            x.push(7.0 * a + sigma * noise(seed));
+            y.push(20.0 - 1.3 * a + sigma * noise(seed));
+        }
+        (t, x, y)
+    }
+
+    #[test]
+    fn steps_of_the_drive_are_not_glitches_and_their_noise_is_found() {
+        // Both a sharp step (response 0.1 s: one frame from rest to rest)
+        // and a quick one (0.4 s). Before the one-sided checks and the
+        // difference estimate: both frames at every sharp step flagged as
+        // glitches, and σ̂ ≈ 4e-5 mm (the smoother interpolated the steps).
+        let sigma = 0.05;
+        for rise in [0.1, 0.4] {
+            let mut seed = 3;
+            let (t, x, y) = step_drive(rise, sigma, &mut seed);
+            let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
+            assert!(
+                (s.sigma_mm - sigma).abs() < 0.25 * sigma,
+                "rise {rise} s: σ̂ = {}",
+                s.sigma_mm
+            );
+            let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
+            assert!(flagged.is_empty(), "rise {rise} s: flagged {flagged:?}");
+            // A real glitch among the steps is still one. (Not where the
+            // response is sharper still than here: at 0.1 s the smoother
+            // interpolates the jumps and the glitch with them, and nothing
+            // flags it; a frame caught mid-jump is as far from both sides'
+            // quadratics as a glitch, so testing every frame is no remedy.)
+            if rise < 0.3 {
+                continue;
+            }
+            let (mut xg, mut yg) = (x.clone(), y.clone());
+            xg[35] += 1.5;
+            yg[35] -= 1.5;
+            let s = smooth_tips(&t, &xg, &yg, 20.0, None).unwrap();
+            let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
+            assert_eq!(flagged, vec![35], "rise {rise} s");
+        }
+    }
+
+    #[test]
+    fn a_noise_free_step_drive_stays_noise_free() {
+        // Without noise the same tracks must still read as noise-free (the
+        // track method then meets every tip exactly), with no glitch.
+        for rise in [0.1, 0.4] {
+            let mut seed = 3;
+            let (t, x, y) = step_drive(rise, 0.0, &mut seed);
+            let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
+            assert!(
+                s.sigma_mm <= crate::solver::track::NOISE_FREE_PER_LENGTH * 20.0,
+                "rise {rise} s: σ̂ = {}",
+                s.sigma_mm
+            );
+            assert!(s.outlier.iter().all(|o| !o), "rise {rise} s");
+        }
+    }
+
+    #[test]
+    fn a_rise_faster_than_the_frame_rate_is_not_read_as_noise_free() {
+        // A step response whose 0.4 s rise is over within two frames at
+        // 2 Hz, then 29 s of rest: one global λ interpolates the rise and
+        // had reported σ̂ = 7e-6 mm for 0.05 mm of noise.
+        let mut seed = 9;
+        let sigma = 0.05;
+        let t: Vec<f64> = (0..61).map(|k| k as f64 * 0.5).collect();
+        let a: Vec<f64> = t.iter().map(|t| 1.0 - (-t / 0.4).exp()).collect();
+        let x: Vec<f64> = a
+            .iter()
+            .map(|a| 7.7 * a + sigma * noise(&mut seed))
+            .collect();
+        let y: Vec<f64> = a
+            .iter()
+            .map(|a| 20.0 - 2.0 * a + sigma * noise(&mut seed))
+            .collect();
+        let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
+        assert!(
+            (s.sigma_mm - sigma).abs() < 0.25 * sigma,
+            "σ̂ = {}",
+            s.sigma_mm
+        );
     }
 
     #[test]

@@ -35,6 +35,12 @@ struct Case {
     motion: Motion,
     /// Frames whose measured tip jumps (a tracking glitch), by how much.
     glitches: Vec<(usize, Point)>,
+    /// Whether the angular velocity at the frames is in the tips at all.
+    /// Not where the motion changes between two frames (a step's 0.02 s
+    /// response, filmed every 0.5 s): the true rate at a frame just after
+    /// a switch is a spike no other frame saw, and no estimator's ω can be
+    /// held to 25 % of it (the error is printed, not bounded).
+    rates_observable: bool,
 }
 
 fn elastica(kappa0: impl Fn(f64) -> f64 + 'static, force: Point, distributed: Point) -> Tabulated {
@@ -96,6 +102,7 @@ fn cases() -> Vec<Case> {
         times,
         motion,
         glitches: vec![],
+        rates_observable: true,
     };
     let sine = |s: f64, t: f64| 0.035 * (2.0 * PI * t / 16.0).sin() * (1.0 - 0.3 * s / L);
     vec![
@@ -170,6 +177,31 @@ fn cases() -> Vec<Case> {
                 (0.01, 0.03),
                 dropped,
                 actuated(sine),
+            )
+        },
+        // A square-wave voltage, switched every 10 s, filmed at 2 frames a
+        // second: each jump (a 0.02 s response) is over between two frames.
+        // Before the tip smoother checked its noise level against second
+        // differences and asked a glitch to disagree with each side on its
+        // own: noise_mm 0.0000 (its one λ interpolated the jumps), so the
+        // noisy track counted as noise-free; 14 frames beside the jumps of
+        // the noisy track and 36 of the clean one were glitches shaped by
+        // the model; backbone 0.460 mm noisy, 0.648 mm clean (tips 3.6 mm
+        // off).
+        Case {
+            rates_observable: false,
+            ..case(
+                "voltage steps, 2 frames/s",
+                (0.01, 0.03),
+                grid(2.0, 39.5),
+                actuated(|s, t| {
+                    let on: f64 = [(9.9, 1.0), (19.9, -1.0), (29.9, 1.0)]
+                        .iter()
+                        .filter(|(at, _)| t >= *at)
+                        .map(|(at, sign)| sign * (1.0 - (-(t - at) / 0.02).exp()))
+                        .sum();
+                    -0.045 * on * (1.0 - 0.3 * s / L)
+                }),
             )
         },
         case(
@@ -358,7 +390,7 @@ fn track_method_recovers_every_case_against_independent_truth() {
             ),
         );
         check(
-            noisy.omega_error <= 0.25,
+            !case.rates_observable || noisy.omega_error <= 0.25,
             format!("ω error {:.1} % > 25 %", 100.0 * noisy.omega_error),
         );
         check(
