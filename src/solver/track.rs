@@ -1113,17 +1113,23 @@ impl<'a> Problem<'a> {
             return Chosen::unsettled(s, 0); // never: nothing here stops it
         };
         // The fixed point converges geometrically, slowly where a weight is
-        // large; every other round each weight's last two steps in log
-        // space are extrapolated to the limit of their geometric series
+        // large; every other round each prior weight's last two steps in
+        // log space are extrapolated to the limit of their geometric series
         // ([`aitken_factor`]): steps that do not shrink are a weight
-        // marching through the evidence's flat tail towards its limit. A
-        // step after one of zero (the noise held at its floor) is not
-        // extrapolated: on the noisy taper example it had read as a march
-        // and doubled σ for a round (0.050 → 0.098 mm; without it the
-        // rounds are as many and no angle moves by more than 1e-6 rad).
-        // (A weight that lands where its prior leaves less than half a
-        // parameter goes to its limit in the next round and stays there:
-        // see `evidence_step`.)
+        // marching through the evidence's flat tail towards its limit. The
+        // noise σ is not extrapolated: every residual determines it, so it
+        // has no flat tail to march through, and steps of it that grow
+        // mean the shapes are still leaving the start. Extrapolated as a
+        // march, such steps (+0.05, then +0.17 in log σ) had multiplied σ
+        // by 24 for a round on a noisy track bending both ways whose
+        // profile changes sign (0.048 → 1.36 mm, with the drift weight
+        // ×148 in the same round): misfit read as noise then took both
+        // profile weights to their limits, where they stay, and the
+        // changing profile was averaged away (0.104 mm against the truth;
+        // 0.024 mm with σ left alone, and no case of the truth table
+        // moved by more than 0.1 µm). (A weight that lands where its prior
+        // leaves less than half a parameter goes to its limit in the next
+        // round and stays there: see `evidence_step`.)
         let mut previous: Option<[f64; 4]> = None;
         // One linearisation a round serves the weights' update and then
         // one Gauss-Newton step: shapes and weights converge together.
@@ -1139,16 +1145,13 @@ impl<'a> Problem<'a> {
             ];
             let settled = steps.iter().all(|d| d.abs() < 0.05);
             if let Some(before) = previous.take() {
-                let fields: [&mut f64; 4] = [
-                    &mut next.amplitude,
-                    &mut next.profile,
-                    &mut next.shape,
-                    &mut next.sigma_mm,
-                ];
-                for ((value, d), b) in fields.into_iter().zip(steps).zip(before) {
+                // The three prior weights; σ (the last step) is left as the
+                // fixed point put it.
+                let weights: [&mut f64; 3] =
+                    [&mut next.amplitude, &mut next.profile, &mut next.shape];
+                for ((value, d), b) in weights.into_iter().zip(steps).zip(before) {
                     *value *= aitken_factor(b, d);
                 }
-                next.sigma_mm = next.sigma_mm.max(sigma_floor);
                 for v in [&mut next.amplitude, &mut next.profile, &mut next.shape] {
                     *v = v.clamp(1e-12, MAX_WEIGHT);
                 }

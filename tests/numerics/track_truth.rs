@@ -91,6 +91,13 @@ fn rise(t: f64, tau: f64) -> f64 {
     1.0 - (-t / tau).exp()
 }
 
+/// Rest curvature bending both ways every 10 s with a linear profile that
+/// changes sign over 40 s.
+fn profile_flips(s: f64, t: f64) -> f64 {
+    let u = 2.0 * s / L - 1.0;
+    0.04 * (2.0 * PI * t / 10.0).sin() * (1.0 + 0.4 * (2.0 * PI * t / 40.0).sin() * u)
+}
+
 fn cases() -> Vec<Case> {
     let mut dropped = grid(4.0, 32.0);
     for k in [70, 51, 17] {
@@ -149,6 +156,15 @@ fn cases() -> Vec<Case> {
             (0.01, 0.03),
             grid(4.0, 32.0),
             actuated(sine),
+        ),
+        // Bending both ways every 10 s while the profile turns from
+        // tapering towards the tip to growing towards it and back (±0.4 of
+        // the mean over 40 s): `profile_flips`.
+        case(
+            "both ways, profile flips",
+            (0.01, 0.04),
+            grid(4.0, 40.0),
+            actuated(profile_flips),
         ),
         case(
             "drifting profile",
@@ -560,4 +576,40 @@ fn a_given_noise_level_is_used_and_reported() {
     })
     .unwrap();
     assert!(stopped.frames.is_empty());
+}
+
+#[test]
+fn a_noise_level_still_settling_is_not_extrapolated_into_a_constant_profile() {
+    // `tests/data/bothways_flip/track_noisy.csv`: `profile_flips` at 4
+    // frames a second with 0.05 mm Gaussian noise, from the unseen-track
+    // sweep of 2026-12-21 (numpy's generator, seed 1). On this realisation
+    // the evidence's first steps of σ grew (+0.05, +0.17 in log σ), the
+    // extrapolation read them as a march and multiplied σ by 24 for a
+    // round, and the misfit read as noise took the profile's drift weight
+    // to its limit: a constant profile, backbone 0.104 mm. With σ left to
+    // the fixed point the profile follows its sign change.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/bothways_flip");
+    let track =
+        TipTrack::parse(&std::fs::read_to_string(dir.join("track_noisy.csv")).unwrap()).unwrap();
+    let motion = actuated(profile_flips);
+    let truth: Vec<Box<dyn Backbone>> = track.times().iter().map(|&t| motion(t)).collect();
+    let solution = solve(&track, &SolveOptions::default());
+    let fit = solution.fit.as_ref().unwrap();
+    let rms = track_backbone_rms(&solution, &truth);
+    eprintln!(
+        "bothways_flip: backbone {rms:.4} mm, drift weight {:.3e}",
+        fit.profile_smoothing
+    );
+    assert!(rms <= 0.03, "backbone {rms:.4} mm");
+    // The fitted linear profile has the truth's sign where the bend is
+    // large and the profile far from zero (t = 10 s: +0.4; t = 30 s: −0.4).
+    for (t, sign) in [(10.0, 1.0), (30.0, -1.0)] {
+        let k = track
+            .times()
+            .iter()
+            .position(|&s| (s - t).abs() < 1e-9)
+            .unwrap();
+        let b1 = solution.frames[k].fit.as_ref().unwrap().parameters[1];
+        assert!(b1 * sign > 0.1, "t = {t} s: profile {b1}");
+    }
 }
