@@ -1,0 +1,161 @@
+#!/usr/bin/env python3
+"""The `track` method (and per-frame AngleOPT) on kinds of track the test
+suite does not hold, against truth made outside the crate.
+
+Each case is a curvature field kappa(s, t) (1/mm; negative bends towards
++x), integrated exactly here on 4,000 sub-steps per backbone: the truth's
+16 joint positions at s = k L / 16 come from that integration, the tips
+get Gaussian noise (numpy, seeded) and the odd glitch, and `eapshape
+solve` runs on them. The figure is the RMS distance of the reported
+joints from the truth's, over every frame but the glitches; a load-free
+actuator is exactly such a curvature field, so this is the elastica
+truth of tests/numerics without the loads.
+
+Usage (from the repository root):
+
+    cargo build --release
+    pip install numpy
+    python3 bench/unseen_tracks.py [NAME-FRAGMENT ...]
+
+Found (2026-12-21): step-driven tracks read as noise-free and their jumps
+taken for glitches; a noise level extrapolated 24-fold on a profile that
+changes sign (both fixed, docs/accuracy-history.md). Still poor: a motion
+so fast for its frame rate that the smoother interpolates it
+(`fast_sine_undersampled`: the noise is not seen, 0.085 mm), a profile
+growing from uniform to a distributed load's (`quadratic_grows`, 0.062
+mm), a constant non-linear profile at large deflection
+(`clean_quadratic_large`, 0.077 mm, per-frame AngleOPT's level).
+Not part of the test suite: it needs numpy.
+"""
+
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+L = 20.0
+LINKS = 16
+FINE = 4000
+BIN = Path(__file__).resolve().parent.parent / "target" / "release" / "eapshape"
+OUT = Path("/tmp/eapshape_unseen_tracks")
+
+
+def joints(kappa, t):
+    """The truth's joint positions: heading pi/2 + int_0^s kappa, exactly
+    integrated on FINE midpoint sub-steps."""
+    ds = L / FINE
+    s = (np.arange(FINE) + 0.5) * ds
+    k = kappa(s, t) + 0.0 * s
+    edges = np.concatenate([[0.0], np.cumsum(k * ds)])
+    heading = 0.5 * (edges[:-1] + edges[1:]) + math.pi / 2
+    x = np.concatenate([[0.0], np.cumsum(np.cos(heading) * ds)])
+    y = np.concatenate([[0.0], np.cumsum(np.sin(heading) * ds)])
+    at = (np.arange(LINKS + 1) * FINE) // LINKS
+    return np.stack([x[at], y[at]], axis=1)
+
+
+def case(name, times, kappa, sigma=0.05, glitches=None, seed=1):
+    rng = np.random.default_rng(seed)
+    times = np.asarray(times, dtype=float)
+    truth = np.array([joints(kappa, t) for t in times])
+    tips = truth[:, -1, :].copy()
+    if sigma > 0:
+        tips += rng.normal(0.0, sigma, tips.shape)
+    for k, jump in (glitches or {}).items():
+        tips[k] += jump
+    return dict(name=name, times=times, truth=truth, tips=tips, glitches=sorted(glitches or {}))
+
+
+def run(c, *extra):
+    OUT.mkdir(exist_ok=True)
+    path = OUT / f"{c['name']}.json"
+    path.write_text(json.dumps({"t": c["times"].tolist(), "x": c["tips"][:, 0].tolist(),
+                                "y": c["tips"][:, 1].tolist()}))
+    start = time.perf_counter()
+    p = subprocess.run([str(BIN), "solve", str(path), *extra], capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    if p.returncode != 0:
+        return dict(error=p.stderr.strip()[:200])
+    report = json.loads(p.stdout)
+    got = np.array([f["joints"] for f in report["frames"]])
+    keep = [k for k in range(len(got)) if k not in c["glitches"]]
+    per_frame = np.sqrt(((got[keep] - c["truth"][keep]) ** 2).sum(-1).mean(-1))
+    return dict(rms=float(np.sqrt((per_frame ** 2).mean())), worst=float(per_frame.max()),
+                noise=report.get("noise_mm"), method=report["method"], wall_ms=1e3 * wall,
+                outliers=[k for k, f in enumerate(report["frames"]) if f["status"] == "outlier"])
+
+
+def grid(rate_hz, duration_s, t0=0.0):
+    return t0 + np.arange(int(round(duration_s * rate_hz)) + 1) / rate_hz
+
+
+def rise(t, tau):
+    return 1.0 - np.exp(-t / tau)
+
+
+def u(s):
+    return 2.0 * s / L - 1.0
+
+
+def switched(t, response_s, every_s=10.0, until_s=40.0):
+    """A square-wave drive switched on at every_s - 0.1 s, then off, on..."""
+    level, sign, at = 0.0, 1.0, every_s - 0.1
+    while at < until_s:
+        level = level + sign * np.where(t >= at, 1.0 - np.exp(-np.clip(t - at, 0, None) / response_s), 0.0)
+        sign, at = -sign, at + every_s
+    return level
+
+
+def cases():
+    taper = lambda s, t: -0.045 * rise(t, 8) * (1 - 0.5 * s / L)
+    rng = np.random.default_rng(5)
+    glitches = {int(k): rng.choice([-1, 1], 2) * rng.uniform(2, 3, 2)
+                for k in rng.choice(np.arange(3, 78), 4, replace=False)}
+    jittered = np.cumsum(np.concatenate([[0], rng.uniform(0.1, 1.0, 80)]))
+    yield from (case(f"taper_sigma{s}", grid(2, 40), taper, sigma=s) for s in (0.0, 0.02, 0.05, 0.1, 0.2))
+    yield case("both_ways_profile_flips", grid(4, 40),
+               lambda s, t: 0.04 * np.sin(2 * np.pi * t / 10) * (1 + 0.4 * np.sin(2 * np.pi * t / 40) * u(s)))
+    yield case("quadratic_grows", grid(2, 40),
+               lambda s, t: -0.04 * rise(t, 5) * ((1 - t / 40) + (t / 40) * 3 * (1 - s / L) ** 2))
+    yield case("glitches_5pct", grid(2, 40), taper, glitches=glitches)
+    yield case("gap_16s", np.concatenate([grid(2, 12), grid(2, 10, 28)]),
+               lambda s, t: 0.04 * np.sin(2 * np.pi * t / 16) * (1 - 0.3 * s / L))
+    yield case("jittered_steps", jittered, taper)
+    yield case("at_rest_bent", grid(2, 30), lambda s, t: -0.03 + 0 * s)
+    yield case("at_rest_straight", grid(2, 30), lambda s, t: 0 * s)
+    yield case("large_deflection", grid(2, 30), lambda s, t: -0.13 * rise(t, 6) * (1 - 0.2 * s / L))
+    yield case("rise_0.4s_at_2fps", grid(2, 30), lambda s, t: -0.045 * rise(t, 0.4) * (1 - 0.3 * s / L))
+    yield case("square_wave_at_2fps", grid(2, 39.5), lambda s, t: -0.04 * switched(t, 0.01) * (1 - 0.3 * s / L))
+    yield case("square_wave_at_2fps_clean", grid(2, 39.5),
+               lambda s, t: -0.04 * switched(t, 0.01) * (1 - 0.3 * s / L), sigma=0.0)
+    yield case("steps_0.8s_at_2fps", grid(2, 60), lambda s, t: -0.04 * switched(t, 0.8, 15, 60) * (1 - 0.3 * s / L))
+    yield case("fast_sine_undersampled", grid(2, 32), lambda s, t: 0.035 * np.sin(2 * np.pi * t / 4) * (1 - 0.3 * s / L))
+    yield case("late_start_t1000", grid(2, 30, 1000.0), lambda s, t: -0.045 * rise(t - 1000, 6) + 0 * s)
+    yield case("counter_clockwise", grid(2, 30), lambda s, t: 0.045 * rise(t, 6) * (1 - 0.4 * s / L))
+    yield case("glitch_15mm", grid(2, 30), taper, glitches={30: np.array([15.0, -8.0])})
+    yield case("30fps_3000_frames", grid(30, 100), lambda s, t: 0.04 * np.sin(2 * np.pi * t / 20) * (1 - 0.4 * s / L))
+    yield case("short_14_frames", grid(2, 6.5), taper)
+    yield case("clean_quadratic_large", grid(2, 30),
+               lambda s, t: -0.13 * rise(t, 6) * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2), sigma=0.0)
+
+
+def main():
+    wanted = sys.argv[1:]
+    print(f"{'case':<28} {'frames':>6}  track: rms  worst  noise_mm  outliers  ms | angleopt rms")
+    for c in cases():
+        if wanted and not any(w in c["name"] for w in wanted):
+            continue
+        t, a = run(c), run(c, "--method", "angleopt")
+        if "error" in t:
+            print(f"{c['name']:<28} error: {t['error']}")
+            continue
+        print(f"{c['name']:<28} {len(c['times']):>6}  {t['rms']:.4f} {t['worst']:.3f} {t['noise']:.3g} "
+              f"{t['outliers']} {t['wall_ms']:.0f} | {a.get('rms', float('nan')):.4f}")
+
+
+if __name__ == "__main__":
+    main()
