@@ -544,17 +544,17 @@ pub fn smooth_tips(
         }
     }
     // A global λ may miss a sharp feature of the motion (the start of a
-    // step) by more than the noise, or interpolate it and every frame with
-    // it (a drive switched on and off faster than its frame rate follows),
-    // leaving even a glitch a residual of nothing; a glitch, unlike either,
-    // disagrees with its own neighbours. So the passes' flags only keep
-    // suspects out of the λ choice and out of one another's neighbourhoods:
-    // a frame is a glitch where it is far from the cubic through its
-    // nearest two unflagged neighbours on each side and from each side's
-    // own quadratic (`local_outlier`), measured against the difference
-    // estimate where that is larger (the passes' median, taken without the
-    // frames they flagged, both frames of every step of a square-wave
-    // drive, fell to 0.6 σ there).
+    // step) by more than the noise; a glitch, unlike that, disagrees with
+    // its own neighbours. Keep a flag only where the frame is also far from
+    // the cubic through its nearest two unflagged neighbours on each side
+    // and from each side's own quadratic (`local_outlier`), measured
+    // against the difference estimate where that is larger (the passes'
+    // median, taken without the frames they flagged, both frames of every
+    // step of a square-wave drive, fell to 0.6 σ there). (Where λ
+    // interpolates the motion, a drive switched faster than its frame
+    // rate, it interpolates a glitch too, and no pass flags it: a frame
+    // caught mid-jump is as far from both sides as a glitch, so judging
+    // every frame here instead would flag those.)
     let sigma = given_sigma_mm
         .unwrap_or(robust_sigma.max(differences.sigma_mm))
         .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
@@ -667,8 +667,8 @@ pub(crate) mod tests {
     fn steps_of_the_drive_are_not_glitches_and_their_noise_is_found() {
         // Both a sharp step (response 0.1 s: one frame from rest to rest)
         // and a quick one (0.4 s). Before the one-sided checks and the
-        // difference estimate: both frames at every sharp step flagged as
-        // glitches, and σ̂ ≈ 4e-5 mm (the smoother interpolated the steps).
+        // difference estimate, σ̂ = 1.7e-5 mm at 0.1 s: the smoother
+        // interpolated the steps.
         let sigma = 0.05;
         for rise in [0.1, 0.4] {
             let mut seed = 3;

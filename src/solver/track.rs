@@ -1119,15 +1119,18 @@ impl<'a> Problem<'a> {
         // marching through the evidence's flat tail towards its limit. The
         // noise σ is not extrapolated: every residual determines it, so it
         // has no flat tail to march through, and steps of it that grow
-        // mean the shapes are still leaving the start. Extrapolated as a
-        // march, such steps (+0.05, then +0.17 in log σ) had multiplied σ
-        // by 24 for a round on a noisy track bending both ways whose
-        // profile changes sign (0.048 → 1.36 mm, with the drift weight
-        // ×148 in the same round): misfit read as noise then took both
-        // profile weights to their limits, where they stay, and the
-        // changing profile was averaged away (0.104 mm against the truth;
-        // 0.024 mm with σ left alone, and no case of the truth table
-        // moved by more than 0.1 µm). (A weight that lands where its prior
+        // mean the shapes are still leaving the start (a step of it after
+        // one of zero, the noise held at its floor, had already read as a
+        // march on the noisy taper example and doubled σ for a round,
+        // 0.050 → 0.098 mm). Extrapolated as a march, such steps (+0.05,
+        // then +0.17 in log σ) had multiplied σ by 24 for a round on a
+        // noisy track bending both ways whose profile changes sign (0.048
+        // → 1.36 mm, with the drift weight ×148 in the same round): misfit
+        // read as noise then took both profile weights to their limits,
+        // where they stay, and the changing profile was averaged away
+        // (0.106 mm against the truth, `tests/data/bothways_flip`; 0.024 mm
+        // with σ left alone, and no case of the truth table moved by more
+        // than 0.1 µm). (A weight that lands where its prior
         // leaves less than half a parameter goes to its limit in the next
         // round and stays there: see `evidence_step`.)
         let mut previous: Option<[f64; 4]> = None;

@@ -586,7 +586,7 @@ fn a_noise_level_still_settling_is_not_extrapolated_into_a_constant_profile() {
     // the evidence's first steps of σ grew (+0.05, +0.17 in log σ), the
     // extrapolation read them as a march and multiplied σ by 24 for a
     // round, and the misfit read as noise took the profile's drift weight
-    // to its limit: a constant profile, backbone 0.104 mm. With σ left to
+    // to its limit: a constant profile, backbone 0.106 mm. With σ left to
     // the fixed point the profile follows its sign change.
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/bothways_flip");
     let track =
@@ -601,9 +601,10 @@ fn a_noise_level_still_settling_is_not_extrapolated_into_a_constant_profile() {
         fit.profile_smoothing
     );
     assert!(rms <= 0.03, "backbone {rms:.4} mm");
-    // The fitted linear profile has the truth's sign where the bend is
-    // large and the profile far from zero (t = 10 s: +0.4; t = 30 s: −0.4).
-    for (t, sign) in [(10.0, 1.0), (30.0, -1.0)] {
+    // The fitted linear profile has the truth's sign where the bend is at
+    // its largest and the profile far from zero (b₁ = 0.4 sin(2πt / 40):
+    // +0.37 at t = 7.5 s, −0.37 at t = 27.5 s).
+    for (t, sign) in [(7.5, 1.0), (27.5, -1.0)] {
         let k = track
             .times()
             .iter()
