@@ -330,29 +330,48 @@ fn far_from_prediction(
 /// errs high there, and low only by its sampling error: a relative
 /// standard deviation of [`DIFFERENCE_SPREAD`]`/√K` over `K` values
 /// (simulated white noise, 20 to 300 frames: 1.11-1.15; the median
-/// absolute value's is 1.35-1.39).
+/// absolute value's is 1.35-1.39). It also says whether the values kept
+/// correlate with their neighbours as noise's do.
 fn difference_sigma(t: &[f64], x: &[f64], y: &[f64]) -> Differences {
-    let mut e2 = Vec::with_capacity(2 * t.len());
-    for k in 1..t.len().saturating_sub(1) {
-        let a = (t[k + 1] - t[k]) / (t[k + 1] - t[k - 1]);
-        let b = 1.0 - a;
-        let gain2 = 1.0 + a * a + b * b;
-        for z in [x, y] {
-            e2.push((z[k] - a * z[k - 1] - b * z[k + 1]).powi(2) / gain2);
+    // Each coordinate's scaled second differences, in frame order.
+    let scaled = |z: &[f64]| -> Vec<f64> {
+        (1..t.len().saturating_sub(1))
+            .map(|k| {
+                let a = (t[k + 1] - t[k]) / (t[k + 1] - t[k - 1]);
+                let b = 1.0 - a;
+                (z[k] - a * z[k - 1] - b * z[k + 1]) / (1.0 + a * a + b * b).sqrt()
+            })
+            .collect()
+    };
+    let (ex, ey) = (scaled(x), scaled(y));
+    let mut e2: Vec<f64> = ex.iter().chain(&ey).map(|e| e * e).collect();
+    if e2.is_empty() {
+        return Differences {
+            sigma_mm: 0.0,
+            values: 0,
+            like_noise: false,
+        };
+    }
+    let kept = ((DIFFERENCE_KEPT * e2.len() as f64) as usize).clamp(1, e2.len());
+    // The smallest `kept` first (in no order): a selection, not a sort.
+    let (_, &mut cut, _) = e2.select_nth_unstable_by(kept - 1, f64::total_cmp);
+    let mean = e2[..kept].iter().sum::<f64>() / kept as f64;
+    // Neighbouring second differences of white noise share two frames and
+    // correlate at −2/3; those of a smooth motion at nearly +1. Over the
+    // pairs the truncation keeps, their sign says which the values are.
+    let (mut lagged, mut square) = (0.0, 0.0);
+    for e in [&ex, &ey] {
+        for w in e.windows(2) {
+            if w[0] * w[0] <= cut && w[1] * w[1] <= cut {
+                lagged += w[0] * w[1];
+                square += 0.5 * (w[0] * w[0] + w[1] * w[1]);
+            }
         }
     }
-    let kept = ((DIFFERENCE_KEPT * e2.len() as f64) as usize).clamp(1, e2.len().max(1));
-    let sigma_mm = if e2.is_empty() {
-        0.0
-    } else {
-        // The smallest `kept` first (in no order): a selection, not a sort.
-        e2.select_nth_unstable_by(kept - 1, f64::total_cmp);
-        let mean = e2[..kept].iter().sum::<f64>() / kept as f64;
-        (mean / truncated_variance(DIFFERENCE_KEPT)).sqrt()
-    };
     Differences {
+        sigma_mm: (mean / truncated_variance(DIFFERENCE_KEPT)).sqrt(),
         values: e2.len(),
-        sigma_mm,
+        like_noise: square > 0.0 && lagged < 0.0,
     }
 }
 
@@ -387,11 +406,14 @@ fn erf(x: f64) -> f64 {
     (1.0 - poly * (-x * x).exp()).copysign(x)
 }
 
-/// The difference estimate of the noise and how many values it has.
+/// The difference estimate of the noise, how many values it has, and
+/// whether they correlate as noise does (neighbours negatively) rather
+/// than as a motion's own second differences (positively).
 #[derive(Debug, Clone, Copy)]
 struct Differences {
     sigma_mm: f64,
     values: usize,
+    like_noise: bool,
 }
 
 /// The difference estimate's relative standard deviation times `√K`.
@@ -429,7 +451,13 @@ fn checked_against_differences(
     let d = differences.sigma_mm;
     let spread = DIFFERENCE_SPREAD / (differences.values.max(1) as f64).sqrt();
     let high = d * (1.0 + 3.0 * spread);
-    if (0.5 * d..=high).contains(&global) {
+    // Below the band the smoother may have interpolated a step, or the
+    // differences may be a smooth motion's own (every noise-free track):
+    // only differences that correlate as noise say the former. (Without
+    // this the windows ran on every noise-free track, for nothing: +12 %
+    // of the 81-frame example's solve, +22 % on 3,000 frames.)
+    let below_explained = global < 0.5 * d && !differences.like_noise;
+    if (0.5 * d..=high).contains(&global) || below_explained {
         return global;
     }
     let n = t.len();
@@ -661,6 +689,28 @@ pub(crate) mod tests {
             y.push(20.0 - 1.3 * a + sigma * noise(seed));
         }
         (t, x, y)
+    }
+
+    #[test]
+    fn second_differences_tell_noise_from_a_motion_too_fast_for_them() {
+        // A noise-free motion sampled coarsely leaves second differences
+        // of its own, which correlate with their neighbours; white noise's
+        // anti-correlate (−2/3), also on an uneven grid and beside a motion.
+        let mut seed = 21;
+        let t: Vec<f64> = (0..80)
+            .map(|k| 0.5 * k as f64 + if k % 3 == 1 { 0.2 } else { 0.0 })
+            .collect();
+        let x: Vec<f64> = t.iter().map(|t| 7.0 * (t / 3.0).sin()).collect();
+        let y: Vec<f64> = t.iter().map(|t| 20.0 - (t / 3.0).sin().powi(2)).collect();
+        let smooth = difference_sigma(&t, &x, &y);
+        assert!(!smooth.like_noise && smooth.sigma_mm > 0.01, "{smooth:?}");
+        let slow = |v: &[f64], seed: &mut u64| -> Vec<f64> {
+            v.iter().map(|v| 0.02 * v + 0.05 * noise(seed)).collect()
+        };
+        let (xn, yn) = (slow(&x, &mut seed), slow(&y, &mut seed));
+        let noisy = difference_sigma(&t, &xn, &yn);
+        assert!(noisy.like_noise, "{noisy:?}");
+        assert!((noisy.sigma_mm - 0.05).abs() < 0.01, "{noisy:?}");
     }
 
     #[test]
