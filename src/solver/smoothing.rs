@@ -439,12 +439,13 @@ const NOISE_WINDOW_FRAMES: usize = 16;
 /// difference estimate; where steps spoil every window, the difference
 /// estimate itself. Measured on step-driven tracks at σ = 0.05 mm
 /// (square waves, 0.02-0.8 s responses at 2 frames a second, a 0.4 s rise
-/// then rest): 0.036-0.069 mm, against 10⁻⁵ mm before.
+/// then rest): 0.036-0.069 mm, against 10⁻⁵ mm before. `w` holds the
+/// frames' weights (0 for a glitch), as the smoother's.
 fn checked_against_differences(
     t: &[f64],
     x: &[f64],
     y: &[f64],
-    outlier: &[bool],
+    w: &[f64],
     global: f64,
     differences: Differences,
 ) -> f64 {
@@ -466,13 +467,9 @@ fn checked_against_differences(
     let mut spoiled = 0;
     for i in 0..windows {
         let (a, b) = (i * n / windows, (i + 1) * n / windows);
-        let w: Vec<f64> = outlier[a..b]
-            .iter()
-            .map(|&o| if o { 0.0 } else { 1.0 })
-            .collect();
         let ts = &t[a..b];
         let penalty = curvature_penalty(ts, median_step(ts));
-        if let (_, Some(f)) = best_lambda(&penalty, &w, &x[a..b], &y[a..b], None) {
+        if let (_, Some(f)) = best_lambda(&penalty, &w[a..b], &x[a..b], &y[a..b], None) {
             let free = f.used - f.trace;
             let sigma = (f.rss / (2.0 * free)).sqrt();
             // A window above the band smoothed through a step; one with no
@@ -611,9 +608,14 @@ pub fn smooth_tips(
     } else {
         robust_sigma
     };
-    let estimated = checked_against_differences(t, x, y, &outlier, global, differences).max(floor);
+    // A given σ stands; only an estimate is checked (the check may run a
+    // GCV search on every window).
+    let sigma_mm = match given_sigma_mm {
+        Some(given) => given,
+        None => checked_against_differences(t, x, y, &w, global, differences),
+    };
     Some(TipSmoothing {
-        sigma_mm: given_sigma_mm.unwrap_or(estimated).max(floor),
+        sigma_mm: sigma_mm.max(floor),
         lambda,
         effective_dof: f.trace,
         smoothed: (0..n).map(|k| Point::new(f.fx[k], f.fy[k])).collect(),
