@@ -16,6 +16,7 @@ Usage (from the repository root):
     cargo build --release
     pip install numpy
     python3 bench/unseen_tracks.py [NAME-FRAGMENT ...]
+    BIN=/tmp/old/eapshape python3 bench/unseen_tracks.py glitch
 
 Found (2026-12-21): step-driven tracks read as noise-free and their jumps
 taken for glitches; a noise level extrapolated 24-fold on a profile that
@@ -25,11 +26,23 @@ so fast for its frame rate that the smoother interpolates it
 growing from uniform to a distributed load's (`quadratic_grows`, 0.062
 mm), a constant non-linear profile at large deflection
 (`clean_quadratic_large`, 0.077 mm, per-frame AngleOPT's level).
-Not part of the test suite: it needs numpy.
+
+Found (2026-12-21, fifth session): a 2 mm glitch at the first or last
+frame, or two in a row, went unflagged (`glitch_first_frame` 0.081 mm,
+`glitch_last_frame` 0.074, `two_glitches_in_a_row` 0.133; one mid-track
+0.024): GCV preferred to interpolate the whole track, noise and
+glitches alone. Fixed (0.024, 0.025, 0.023 mm; docs/accuracy-history.md),
+with `steps_0.1s_at_2fps` (frames caught mid-step, which must stay
+motion) guarding the cure. Still poor: `three_glitches_in_a_row` (0.058
+mm: the middle one is masked).
+
+`BIN=path/to/eapshape` runs another build (to compare two versions on the
+same tracks). Not part of the test suite: it needs numpy.
 """
 
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -40,7 +53,7 @@ import numpy as np
 L = 20.0
 LINKS = 16
 FINE = 4000
-BIN = Path(__file__).resolve().parent.parent / "target" / "release" / "eapshape"
+BIN = Path(os.environ.get("BIN") or Path(__file__).resolve().parent.parent / "target" / "release" / "eapshape")
 OUT = Path("/tmp/eapshape_unseen_tracks")
 
 
@@ -139,6 +152,12 @@ def cases():
     yield case("glitch_15mm", grid(2, 30), taper, glitches={30: np.array([15.0, -8.0])})
     yield case("30fps_3000_frames", grid(30, 100), lambda s, t: 0.04 * np.sin(2 * np.pi * t / 20) * (1 - 0.4 * s / L))
     yield case("short_14_frames", grid(2, 6.5), taper)
+    g = np.array([2.0, -2.0])
+    yield case("glitch_first_frame", grid(2, 40), taper, glitches={0: g})
+    yield case("glitch_last_frame", grid(2, 40), taper, glitches={80: g})
+    yield case("two_glitches_in_a_row", grid(2, 40), taper, glitches={30: g, 31: 1.1 * g})
+    yield case("three_glitches_in_a_row", grid(2, 40), taper, glitches={30: g, 31: 1.1 * g, 32: 0.9 * g})
+    yield case("steps_0.1s_at_2fps", grid(2, 39.5), lambda s, t: -0.04 * switched(t, 0.1) * (1 - 0.3 * s / L))
     yield case("clean_quadratic_large", grid(2, 30),
                lambda s, t: -0.13 * rise(t, 6) * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2), sigma=0.0)
 

@@ -35,10 +35,15 @@
 //! frames get weight 0 and the fit is repeated until the set is stable; a
 //! tracking glitch thus stops pulling on its neighbours, and during the
 //! robust passes `σ̂` comes from the median absolute residual, which the
-//! glitches themselves cannot inflate. A flag stands only where the frame
-//! also disagrees with its neighbours on both sides and with each side on
-//! its own (`local_outlier`): the frames beside a step are explained by
-//! their own side.
+//! glitches themselves cannot inflate. GCV itself is not robust: where its
+//! first λ interpolates a track whose second differences are noise's (a
+//! glitch at either end, or two in a row, are cheaper to interpolate than
+//! to smooth past), its score is taken again with each residual capped at
+//! the outlier radius. A flag stands only where no side of the frame
+//! continues to it, each side grown a frame at a time through a run of
+//! flags (`continuing_sides`: the frames beside a step continue their own
+//! side), and the frame also disagrees with the cubic through its
+//! neighbours on both sides (`far_from_neighbours`).
 
 use crate::kinematics::Point;
 
@@ -146,6 +151,9 @@ struct Fit {
     /// Diagonal of the influence matrix.
     leverage: Vec<f64>,
     rss: f64,
+    /// The residual sum of squares GCV scores: each frame's squared
+    /// residual capped at the square of `clip`.
+    scored: f64,
     used: f64,
     trace: f64,
 }
@@ -153,11 +161,18 @@ struct Fit {
 impl Fit {
     fn gcv(&self) -> f64 {
         let free = (1.0 - self.trace / self.used).max(1e-12);
-        self.rss / (self.used * free * free)
+        self.scored / (self.used * free * free)
     }
 }
 
-fn fit(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], lambda: f64) -> Option<Fit> {
+fn fit(
+    penalty: &SymBanded,
+    w: &[f64],
+    x: &[f64],
+    y: &[f64],
+    lambda: f64,
+    clip: f64,
+) -> Option<Fit> {
     let n = w.len();
     let mut a = SymBanded::zeros(n, 2);
     a.add_scaled(penalty, lambda);
@@ -171,10 +186,15 @@ fn fit(penalty: &SymBanded, w: &[f64], x: &[f64], y: &[f64], lambda: f64) -> Opt
     let fy = factor.solve(&wy);
     let inv = factor.inverse_band();
     let leverage: Vec<f64> = (0..n).map(|k| w[k] * inv.get(k, k)).collect();
-    let rss = (0..n)
-        .map(|k| w[k] * ((x[k] - fx[k]).powi(2) + (y[k] - fy[k]).powi(2)))
-        .sum();
+    let cap = clip * clip;
+    let (mut rss, mut scored) = (0.0, 0.0);
+    for k in 0..n {
+        let square = (x[k] - fx[k]).powi(2) + (y[k] - fy[k]).powi(2);
+        rss += w[k] * square;
+        scored += w[k] * square.min(cap);
+    }
     Some(Fit {
+        scored,
         fx,
         fy,
         trace: leverage.iter().sum(),
@@ -197,12 +217,13 @@ fn best_lambda(
     x: &[f64],
     y: &[f64],
     near: Option<f64>,
+    clip: f64,
 ) -> (f64, Option<Fit>) {
     // The best fit seen, kept: the search ends on it more often than not,
     // and a long track's fit is worth not making twice.
     let mut kept: Option<(f64, f64, Fit)> = None;
     let mut score = |log_l: f64| {
-        let Some(f) = fit(penalty, w, x, y, 10f64.powf(log_l)) else {
+        let Some(f) = fit(penalty, w, x, y, 10f64.powf(log_l), clip) else {
             return f64::INFINITY;
         };
         let gcv = f.gcv();
@@ -229,7 +250,7 @@ pub const SCAN_FRAMES: usize = 600;
 /// The first pass's starting point for λ: `None` (scan every decade) on a
 /// track of at most [`SCAN_FRAMES`] frames, else the λ of its decimated
 /// copy, with time in the same `unit`.
-fn decimated_lambda(t: &[f64], x: &[f64], y: &[f64], unit: f64) -> Option<f64> {
+fn decimated_lambda(t: &[f64], x: &[f64], y: &[f64], unit: f64, clip: f64) -> Option<f64> {
     if t.len() <= SCAN_FRAMES {
         return None;
     }
@@ -237,24 +258,15 @@ fn decimated_lambda(t: &[f64], x: &[f64], y: &[f64], unit: f64) -> Option<f64> {
     let pick = |v: &[f64]| -> Vec<f64> { v.iter().step_by(stride).copied().collect() };
     let (ts, xs, ys) = (pick(t), pick(x), pick(y));
     let w = vec![1.0; ts.len()];
-    Some(best_lambda(&curvature_penalty(&ts, unit), &w, &xs, &ys, None).0)
+    Some(best_lambda(&curvature_penalty(&ts, unit), &w, &xs, &ys, None, clip).0)
 }
 
-/// Whether frame `k` disagrees with its neighbours as a tracking glitch
-/// does: farther than `threshold` (scaled by each prediction's own noise
-/// gain) from the cubic through its nearest two `kept` neighbours on each
-/// side (fewer on one side near the ends of the track), *and* from the
-/// quadratics through its nearest three on either side alone.
-///
-/// A glitch is a frame that neither side explains. A step of the drive (a
-/// voltage switched on or off, filmed at 1-2 frames a second) is not: the
-/// frames on each side of the jump agree with their own side, though not
-/// with the cubic across it, which had flagged every frame at every step of
-/// a square-wave drive as a glitch and left their shapes to the model,
-/// 0.6-1.7 mm from the truth. The one-sided quadratic (noise gain √20 on an
-/// even grid) still flags a 2 mm jump at σ = 0.05 mm (radius 5.26 σ: 1.2
-/// mm). `None` where fewer than four neighbours are kept.
-fn local_outlier(
+/// Whether frame `k` is farther than `threshold` (scaled by the
+/// prediction's own noise gain) from the cubic through its nearest two
+/// `kept` neighbours on each side (fewer on one side near the ends of the
+/// track; at the ends, where all four lie on one side, `true`: see the
+/// body). `None` where fewer than four neighbours are kept.
+fn far_from_neighbours(
     t: &[f64],
     x: &[f64],
     y: &[f64],
@@ -282,14 +294,70 @@ fn local_outlier(
     if picked.len() < 4 {
         return None;
     }
-    let before = &kept[at.saturating_sub(3)..at];
-    let after = &kept[next..(next + 3).min(kept.len())];
-    let sides = [picked.as_slice(), before, after];
-    Some(
-        sides.iter().all(|through| {
-            through.len() < 3 || far_from_prediction(t, x, y, through, k, threshold)
-        }),
-    )
+    // At an end of the track there is nothing across: the cubic would only
+    // extrapolate, less surely (noise gain √70 a step out on an even grid)
+    // than the side's own quadratic (√20) that has refused the frame.
+    let across = picked.iter().any(|&j| j < k) && picked.iter().any(|&j| j > k);
+    Some(!across || far_from_prediction(t, x, y, &picked, k, threshold))
+}
+
+/// Which `flagged` frames continue a side of their run (a maximal run of
+/// consecutive flagged frames): the quadratic through the three frames
+/// before the run predicts its first frame within `threshold` (scaled by
+/// the prediction's noise gain), that frame joins the side, the quadratic
+/// through the new last three predicts the next, and so on until one is
+/// not predicted; the same from the three frames after the run, backwards.
+///
+/// A glitch is a frame that neither side explains. A step of the drive (a
+/// voltage switched on or off, filmed at 1-2 frames a second) is not: the
+/// frames on each side of the jump continue their own side, though they
+/// disagree with the cubic across it, which had flagged every frame at
+/// every step of a square-wave drive as a glitch and left their shapes to
+/// the model, 0.6-1.7 mm from the truth. The one-step quadratic (noise
+/// gain √20 on an even grid) still refuses a 2 mm jump at σ = 0.05 mm
+/// (radius 5.26 σ: 1.2 mm). Growing each side a frame at a time keeps
+/// every prediction one step ahead: a burst of two or three glitches had
+/// each been judged against the far side's quadratic extrapolated across
+/// the rest of the burst (noise gain 10.5 two steps out, 19 three steps
+/// out: 2.9 and 5.2 mm at σ = 0.05 mm), which "explained" 2.8 mm glitches.
+fn continuing_sides(
+    t: &[f64],
+    x: &[f64],
+    y: &[f64],
+    flagged: &[bool],
+    threshold: f64,
+) -> Vec<bool> {
+    let n = flagged.len();
+    let mut continues = vec![false; n];
+    let mut start = 0;
+    while start < n {
+        if !flagged[start] {
+            start += 1;
+            continue;
+        }
+        let end = (start..n).find(|&j| !flagged[j]).unwrap_or(n);
+        let mut side: Vec<usize> = (0..start).rev().filter(|&j| !flagged[j]).take(3).collect();
+        side.reverse();
+        for k in start..end {
+            if side.len() < 3 || far_from_prediction(t, x, y, &side, k, threshold) {
+                break;
+            }
+            continues[k] = true;
+            side.remove(0);
+            side.push(k);
+        }
+        let mut side: Vec<usize> = (end..n).filter(|&j| !flagged[j]).take(3).collect();
+        for k in (start..end).rev() {
+            if side.len() < 3 || far_from_prediction(t, x, y, &side, k, threshold) {
+                break;
+            }
+            continues[k] = true;
+            side.pop();
+            side.insert(0, k);
+        }
+        start = end;
+    }
+    continues
 }
 
 /// Whether frame `k` is farther than `threshold` times the prediction's
@@ -469,7 +537,9 @@ fn checked_against_differences(
         let (a, b) = (i * n / windows, (i + 1) * n / windows);
         let ts = &t[a..b];
         let penalty = curvature_penalty(ts, median_step(ts));
-        if let (_, Some(f)) = best_lambda(&penalty, &w[a..b], &x[a..b], &y[a..b], None) {
+        if let (_, Some(f)) =
+            best_lambda(&penalty, &w[a..b], &x[a..b], &y[a..b], None, f64::INFINITY)
+        {
             let free = f.used - f.trace;
             let sigma = (f.rss / (2.0 * free)).sqrt();
             // A window above the band smoothed through a step; one with no
@@ -526,17 +596,35 @@ pub fn smooth_tips(
     // smoother that interpolates a step has residuals of nothing, against
     // which every frame of the noise would be a glitch.
     let differences = difference_sigma(t, x, y);
+    // GCV's score, a residual sum of squares, is not robust: a glitch at
+    // either end of the track, or two in a row, is cheaper to interpolate
+    // than to smooth past, and the first pass's λ then interpolated every
+    // frame (its noise too), leaving the passes nothing to flag. Where that
+    // pass interpolates a track whose second differences are noise's, the
+    // score is taken again with each frame's residual capped at the outlier
+    // radius of the difference estimate, and so on in the passes after.
+    let mut clip = f64::INFINITY;
     // The last fit, while the weights are still the ones it was made with.
     let mut current: Option<Fit> = None;
     for pass in 0..6 {
         let near = if pass == 0 {
-            decimated_lambda(t, x, y, unit)
+            decimated_lambda(t, x, y, unit, clip)
         } else {
             Some(lambda)
         };
-        let (best, made) = best_lambda(&penalty, &w, x, y, near);
+        let (mut best, mut made) = best_lambda(&penalty, &w, x, y, near, clip);
+        // Interpolated: residuals below half the difference estimate.
+        let interpolated =
+            |f: &Fit| f.rss < 0.5 * (f.used - f.trace) * differences.sigma_mm.powi(2);
+        if pass == 0 && differences.like_noise && made.as_ref().is_some_and(interpolated) {
+            clip = radius
+                * given_sigma_mm
+                    .unwrap_or(differences.sigma_mm)
+                    .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
+            (best, made) = best_lambda(&penalty, &w, x, y, near, clip);
+        }
         lambda = best;
-        let Some(f) = made.or_else(|| fit(&penalty, &w, x, y, lambda)) else {
+        let Some(f) = made.or_else(|| fit(&penalty, &w, x, y, lambda, clip)) else {
             break;
         };
         // Standardised residual components of the frames in use.
@@ -570,22 +658,28 @@ pub fn smooth_tips(
     }
     // A global λ may miss a sharp feature of the motion (the start of a
     // step) by more than the noise; a glitch, unlike that, disagrees with
-    // its own neighbours. Keep a flag only where the frame is also far from
-    // the cubic through its nearest two unflagged neighbours on each side
-    // and from each side's own quadratic (`local_outlier`), measured
-    // against the difference estimate where that is larger (the passes'
-    // median, taken without the frames they flagged, both frames of every
-    // step of a square-wave drive, fell to 0.6 σ there). (Where λ
-    // interpolates the motion, a drive switched faster than its frame
-    // rate, it interpolates a glitch too, and no pass flags it: a frame
-    // caught mid-jump is as far from both sides as a glitch, so judging
-    // every frame here instead would flag those.)
+    // its own neighbours. Keep a flag only where no side of the frame's run
+    // of flags continues to it (`continuing_sides`) and the frame is also
+    // far from the cubic through its nearest two neighbours on each side
+    // (`far_from_neighbours`), measured against the difference estimate
+    // where that is larger (the passes' median, taken without the frames
+    // they flagged, both frames of every step of a square-wave drive, fell
+    // to 0.6 σ there). A frame caught mid-jump (a drive switched about as
+    // fast as the frame rate) is as far from both sides as a glitch and
+    // keeps its flag here; the track method gives it back
+    // (`track::reached_between`).
     let sigma = given_sigma_mm
         .unwrap_or(robust_sigma.max(differences.sigma_mm))
         .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
-    let kept: Vec<usize> = (0..n).filter(|&k| !outlier[k]).collect();
+    let continues = continuing_sides(t, x, y, &outlier, radius * sigma);
+    // Frames that continue a side are motion, and neighbours like any.
+    let kept: Vec<usize> = (0..n).filter(|&k| !outlier[k] || continues[k]).collect();
     let judged: Vec<bool> = (0..n)
-        .map(|k| outlier[k] && local_outlier(t, x, y, &kept, k, radius * sigma).unwrap_or(true))
+        .map(|k| {
+            outlier[k]
+                && !continues[k]
+                && far_from_neighbours(t, x, y, &kept, k, radius * sigma).unwrap_or(true)
+        })
         .collect();
     // Never so many that the rest cannot be smoothed.
     if judged != outlier && judged.iter().filter(|o| !**o).count() >= 4 {
@@ -594,10 +688,15 @@ pub fn smooth_tips(
             w[k] = if outlier[k] { 0.0 } else { 1.0 };
         }
         current = None;
+        // The capped score served to find the glitches; the frames given
+        // back are motion, and the plain score chooses λ with them.
+        if clip.is_finite() {
+            (lambda, current) = best_lambda(&penalty, &w, x, y, None, f64::INFINITY);
+        }
     }
     let f = match current {
         Some(f) => f,
-        None => fit(&penalty, &w, x, y, lambda)?,
+        None => fit(&penalty, &w, x, y, lambda, f64::INFINITY)?,
     };
     let free = (f.used - f.trace).max(1.0);
     let classical = (f.rss / (2.0 * free)).sqrt();
@@ -659,10 +758,10 @@ pub(crate) mod tests {
         let unit = median_step(&t);
         let penalty = curvature_penalty(&t, unit);
         let w = vec![1.0; t.len()];
-        let everywhere = best_lambda(&penalty, &w, &x, &y, None).0;
-        let near = decimated_lambda(&t, &x, &y, unit).expect("a long track");
-        let refined = best_lambda(&penalty, &w, &x, &y, Some(near)).0;
-        let gcv = |l: f64| fit(&penalty, &w, &x, &y, l).unwrap().gcv();
+        let everywhere = best_lambda(&penalty, &w, &x, &y, None, f64::INFINITY).0;
+        let near = decimated_lambda(&t, &x, &y, unit, f64::INFINITY).expect("a long track");
+        let refined = best_lambda(&penalty, &w, &x, &y, Some(near), f64::INFINITY).0;
+        let gcv = |l: f64| fit(&penalty, &w, &x, &y, l, f64::INFINITY).unwrap().gcv();
         assert!(
             gcv(refined) <= gcv(everywhere) * 1.001,
             "λ {refined} (from the copy's {near}) against {everywhere}"
@@ -731,22 +830,37 @@ pub(crate) mod tests {
                 "rise {rise} s: σ̂ = {}",
                 s.sigma_mm
             );
+            // Frames caught during a step (5-95 % of the way: at 0.1 s
+            // those 0.1 s after each switch, at 63 %) may be flagged: no
+            // side predicts them, as none predicts a glitch, and the tip
+            // signal alone cannot tell them apart; the track method gives
+            // them back, as their tips lie on the shapes' path between
+            // their neighbours' (`track::reached_between`). No other frame.
+            let mid_jump: Vec<usize> = (0..t.len())
+                .filter(|&k| {
+                    [9.9, 19.9, 29.9].iter().any(|at| {
+                        let progress = (t[k] - at) / rise;
+                        progress > 0.05 && progress < 3.0
+                    })
+                })
+                .collect();
             let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
-            assert!(flagged.is_empty(), "rise {rise} s: flagged {flagged:?}");
-            // A real glitch among the steps is still one. (Not where the
-            // response is sharper still than here: at 0.1 s the smoother
-            // interpolates the jumps and the glitch with them, and nothing
-            // flags it; a frame caught mid-jump is as far from both sides'
-            // quadratics as a glitch, so testing every frame is no remedy.)
-            if rise < 0.3 {
-                continue;
-            }
+            assert!(
+                flagged.iter().all(|k| mid_jump.contains(k)),
+                "rise {rise} s: flagged {flagged:?}"
+            );
+            // A real glitch among the steps is one too (beside it, at 0.1 s,
+            // none or some of the frames caught mid-jump).
             let (mut xg, mut yg) = (x.clone(), y.clone());
             xg[35] += 1.5;
             yg[35] -= 1.5;
             let s = smooth_tips(&t, &xg, &yg, 20.0, None).unwrap();
             let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
-            assert_eq!(flagged, vec![35], "rise {rise} s");
+            assert!(flagged.contains(&35), "rise {rise} s: flagged {flagged:?}");
+            assert!(
+                flagged.iter().all(|k| *k == 35 || mid_jump.contains(k)),
+                "rise {rise} s: flagged {flagged:?}"
+            );
         }
     }
 
@@ -822,5 +936,39 @@ pub(crate) mod tests {
         assert_eq!(s.outlier.iter().filter(|o| **o).count(), 1);
         let given = smooth_tips(&t, &x, &y, 20.0, Some(0.07)).unwrap();
         assert_eq!(given.sigma_mm, 0.07);
+    }
+    #[test]
+    fn a_glitch_at_either_end_or_two_in_a_row_are_found() {
+        // A rise filmed at 2 frames a second, σ = 0.05 mm. Before GCV's
+        // score was capped where its first λ interpolates a noisy track,
+        // and before each side of a run of flagged frames grew a frame at
+        // a time, the first of these glitches was not flagged (nor, in the
+        // unseen-track sweep, any of the three kinds: λ = 10⁻⁶ interpolated
+        // each track, noise and glitches alone, 0.07-0.13 mm from the
+        // truth).
+        let t: Vec<f64> = (0..81).map(|k| 0.5 * k as f64).collect();
+        let jump = Point::new(2.0, -2.0);
+        for glitches in [vec![0], vec![80], vec![30, 31]] {
+            let mut seed = 23;
+            let rise = |t: f64| 1.0 - (-t / 8.0).exp();
+            let mut x: Vec<f64> = t.iter().map(|&t| 8.0 * rise(t)).collect();
+            let mut y: Vec<f64> = t.iter().map(|&t| 20.0 - 1.5 * rise(t).powi(2)).collect();
+            for k in 0..t.len() {
+                x[k] += 0.05 * noise(&mut seed);
+                y[k] += 0.05 * noise(&mut seed);
+            }
+            for &k in &glitches {
+                x[k] += jump.x;
+                y[k] += jump.y;
+            }
+            let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
+            let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
+            assert_eq!(flagged, glitches);
+            assert!(
+                (s.sigma_mm - 0.05).abs() < 0.25 * 0.05,
+                "{glitches:?}: σ̂ = {}",
+                s.sigma_mm
+            );
+        }
     }
 }

@@ -70,8 +70,12 @@
 //!
 //! Frames whose residual exceeds the outlier radius (`≈ 5.26 σ`, see
 //! [`super::smoothing`]) get weight 0 and are refitted from the model: the
-//! prior interpolates them from their neighbours. The posterior covariance
-//! of each frame's parameters is a diagonal block of `H⁻¹`, read off the
+//! prior interpolates them from their neighbours. One whose tip the shapes
+//! reach (within that radius) at an amplitude between its neighbours' is
+//! motion caught mid-step, not a glitch: it takes the amplitude nearest
+//! its tip, keeps the interpolated profile and, conservatively, the
+//! interpolated uncertainty. The posterior covariance of each frame's
+//! parameters is a diagonal block of `H⁻¹`, read off the
 //! band of the inverse; mapped through the joints' Jacobian it gives each
 //! joint's standard deviation.
 
@@ -1362,11 +1366,37 @@ pub fn fit_track(
             .collect()
     };
     let noise_free = tips.sigma_mm <= NOISE_FREE_PER_LENGTH * length;
+    // A flagged frame whose tip the shapes reach on the way between its
+    // neighbours' is caught mid-transition, not a glitch (see
+    // `reached_between`): within the outlier radius of the noise, as the
+    // smoother's own check measures it.
+    let reach_mm = smoothing::outlier_radius()
+        * tips
+            .sigma_mm
+            .max(smoothing::GLITCH_FLOOR_PER_LENGTH * length);
+    let kept: Vec<usize> = (0..n).filter(|&k| !outlier[k]).collect();
     let frames = (0..n)
         .map(|k| {
             let cov = covariance(k);
             let mut q = u[k * m..(k + 1) * m].to_vec();
-            if noise_free && !outlier[k] {
+            let mut left_out = outlier[k];
+            if left_out {
+                let at = kept.partition_point(|&j| j < k);
+                let sides = (at.checked_sub(1).map(|i| kept[i]), kept.get(at).copied());
+                let amplitude = |j: usize| u[j * m];
+                // Between the neighbours; at an end of the track, where
+                // the motion may go either way from its one side, anywhere
+                // from that side along the path.
+                let way = match sides {
+                    (Some(a), Some(b)) => Some((amplitude(a), amplitude(b))),
+                    (Some(a), None) | (None, Some(a)) => Some((amplitude(a), f64::NAN)),
+                    (None, None) => None,
+                };
+                if let Some(way) = way {
+                    left_out = !reached_between(&family, &mut q, way, z[k], reach_mm);
+                }
+            }
+            if noise_free && !left_out {
                 condition_on_tip(&family, &mut q, &DMatrix::from_row_slice(m, m, &cov), z[k]);
             }
             let joints_sd_mm = family.joint_sds(&q, &cov);
@@ -1374,7 +1404,7 @@ pub fn fit_track(
                 angles: family.angles(&q),
                 parameters: q,
                 joints_sd_mm,
-                outlier: outlier[k],
+                outlier: left_out,
             }
         })
         .collect();
@@ -1387,6 +1417,60 @@ pub fn fit_track(
         profile_terms,
         noise_free,
     })
+}
+
+/// Whether some amplitude on the `way` between two neighbours' amplitudes
+/// (rad; with only one, `(α, NaN)`: any amplitude, reached from `α`), with
+/// the profile of `q`, puts the tip within `reach_mm` of `target`; if so
+/// `q`'s amplitude becomes the nearest such one.
+///
+/// A frame the tip smoother flags may be caught half-way through a step of
+/// the drive that takes about a frame interval (a 0.1 s response filmed at
+/// 2 frames a second), or at the start of a track, mid-rise: no side of it
+/// predicts it, as none predicts a glitch, but its tip lies on the path
+/// the actuator's shapes trace from its neighbours, where a glitch, a jump
+/// in any direction, lands only by chance (at 2.8 mm within 5.26 σ = 0.26
+/// mm of the path about one time in twenty; between neighbours at rest,
+/// hardly ever). Left out, such frames were shaped by the model from their
+/// neighbours: 0.5 mm from the truth mid-step, 2 mm at a start.
+fn reached_between(
+    family: &ProfileFamily,
+    q: &mut [f64],
+    way: (f64, f64),
+    target: Point,
+    reach_mm: f64,
+) -> bool {
+    let m = q.len();
+    let (lo, hi, start) = if way.1.is_nan() {
+        (-std::f64::consts::PI, std::f64::consts::PI, way.0)
+    } else {
+        let (lo, hi) = (way.0.min(way.1), way.0.max(way.1));
+        (lo, hi, 0.5 * (lo + hi))
+    };
+    let mut trial = q.to_vec();
+    let mut jac = vec![0.0; 2 * m];
+    // Gauss-Newton on the amplitude alone, kept on the way; from its
+    // middle, or from the one neighbour (the tip is nearly linear in it).
+    trial[0] = start.clamp(lo, hi);
+    for _ in 0..20 {
+        let r = target - family.tip_and_jacobian(&trial, &mut jac);
+        let (gx, gy) = (jac[0], jac[m]);
+        let norm = gx * gx + gy * gy;
+        if norm <= 1e-300 {
+            break;
+        }
+        let next = (trial[0] + (gx * r.x + gy * r.y) / norm).clamp(lo, hi);
+        let moved = (next - trial[0]).abs();
+        trial[0] = next;
+        if moved < 1e-12 {
+            break;
+        }
+    }
+    let reached = (target - family.tip(&trial)).norm() <= reach_mm;
+    if reached {
+        q[0] = trial[0];
+    }
+    reached
 }
 
 /// The smallest change of `q`, in the metric of its posterior covariance

@@ -98,6 +98,20 @@ fn profile_flips(s: f64, t: f64) -> f64 {
     0.04 * (2.0 * PI * t / 10.0).sin() * (1.0 + 0.4 * (2.0 * PI * t / 40.0).sin() * u)
 }
 
+/// A square-wave voltage switched every 10 s (on at 9.9 s, off at 19.9 s,
+/// on at 29.9 s), the actuator responding with time constant
+/// `response_s`, its rest curvature tapering along it.
+fn voltage_steps(response_s: f64) -> Motion {
+    actuated(move |s, t| {
+        let on: f64 = [(9.9, 1.0), (19.9, -1.0), (29.9, 1.0)]
+            .iter()
+            .filter(|(at, _)| t >= *at)
+            .map(|(at, sign)| sign * (1.0 - (-(t - at) / response_s).exp()))
+            .sum();
+        -0.045 * on * (1.0 - 0.3 * s / L)
+    })
+}
+
 fn cases() -> Vec<Case> {
     let mut dropped = grid(4.0, 32.0);
     for k in [70, 51, 17] {
@@ -210,14 +224,37 @@ fn cases() -> Vec<Case> {
                 "voltage steps, 2 frames/s",
                 (0.01, 0.03),
                 grid(2.0, 39.5),
-                actuated(|s, t| {
-                    let on: f64 = [(9.9, 1.0), (19.9, -1.0), (29.9, 1.0)]
-                        .iter()
-                        .filter(|(at, _)| t >= *at)
-                        .map(|(at, sign)| sign * (1.0 - (-(t - at) / 0.02).exp()))
-                        .sum();
-                    -0.045 * on * (1.0 - 0.3 * s / L)
-                }),
+                voltage_steps(0.02),
+            )
+        },
+        // The same drive with a 0.1 s response: the frames 0.1 s after each
+        // switch are caught 63 % of the way, which no side of them predicts.
+        // They are motion, not glitches: their tips lie on the path the
+        // shapes trace between their neighbours'.
+        Case {
+            rates_observable: false,
+            ..case(
+                "voltage steps, 0.1 s response",
+                (0.01, 0.03),
+                grid(2.0, 39.5),
+                voltage_steps(0.1),
+            )
+        },
+        // Tracking glitches where the tip smoother's GCV had preferred to
+        // interpolate the whole track, noise and glitches alone: the first
+        // frame, two in a row, the last frame.
+        Case {
+            glitches: vec![
+                (0, Point::new(2.0, -2.0)),
+                (60, Point::new(-2.0, 1.5)),
+                (61, Point::new(-2.2, 1.6)),
+                (128, Point::new(1.5, 2.0)),
+            ],
+            ..case(
+                "glitches at the ends, two in a row",
+                (0.01, 0.03),
+                grid(4.0, 32.0),
+                actuated(sine),
             )
         },
         case(
@@ -422,8 +459,13 @@ fn track_method_recovers_every_case_against_independent_truth() {
             clean.outliers.is_empty(),
             format!("clean outliers {:?}", clean.outliers),
         );
-        // The uncertainty is reported for every joint and grows from the clamp.
-        let f = report.frames.last().unwrap();
+        // The uncertainty is reported for every joint and grows from the
+        // clamp (on the last frame the tip was measured on).
+        let last = (0..report.frames.len())
+            .rev()
+            .find(|k| !glitched.contains(k))
+            .unwrap();
+        let f = &report.frames[last];
         let sd = f.joints_sd_mm.as_ref().unwrap();
         check(
             sd.len() == 17 && sd[0] == [0.0, 0.0],
