@@ -1388,8 +1388,8 @@ pub fn fit_track(
                 // the motion may go either way from its one side, anywhere
                 // from that side along the path.
                 let way = match sides {
-                    (Some(a), Some(b)) => Some((amplitude(a), amplitude(b))),
-                    (Some(a), None) | (None, Some(a)) => Some((amplitude(a), f64::NAN)),
+                    (Some(a), Some(b)) => Some((amplitude(a), Some(amplitude(b)))),
+                    (Some(a), None) | (None, Some(a)) => Some((amplitude(a), None)),
                     (None, None) => None,
                 };
                 if let Some(way) = way {
@@ -1420,9 +1420,9 @@ pub fn fit_track(
 }
 
 /// Whether some amplitude on the `way` between two neighbours' amplitudes
-/// (rad; with only one, `(α, NaN)`: any amplitude, reached from `α`), with
-/// the profile of `q`, puts the tip within `reach_mm` of `target`; if so
-/// `q`'s amplitude becomes the nearest such one.
+/// (rad; with only one, `(α, None)`: any amplitude, reached from `α`),
+/// with the profile of `q`, puts the tip within `reach_mm` of `target`; if
+/// so `q`'s amplitude becomes the nearest such one.
 ///
 /// A frame the tip smoother flags may be caught half-way through a step of
 /// the drive that takes about a frame interval (a 0.1 s response filmed at
@@ -1436,16 +1436,14 @@ pub fn fit_track(
 fn reached_between(
     family: &ProfileFamily,
     q: &mut [f64],
-    way: (f64, f64),
+    way: (f64, Option<f64>),
     target: Point,
     reach_mm: f64,
 ) -> bool {
     let m = q.len();
-    let (lo, hi, start) = if way.1.is_nan() {
-        (-std::f64::consts::PI, std::f64::consts::PI, way.0)
-    } else {
-        let (lo, hi) = (way.0.min(way.1), way.0.max(way.1));
-        (lo, hi, 0.5 * (lo + hi))
+    let (lo, hi, start) = match way {
+        (from, None) => (-std::f64::consts::PI, std::f64::consts::PI, from),
+        (a, Some(b)) => (a.min(b), a.max(b), 0.5 * (a + b)),
     };
     let mut trial = q.to_vec();
     let mut jac = vec![0.0; 2 * m];
