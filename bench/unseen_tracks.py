@@ -33,8 +33,9 @@ frame, or two in a row, went unflagged (`glitch_first_frame` 0.081 mm,
 0.024): GCV preferred to interpolate the whole track, noise and
 glitches alone. Fixed (0.024, 0.025, 0.023 mm; docs/accuracy-history.md),
 with `steps_0.1s_at_2fps` (frames caught mid-step, which must stay
-motion) guarding the cure. Still poor: `three_glitches_in_a_row` (0.058
-mm: the middle one is masked).
+motion) guarding the cure; and `three_glitches_in_a_row`, whose middle
+glitch the spline had followed once its neighbours were left out (0.058
+-> 0.022 mm).
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.

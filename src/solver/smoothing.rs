@@ -43,7 +43,8 @@
 //! continues to it, each side grown a frame at a time through a run of
 //! flags (`continuing_sides`: the frames beside a step continue their own
 //! side), and the frame also disagrees with the cubic through its
-//! neighbours on both sides (`far_from_neighbours`).
+//! neighbours on both sides (`far_from_neighbours`); the frames beside a
+//! glitch are judged too, as the spline may have followed one between two.
 
 use crate::kinematics::Point;
 
@@ -671,16 +672,37 @@ pub fn smooth_tips(
     let sigma = given_sigma_mm
         .unwrap_or(robust_sigma.max(differences.sigma_mm))
         .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
-    let continues = continuing_sides(t, x, y, &outlier, radius * sigma);
-    // Frames that continue a side are motion, and neighbours like any.
-    let kept: Vec<usize> = (0..n).filter(|&k| !outlier[k] || continues[k]).collect();
-    let judged: Vec<bool> = (0..n)
-        .map(|k| {
-            outlier[k]
-                && !continues[k]
-                && far_from_neighbours(t, x, y, &kept, k, radius * sigma).unwrap_or(true)
-        })
-        .collect();
+    let judge = |flagged: &[bool]| -> Vec<bool> {
+        let continues = continuing_sides(t, x, y, flagged, radius * sigma);
+        // Frames that continue a side are motion, and neighbours like any.
+        let kept: Vec<usize> = (0..n).filter(|&k| !flagged[k] || continues[k]).collect();
+        (0..n)
+            .map(|k| {
+                flagged[k]
+                    && !continues[k]
+                    && far_from_neighbours(t, x, y, &kept, k, radius * sigma).unwrap_or(true)
+            })
+            .collect()
+    };
+    let mut judged = judge(&outlier);
+    // A glitch between glitches can be masked: the spline, its neighbours
+    // left out, follows it. The frames beside each glitch are judged too,
+    // until no more are found (of three 2 mm glitches in a row the middle
+    // one had gone unflagged, 0.058 mm against the truth).
+    // (A round per frame at most, should the set not settle.)
+    for _ in 0..n {
+        if !judged.contains(&true) {
+            break;
+        }
+        let beside: Vec<bool> = (0..n)
+            .map(|k| judged[k] || (k > 0 && judged[k - 1]) || judged.get(k + 1) == Some(&true))
+            .collect();
+        let next = judge(&beside);
+        if next == judged {
+            break;
+        }
+        judged = next;
+    }
     // Never so many that the rest cannot be smoothed.
     if judged != outlier && judged.iter().filter(|o| !**o).count() >= 4 {
         outlier = judged;
@@ -938,17 +960,18 @@ pub(crate) mod tests {
         assert_eq!(given.sigma_mm, 0.07);
     }
     #[test]
-    fn a_glitch_at_either_end_or_two_in_a_row_are_found() {
+    fn a_glitch_at_either_end_or_a_few_in_a_row_are_found() {
         // A rise filmed at 2 frames a second, σ = 0.05 mm. Before GCV's
         // score was capped where its first λ interpolates a noisy track,
         // and before each side of a run of flagged frames grew a frame at
         // a time, the first of these glitches was not flagged (nor, in the
-        // unseen-track sweep, any of the three kinds: λ = 10⁻⁶ interpolated
-        // each track, noise and glitches alone, 0.07-0.13 mm from the
-        // truth).
+        // unseen-track sweep, a glitch at either end or two in a row:
+        // λ = 10⁻⁶ interpolated each track, noise and glitches alone,
+        // 0.07-0.13 mm from the truth; of three in a row the middle one
+        // was masked until the frames beside each glitch were judged too).
         let t: Vec<f64> = (0..81).map(|k| 0.5 * k as f64).collect();
         let jump = Point::new(2.0, -2.0);
-        for glitches in [vec![0], vec![80], vec![30, 31]] {
+        for glitches in [vec![0], vec![80], vec![30, 31], vec![30, 31, 32]] {
             let mut seed = 23;
             let rise = |t: f64| 1.0 - (-t / 8.0).exp();
             let mut x: Vec<f64> = t.iter().map(|&t| 8.0 * rise(t)).collect();

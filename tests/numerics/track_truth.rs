@@ -241,17 +241,18 @@ fn cases() -> Vec<Case> {
             )
         },
         // Tracking glitches where the tip smoother's GCV had preferred to
-        // interpolate the whole track, noise and glitches alone: the first
-        // frame, two in a row, the last frame.
+        // interpolate the whole track, noise and glitches alone, or masked
+        // one between two: the first frame, three in a row, the last.
         Case {
             glitches: vec![
                 (0, Point::new(2.0, -2.0)),
                 (60, Point::new(-2.0, 1.5)),
                 (61, Point::new(-2.2, 1.6)),
+                (62, Point::new(-1.8, 1.4)),
                 (128, Point::new(1.5, 2.0)),
             ],
             ..case(
-                "glitches at the ends, two in a row",
+                "glitches at the ends, three in a row",
                 (0.01, 0.03),
                 grid(4.0, 32.0),
                 actuated(sine),
