@@ -29,9 +29,10 @@ mm), a constant non-linear profile at large deflection
 
 Found (2026-12-21, fifth session): a 2 mm glitch at the first or last
 frame, or two in a row, went unflagged (`glitch_first_frame` 0.081 mm,
-`glitch_last_frame` 0.074, `two_glitches_in_a_row` 0.133; one mid-track
-0.024): GCV preferred to interpolate the whole track, noise and
-glitches alone. Fixed (0.024, 0.025, 0.023 mm; docs/accuracy-history.md),
+`glitch_last_frame` 0.074, `two_glitches_in_a_row` 0.133, on 1,401
+frames 0.022; one mid-track 0.024): GCV preferred to interpolate the
+whole track, noise and glitches alone. Fixed (0.024, 0.025, 0.023,
+0.013 mm; docs/accuracy-history.md),
 with `steps_0.1s_at_2fps` (frames caught mid-step, which must stay
 motion) guarding the cure; and `three_glitches_in_a_row`, whose middle
 glitch the spline had followed once its neighbours were left out (0.058
@@ -158,6 +159,9 @@ def cases():
     yield case("glitch_last_frame", grid(2, 40), taper, glitches={80: g})
     yield case("two_glitches_in_a_row", grid(2, 40), taper, glitches={30: g, 31: 1.1 * g})
     yield case("three_glitches_in_a_row", grid(2, 40), taper, glitches={30: g, 31: 1.1 * g, 32: 0.9 * g})
+    yield case("two_in_a_row_1401_frames", grid(2, 700),
+               lambda s, t: 0.035 * np.sin(2 * np.pi * t / 40) * (1 - 0.3 * s / L),
+               glitches={700: g, 701: 1.1 * g})
     yield case("steps_0.1s_at_2fps", grid(2, 39.5), lambda s, t: -0.04 * switched(t, 0.1) * (1 - 0.3 * s / L))
     yield case("clean_quadratic_large", grid(2, 30),
                lambda s, t: -0.13 * rise(t, 6) * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2), sigma=0.0)

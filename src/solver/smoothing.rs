@@ -605,6 +605,8 @@ pub fn smooth_tips(
     // score is taken again with each frame's residual capped at the outlier
     // radius of the difference estimate, and so on in the passes after.
     let mut clip = f64::INFINITY;
+    // Interpolated: residuals below half the difference estimate.
+    let interpolated = |f: &Fit| f.rss < 0.5 * (f.used - f.trace) * differences.sigma_mm.powi(2);
     // The last fit, while the weights are still the ones it was made with.
     let mut current: Option<Fit> = None;
     for pass in 0..6 {
@@ -614,14 +616,13 @@ pub fn smooth_tips(
             Some(lambda)
         };
         let (mut best, mut made) = best_lambda(&penalty, &w, x, y, near, clip);
-        // Interpolated: residuals below half the difference estimate.
-        let interpolated =
-            |f: &Fit| f.rss < 0.5 * (f.used - f.trace) * differences.sigma_mm.powi(2);
         if pass == 0 && differences.like_noise && made.as_ref().is_some_and(interpolated) {
             clip = radius
                 * given_sigma_mm
                     .unwrap_or(differences.sigma_mm)
                     .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
+            // A long track's decimated copy is scored the same way.
+            let near = decimated_lambda(t, x, y, unit, clip);
             (best, made) = best_lambda(&penalty, &w, x, y, near, clip);
         }
         lambda = best;
