@@ -81,7 +81,11 @@ pub struct TipSmoothing {
     pub effective_dof: f64,
     /// The smoothed tips.
     pub smoothed: Vec<Point>,
-    /// Frames the smoother flags as outliers.
+    /// Frames the smoother flags as outliers: frames no side of the track
+    /// explains, tracking glitches and (where the drive steps about as
+    /// fast as the frame rate) frames caught mid-step, which the tip
+    /// signal cannot tell apart; the track method tells them apart with
+    /// the shapes (`track::reached_between`).
     pub outlier: Vec<bool>,
 }
 
