@@ -485,6 +485,17 @@ impl ProfileFamily {
         tip
     }
 
+    /// The Gauss-Newton step of the amplitude alone (the profile held) that
+    /// takes the tip towards `target` (`jac`: scratch of `2 m`); `None`
+    /// where the tip does not move with the amplitude.
+    fn amplitude_step(&self, q: &[f64], target: Point, jac: &mut [f64]) -> Option<f64> {
+        let m = self.parameters();
+        let r = target - self.tip_and_jacobian(q, jac);
+        let (gx, gy) = (jac[0], jac[m]);
+        let norm = gx * gx + gy * gy;
+        (norm > 1e-300).then(|| (gx * r.x + gy * r.y) / norm)
+    }
+
     /// The standard deviation of each joint's x and y (n + 1 joints) when
     /// `q` has covariance `cov` (m × m, row-major), to first order.
     fn joint_sds(&self, q: &[f64], cov: &[f64]) -> Vec<Point> {
@@ -1328,11 +1339,8 @@ pub fn fit_track(
             // more than 1e-10 rad and saved no full-track step, at three
             // walks a frame).
             let q = &mut u[k * m..(k + 1) * m];
-            let r = tips.smoothed[k] - family.tip_and_jacobian(q, &mut jac);
-            let (gx, gy) = (jac[0], jac[m]);
-            let norm = gx * gx + gy * gy;
-            if norm > 1e-300 {
-                q[0] += (gx * r.x + gy * r.y) / norm;
+            if let Some(step) = family.amplitude_step(q, tips.smoothed[k], &mut jac) {
+                q[0] += step;
             }
         }
         problem = Problem::new(&family, &times, z.to_vec(), weights);
@@ -1451,13 +1459,10 @@ fn reached_between(
     // middle, or from the one neighbour (the tip is nearly linear in it).
     trial[0] = start.clamp(lo, hi);
     for _ in 0..20 {
-        let r = target - family.tip_and_jacobian(&trial, &mut jac);
-        let (gx, gy) = (jac[0], jac[m]);
-        let norm = gx * gx + gy * gy;
-        if norm <= 1e-300 {
+        let Some(step) = family.amplitude_step(&trial, target, &mut jac) else {
             break;
-        }
-        let next = (trial[0] + (gx * r.x + gy * r.y) / norm).clamp(lo, hi);
+        };
+        let next = (trial[0] + step).clamp(lo, hi);
         let moved = (next - trial[0]).abs();
         trial[0] = next;
         if moved < 1e-12 {
