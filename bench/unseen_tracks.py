@@ -38,6 +38,17 @@ motion) guarding the cure; and `three_glitches_in_a_row`, whose middle
 glitch the spline had followed once its neighbours were left out (0.058
 -> 0.022 mm).
 
+Found (2026-12-21, sixth session): glitches on 15 % of the frames
+(`glitches_15pct`, 12 of 81, 2-3 mm) all found by the smoother's passes
+and all given back, as the noise's difference estimate, which sets the
+scale they are judged at, took them in (noise_mm 0.54): 0.195 mm, worse
+than per-frame AngleOPT (0.112). Fixed (0.024 mm, all 12 flagged). Still
+poor: glitches of 0.4-0.8 mm, 8-17 sigma (`small_glitches_0.3_0.6mm`,
+0.046 mm, none kept as outliers): the passes flag them, but a one-step
+extrapolation of either side, which must accept the frames beside a step
+of the drive, amplifies the noise 4.5-fold and does not refuse a jump
+below 1.2 mm at sigma = 0.05 mm.
+
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
 """
@@ -163,6 +174,12 @@ def cases():
                lambda s, t: 0.035 * np.sin(2 * np.pi * t / 40) * (1 - 0.3 * s / L),
                glitches={700: g, 701: 1.1 * g})
     yield case("steps_0.1s_at_2fps", grid(2, 39.5), lambda s, t: -0.04 * switched(t, 0.1) * (1 - 0.3 * s / L))
+    many = {int(k): rng.choice([-1, 1], 2) * rng.uniform(2, 3, 2)
+            for k in rng.choice(np.arange(2, 79), 12, replace=False)}
+    yield case("glitches_15pct", grid(2, 40), taper, glitches=many)
+    small = {int(k): rng.choice([-1, 1], 2) * rng.uniform(0.3, 0.6, 2)
+             for k in rng.choice(np.arange(2, 79), 6, replace=False)}
+    yield case("small_glitches_0.3_0.6mm", grid(2, 40), taper, glitches=small)
     yield case("clean_quadratic_large", grid(2, 30),
                lambda s, t: -0.13 * rise(t, 6) * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2), sigma=0.0)
 

@@ -35,7 +35,8 @@
 //! frames get weight 0 and the fit is repeated until the set is stable; a
 //! tracking glitch thus stops pulling on its neighbours, and during the
 //! robust passes `σ̂` comes from the median absolute residual, which the
-//! glitches themselves cannot inflate. GCV itself is not robust: where its
+//! glitches themselves cannot inflate (and the difference estimate is
+//! taken again without the frames flagged). GCV itself is not robust: where its
 //! first λ interpolates a track whose second differences are noise's (a
 //! glitch at either end, or two in a row, are cheaper to interpolate than
 //! to smooth past), its score is taken again with each residual capped at
@@ -405,19 +406,27 @@ fn far_from_prediction(
 /// (simulated white noise, 20 to 300 frames: 1.11-1.15; the median
 /// absolute value's is 1.35-1.39). It also says whether the values kept
 /// correlate with their neighbours as noise's do.
-fn difference_sigma(t: &[f64], x: &[f64], y: &[f64]) -> Differences {
-    // Each coordinate's scaled second differences, in frame order.
-    let scaled = |z: &[f64]| -> Vec<f64> {
+///
+/// The frames `left_out` marks (glitches found) take no part: a value
+/// touching one is not formed. (A glitch spoils three values; at 15 % of
+/// the frames glitched, 45 % of them, more than the tail discarded, and
+/// the estimate had come out at ten times the noise.)
+fn difference_sigma(t: &[f64], x: &[f64], y: &[f64], left_out: &[bool]) -> Differences {
+    let formed = |k: usize| !(left_out[k - 1] || left_out[k] || left_out[k + 1]);
+    // Each coordinate's scaled second differences, in frame order (`None`
+    // where one is not formed).
+    let scaled = |z: &[f64]| -> Vec<Option<f64>> {
         (1..t.len().saturating_sub(1))
             .map(|k| {
                 let a = (t[k + 1] - t[k]) / (t[k + 1] - t[k - 1]);
                 let b = 1.0 - a;
-                (z[k] - a * z[k - 1] - b * z[k + 1]) / (1.0 + a * a + b * b).sqrt()
+                formed(k)
+                    .then(|| (z[k] - a * z[k - 1] - b * z[k + 1]) / (1.0 + a * a + b * b).sqrt())
             })
             .collect()
     };
     let (ex, ey) = (scaled(x), scaled(y));
-    let mut e2: Vec<f64> = ex.iter().chain(&ey).map(|e| e * e).collect();
+    let mut e2: Vec<f64> = ex.iter().chain(&ey).flatten().map(|e| e * e).collect();
     if e2.is_empty() {
         return Differences {
             sigma_mm: 0.0,
@@ -435,9 +444,11 @@ fn difference_sigma(t: &[f64], x: &[f64], y: &[f64]) -> Differences {
     let (mut lagged, mut square) = (0.0, 0.0);
     for e in [&ex, &ey] {
         for w in e.windows(2) {
-            if w[0] * w[0] <= cut && w[1] * w[1] <= cut {
-                lagged += w[0] * w[1];
-                square += 0.5 * (w[0] * w[0] + w[1] * w[1]);
+            if let [Some(a), Some(b)] = *w {
+                if a * a <= cut && b * b <= cut {
+                    lagged += a * b;
+                    square += 0.5 * (a * a + b * b);
+                }
             }
         }
     }
@@ -445,6 +456,16 @@ fn difference_sigma(t: &[f64], x: &[f64], y: &[f64]) -> Differences {
         sigma_mm: (mean / truncated_variance(DIFFERENCE_KEPT)).sqrt(),
         values: e2.len(),
         like_noise: square > 0.0 && lagged < 0.0,
+    }
+}
+
+/// The difference estimate without the frames `left_out` marks; `all`
+/// (the estimate with every frame) where none is.
+fn without(t: &[f64], x: &[f64], y: &[f64], left_out: &[bool], all: Differences) -> Differences {
+    if left_out.contains(&true) {
+        difference_sigma(t, x, y, left_out)
+    } else {
+        all
     }
 }
 
@@ -600,7 +621,7 @@ pub fn smooth_tips(
     // The flags' scale never falls below half the difference estimate: a
     // smoother that interpolates a step has residuals of nothing, against
     // which every frame of the noise would be a glitch.
-    let differences = difference_sigma(t, x, y);
+    let differences = difference_sigma(t, x, y, &vec![false; n]);
     // GCV's score, a residual sum of squares, is not robust: a glitch at
     // either end of the track, or two in a row, is cheaper to interpolate
     // than to smooth past, and the first pass's λ then interpolated every
@@ -673,9 +694,14 @@ pub fn smooth_tips(
     // to 0.6 σ there). A frame caught mid-jump (a drive switched about as
     // fast as the frame rate) is as far from both sides as a glitch and
     // keeps its flag here; the track method gives it back
-    // (`track::reached_between`).
+    // (`track::reached_between`). The difference estimate is taken again
+    // without the frames the passes flagged: its discarded tail holds the
+    // values a few glitches spoil, not those of glitches on 15 % of the
+    // frames (each spoils three), which had set the scale at ten times the
+    // noise and given every flag back.
+    let beside_flags = without(t, x, y, &outlier, differences);
     let sigma = given_sigma_mm
-        .unwrap_or(robust_sigma.max(differences.sigma_mm))
+        .unwrap_or(robust_sigma.max(beside_flags.sigma_mm))
         .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
     let judge = |flagged: &[bool]| -> Vec<bool> {
         let continues = continuing_sides(t, x, y, flagged, radius * sigma);
@@ -738,7 +764,14 @@ pub fn smooth_tips(
     // GCV search on every window).
     let sigma_mm = match given_sigma_mm {
         Some(given) => given,
-        None => checked_against_differences(t, x, y, &w, global, differences),
+        None => checked_against_differences(
+            t,
+            x,
+            y,
+            &w,
+            global,
+            without(t, x, y, &outlier, differences),
+        ),
     };
     Some(TipSmoothing {
         sigma_mm: sigma_mm.max(floor),
@@ -830,13 +863,14 @@ pub(crate) mod tests {
             .collect();
         let x: Vec<f64> = t.iter().map(|t| 7.0 * (t / 3.0).sin()).collect();
         let y: Vec<f64> = t.iter().map(|t| 20.0 - (t / 3.0).sin().powi(2)).collect();
-        let smooth = difference_sigma(&t, &x, &y);
+        let none = vec![false; t.len()];
+        let smooth = difference_sigma(&t, &x, &y, &none);
         assert!(!smooth.like_noise && smooth.sigma_mm > 0.01, "{smooth:?}");
         let slow = |v: &[f64], seed: &mut u64| -> Vec<f64> {
             v.iter().map(|v| 0.02 * v + 0.05 * noise(seed)).collect()
         };
         let (xn, yn) = (slow(&x, &mut seed), slow(&y, &mut seed));
-        let noisy = difference_sigma(&t, &xn, &yn);
+        let noisy = difference_sigma(&t, &xn, &yn, &none);
         assert!(noisy.like_noise, "{noisy:?}");
         assert!((noisy.sigma_mm - 0.05).abs() < 0.01, "{noisy:?}");
     }
@@ -964,6 +998,19 @@ pub(crate) mod tests {
         let given = smooth_tips(&t, &x, &y, 20.0, Some(0.07)).unwrap();
         assert_eq!(given.sigma_mm, 0.07);
     }
+    /// A rise filmed at 2 frames a second for 40 s (81 frames), with
+    /// σ = 0.05 mm of noise drawn from `seed`: times, x, y.
+    fn noisy_rise(mut seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let t: Vec<f64> = (0..81).map(|k| 0.5 * k as f64).collect();
+        let rise = |t: f64| 1.0 - (-t / 8.0).exp();
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        for &t in &t {
+            x.push(8.0 * rise(t) + 0.05 * noise(&mut seed));
+            y.push(20.0 - 1.5 * rise(t).powi(2) + 0.05 * noise(&mut seed));
+        }
+        (t, x, y)
+    }
+
     #[test]
     fn a_glitch_at_either_end_or_a_few_in_a_row_are_found() {
         // A rise filmed at 2 frames a second, σ = 0.05 mm. Before GCV's
@@ -974,17 +1021,9 @@ pub(crate) mod tests {
         // λ = 10⁻⁶ interpolated each track, noise and glitches alone,
         // 0.07-0.13 mm from the truth; of three in a row the middle one
         // was masked until the frames beside each glitch were judged too).
-        let t: Vec<f64> = (0..81).map(|k| 0.5 * k as f64).collect();
         let jump = Point::new(2.0, -2.0);
         for glitches in [vec![0], vec![80], vec![30, 31], vec![30, 31, 32]] {
-            let mut seed = 23;
-            let rise = |t: f64| 1.0 - (-t / 8.0).exp();
-            let mut x: Vec<f64> = t.iter().map(|&t| 8.0 * rise(t)).collect();
-            let mut y: Vec<f64> = t.iter().map(|&t| 20.0 - 1.5 * rise(t).powi(2)).collect();
-            for k in 0..t.len() {
-                x[k] += 0.05 * noise(&mut seed);
-                y[k] += 0.05 * noise(&mut seed);
-            }
+            let (t, mut x, mut y) = noisy_rise(23);
             for &k in &glitches {
                 x[k] += jump.x;
                 y[k] += jump.y;
@@ -998,5 +1037,33 @@ pub(crate) mod tests {
                 s.sigma_mm
             );
         }
+    }
+
+    #[test]
+    fn glitches_on_a_sixth_of_the_frames_are_all_found() {
+        // 13 of 81 frames jump by 2-3 mm, σ = 0.05 mm. Each glitch spoils
+        // three second differences, half of them here: the difference
+        // estimate, taken with the glitches, came out far above the noise,
+        // and the judgement at that scale (a flag stands beyond 5.26 of it
+        // from the cubic across) gave back every glitch the passes had
+        // found; nothing was flagged, and the track method followed them
+        // (`glitches_15pct` in bench/unseen_tracks.py: 0.195 mm against
+        // the truth, noise_mm 0.54; 0.024 mm once found).
+        let glitches = [3, 7, 9, 16, 25, 31, 43, 44, 52, 62, 65, 70, 78];
+        let (t, mut x, mut y) = noisy_rise(29);
+        for (i, &k) in glitches.iter().enumerate() {
+            let size = 2.0 + 0.08 * i as f64;
+            let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+            x[k] += sign * size;
+            y[k] -= sign * 0.7 * size;
+        }
+        let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
+        let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
+        assert_eq!(flagged, glitches);
+        assert!(
+            (s.sigma_mm - 0.05).abs() < 0.25 * 0.05,
+            "σ̂ = {}",
+            s.sigma_mm
+        );
     }
 }

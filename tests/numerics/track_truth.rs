@@ -258,6 +258,27 @@ fn cases() -> Vec<Case> {
                 actuated(sine),
             )
         },
+        // Tracking glitches on 12 of 81 frames: with the glitches, the
+        // difference estimate of the noise had come out at ten times σ,
+        // and the flags the smoother's passes had found were all given
+        // back at that scale.
+        Case {
+            glitches: [4, 9, 11, 20, 27, 33, 41, 42, 50, 58, 66, 73]
+                .iter()
+                .enumerate()
+                .map(|(i, &k)| {
+                    let size = 2.0 + 0.08 * i as f64;
+                    let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+                    (k, Point::new(sign * size, -sign * 0.8 * size))
+                })
+                .collect(),
+            ..case(
+                "glitches on 15 % of frames",
+                (0.01, 0.03),
+                grid(2.0, 40.0),
+                actuated(|s, t| -0.045 * rise(t, 8.0) * (1.0 - 0.5 * s / L)),
+            )
+        },
         case(
             "30 fps, 600 frames",
             (0.01, 0.03),
