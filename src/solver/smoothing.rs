@@ -70,6 +70,13 @@ pub const NOISE_FLOOR_PER_LENGTH: f64 = 1e-7;
 /// the micrometre misfits of a smoothing spline at a sharp start.
 pub const GLITCH_FLOOR_PER_LENGTH: f64 = 1e-4;
 
+/// The noise level (mm) a glitch is measured against on an actuator of
+/// `length_mm`: `sigma_mm` (given or estimated), never below the glitch
+/// floor ([`GLITCH_FLOOR_PER_LENGTH`]).
+pub fn glitch_sigma(sigma_mm: f64, length_mm: f64) -> f64 {
+    sigma_mm.max(GLITCH_FLOOR_PER_LENGTH * length_mm)
+}
+
 /// The robust smoothing of a tip track.
 #[derive(Debug, Clone)]
 pub struct TipSmoothing {
@@ -642,10 +649,7 @@ pub fn smooth_tips(
         };
         let (mut best, mut made) = best_lambda(&penalty, &w, x, y, near, clip);
         if pass == 0 && differences.like_noise && made.as_ref().is_some_and(interpolated) {
-            clip = radius
-                * given_sigma_mm
-                    .unwrap_or(differences.sigma_mm)
-                    .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
+            clip = radius * glitch_sigma(given_sigma_mm.unwrap_or(differences.sigma_mm), length_mm);
             // A long track's decimated copy is scored the same way.
             let near = decimated_lambda(t, x, y, unit, clip);
             (best, made) = best_lambda(&penalty, &w, x, y, near, clip);
@@ -667,9 +671,10 @@ pub fn smooth_tips(
             })
             .collect();
         robust_sigma = (1.4826 * median(components)).max(floor);
-        let sigma = given_sigma_mm
-            .unwrap_or(robust_sigma.max(0.5 * differences.sigma_mm))
-            .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
+        let sigma = glitch_sigma(
+            given_sigma_mm.unwrap_or(robust_sigma.max(0.5 * differences.sigma_mm)),
+            length_mm,
+        );
         let flags: Vec<bool> = (0..n)
             .map(|k| standardised(k).norm() > radius * sigma)
             .collect();
@@ -700,9 +705,10 @@ pub fn smooth_tips(
     // frames (each spoils three), which had set the scale at ten times the
     // noise and given every flag back.
     let beside_flags = without(t, x, y, &outlier, differences);
-    let sigma = given_sigma_mm
-        .unwrap_or(robust_sigma.max(beside_flags.sigma_mm))
-        .max(GLITCH_FLOOR_PER_LENGTH * length_mm);
+    let sigma = glitch_sigma(
+        given_sigma_mm.unwrap_or(robust_sigma.max(beside_flags.sigma_mm)),
+        length_mm,
+    );
     let judge = |flagged: &[bool]| -> Vec<bool> {
         let continues = continuing_sides(t, x, y, flagged, radius * sigma);
         // Frames that continue a side are motion, and neighbours like any.

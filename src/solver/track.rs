@@ -1378,10 +1378,7 @@ pub fn fit_track(
     // neighbours' is caught mid-transition, not a glitch (see
     // `reached_between`): within the outlier radius of the noise, as the
     // smoother's own check measures it.
-    let reach_mm = smoothing::outlier_radius()
-        * tips
-            .sigma_mm
-            .max(smoothing::GLITCH_FLOOR_PER_LENGTH * length);
+    let reach_mm = smoothing::outlier_radius() * smoothing::glitch_sigma(tips.sigma_mm, length);
     let kept: Vec<usize> = (0..n).filter(|&k| !outlier[k]).collect();
     let frames = (0..n)
         .map(|k| {
