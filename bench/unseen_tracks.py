@@ -47,7 +47,13 @@ poor: glitches of 0.4-0.8 mm, 8-17 sigma (`small_glitches_0.3_0.6mm`,
 0.046 mm, none kept as outliers): the passes flag them, but a one-step
 extrapolation of either side, which must accept the frames beside a step
 of the drive, amplifies the noise 4.5-fold and does not refuse a jump
-below 1.2 mm at sigma = 0.05 mm.
+below 1.2 mm at sigma = 0.05 mm. Noise that is not one sigma for the
+whole track: a burst of 0.3 mm noise over 5 s (motion blur, say) in a
+0.05 mm track (`noise_burst_0.3_for_5s`, 0.03-0.11 mm over noise draws;
+bursts of 0.1-0.15 mm 0.013-0.035): the method weighs every frame by
+one sigma, and the burst's frames are neither noise at that sigma nor
+glitches. Noise growing from 0.02 to 0.1 mm along a track was fine
+(0.022 mm).
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
@@ -85,11 +91,15 @@ def joints(kappa, t):
 
 
 def case(name, times, kappa, sigma=0.05, glitches=None, seed=1):
+    """`sigma`: the tip noise (mm), or a function of the times giving it
+    frame by frame."""
     rng = np.random.default_rng(seed)
     times = np.asarray(times, dtype=float)
     truth = np.array([joints(kappa, t) for t in times])
     tips = truth[:, -1, :].copy()
-    if sigma > 0:
+    if callable(sigma):
+        tips += rng.normal(0.0, 1.0, tips.shape) * sigma(times)[:, None]
+    elif sigma > 0:
         tips += rng.normal(0.0, sigma, tips.shape)
     for k, jump in (glitches or {}).items():
         tips[k] += jump
@@ -180,6 +190,8 @@ def cases():
     small = {int(k): rng.choice([-1, 1], 2) * rng.uniform(0.3, 0.6, 2)
              for k in rng.choice(np.arange(2, 79), 6, replace=False)}
     yield case("small_glitches_0.3_0.6mm", grid(2, 40), taper, glitches=small)
+    yield case("noise_burst_0.3_for_5s", grid(2, 40), taper,
+               sigma=lambda t: np.where((t >= 15) & (t < 20), 0.3, 0.05))
     yield case("clean_quadratic_large", grid(2, 30),
                lambda s, t: -0.13 * rise(t, 6) * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2), sigma=0.0)
 
