@@ -704,7 +704,7 @@ pub fn smooth_tips(
     // values a few glitches spoil, not those of glitches on 15 % of the
     // frames (each spoils three), which had set the scale at ten times the
     // noise and given every flag back.
-    let beside_flags = without(t, x, y, &outlier, differences);
+    let mut beside_flags = without(t, x, y, &outlier, differences);
     let sigma = glitch_sigma(
         given_sigma_mm.unwrap_or(robust_sigma.max(beside_flags.sigma_mm)),
         length_mm,
@@ -746,6 +746,7 @@ pub fn smooth_tips(
         for k in 0..n {
             w[k] = if outlier[k] { 0.0 } else { 1.0 };
         }
+        beside_flags = without(t, x, y, &outlier, differences);
         current = None;
         // The capped score served to find the glitches; the frames given
         // back are motion, and the plain score chooses λ with them.
@@ -770,14 +771,7 @@ pub fn smooth_tips(
     // GCV search on every window).
     let sigma_mm = match given_sigma_mm {
         Some(given) => given,
-        None => checked_against_differences(
-            t,
-            x,
-            y,
-            &w,
-            global,
-            without(t, x, y, &outlier, differences),
-        ),
+        None => checked_against_differences(t, x, y, &w, global, beside_flags),
     };
     Some(TipSmoothing {
         sigma_mm: sigma_mm.max(floor),
@@ -1004,6 +998,7 @@ pub(crate) mod tests {
         let given = smooth_tips(&t, &x, &y, 20.0, Some(0.07)).unwrap();
         assert_eq!(given.sigma_mm, 0.07);
     }
+
     /// A rise filmed at 2 frames a second for 40 s (81 frames), with
     /// σ = 0.05 mm of noise drawn from `seed`: times, x, y.
     fn noisy_rise(mut seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {

@@ -258,10 +258,10 @@ fn cases() -> Vec<Case> {
                 actuated(sine),
             )
         },
-        // Tracking glitches on 12 of 81 frames: with the glitches, the
-        // difference estimate of the noise had come out at ten times σ,
-        // and the flags the smoother's passes had found were all given
-        // back at that scale.
+        // Tracking glitches on 12 of 81 frames: taken with the glitches,
+        // the difference estimate of the noise had set the scale the
+        // smoother's flags are judged at far above σ, and every glitch its
+        // passes had found was given back (0.599 mm, noise_mm 0.119).
         Case {
             glitches: [4, 9, 11, 20, 27, 33, 41, 42, 50, 58, 66, 73]
                 .iter()
