@@ -42,7 +42,10 @@ Found (2026-12-21, sixth session): glitches on 15 % of the frames
 (`glitches_15pct`, 12 of 81, 2-3 mm) all found by the smoother's passes
 and all given back, as the noise's difference estimate, which sets the
 scale they are judged at, took them in (noise_mm 0.54): 0.195 mm, worse
-than per-frame AngleOPT (0.112). Fixed (0.024 mm, all 12 flagged). Still
+than per-frame AngleOPT (0.112). Fixed (0.024 mm, all 12 flagged; with
+the passes' own scale taken the same way, 2-3 mm glitches on 25-30 % of
+the frames too: 0.16-0.25 -> 0.019-0.027 mm; at 40 % the method breaks
+down, 0.21-0.32 mm, nothing found). Still
 poor: glitches of 0.4-0.8 mm, 8-17 sigma (`small_glitches_0.3_0.6mm`,
 0.046 mm, none kept as outliers): the passes flag them, but a one-step
 extrapolation of either side, which must accept the frames beside a step

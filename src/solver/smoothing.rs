@@ -625,9 +625,10 @@ pub fn smooth_tips(
     let mut outlier = vec![false; n];
     let mut lambda = 1.0;
     let mut robust_sigma = floor;
-    // The flags' scale never falls below half the difference estimate: a
-    // smoother that interpolates a step has residuals of nothing, against
-    // which every frame of the noise would be a glitch.
+    // The flags' scale never falls below half the difference estimate
+    // (taken, after the first pass, without the frames the pass before
+    // flagged): a smoother that interpolates a step has residuals of
+    // nothing, against which every frame of the noise would be a glitch.
     let differences = difference_sigma(t, x, y, &vec![false; n]);
     // GCV's score, a residual sum of squares, is not robust: a glitch at
     // either end of the track, or two in a row, is cheaper to interpolate
@@ -671,8 +672,9 @@ pub fn smooth_tips(
             })
             .collect();
         robust_sigma = (1.4826 * median(components)).max(floor);
+        let beside = without(t, x, y, &outlier, differences);
         let sigma = glitch_sigma(
-            given_sigma_mm.unwrap_or(robust_sigma.max(0.5 * differences.sigma_mm)),
+            given_sigma_mm.unwrap_or(robust_sigma.max(0.5 * beside.sigma_mm)),
             length_mm,
         );
         let flags: Vec<bool> = (0..n)
@@ -1040,6 +1042,33 @@ pub(crate) mod tests {
         }
     }
 
+    /// `glitches`' frames of [`noisy_rise`] jumped by 2-3 mm, alternately
+    /// towards +x and −x (and the other way in y).
+    fn glitched_rise(seed: u64, glitches: &[usize]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let (t, mut x, mut y) = noisy_rise(seed);
+        for (i, &k) in glitches.iter().enumerate() {
+            let size = 2.0 + (i % 13) as f64 * 0.08;
+            let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+            x[k] += sign * size;
+            y[k] -= sign * 0.7 * size;
+        }
+        (t, x, y)
+    }
+
+    /// Checks that the smoother flags exactly `glitches` on
+    /// [`glitched_rise`] and finds its noise.
+    fn all_found(seed: u64, glitches: &[usize]) {
+        let (t, x, y) = glitched_rise(seed, glitches);
+        let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
+        let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
+        assert_eq!(flagged, glitches);
+        assert!(
+            (s.sigma_mm - 0.05).abs() < 0.25 * 0.05,
+            "σ̂ = {}",
+            s.sigma_mm
+        );
+    }
+
     #[test]
     fn glitches_on_a_sixth_of_the_frames_are_all_found() {
         // 13 of 81 frames jump by 2-3 mm, σ = 0.05 mm. Each glitch spoils
@@ -1051,20 +1080,26 @@ pub(crate) mod tests {
         // (`glitches_15pct` in bench/unseen_tracks.py: 0.195 mm against
         // the truth, noise_mm 0.54; 0.024 mm once found).
         let glitches = [3, 7, 9, 16, 25, 31, 43, 44, 52, 62, 65, 70, 78];
-        let (t, mut x, mut y) = noisy_rise(29);
-        for (i, &k) in glitches.iter().enumerate() {
-            let size = 2.0 + 0.08 * i as f64;
-            let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
-            x[k] += sign * size;
-            y[k] -= sign * 0.7 * size;
-        }
-        let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
-        let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
-        assert_eq!(flagged, glitches);
-        assert!(
-            (s.sigma_mm - 0.05).abs() < 0.25 * 0.05,
-            "σ̂ = {}",
-            s.sigma_mm
-        );
+        all_found(29, &glitches);
+    }
+
+    #[test]
+    fn glitches_on_three_frames_in_ten_are_all_found() {
+        // 24 of 81 frames glitched: the passes' flags had been measured
+        // against half the difference estimate taken with the glitches
+        // (each spoils three of its values, 90 % here), which let most of
+        // them through; the passes now take it without the frames the pass
+        // before flagged. (Measured on a noisy taper in the unseen-track
+        // sweep's way: at 25 % and 30 % 0.16-0.25 mm before, nothing or
+        // not all found; 0.019-0.027 mm after, all found; at 40 % still
+        // nothing, 0.21-0.32 mm.)
+        // (Drawn at random, in runs and gaps; glitches every third frame
+        // would spoil every second difference, where this estimate has
+        // nothing left to stand on.)
+        let glitches = [
+            3, 6, 9, 10, 11, 13, 27, 29, 30, 32, 36, 37, 38, 41, 44, 46, 47, 54, 56, 62, 66, 69,
+            72, 73,
+        ];
+        all_found(31, &glitches);
     }
 }
