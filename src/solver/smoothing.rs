@@ -1087,15 +1087,14 @@ pub(crate) mod tests {
     fn glitches_on_three_frames_in_ten_are_all_found() {
         // 24 of 81 frames glitched: the passes' flags had been measured
         // against half the difference estimate taken with the glitches
-        // (each spoils three of its values, 90 % here), which let most of
-        // them through; the passes now take it without the frames the pass
-        // before flagged. (Measured on a noisy taper in the unseen-track
-        // sweep's way: at 25 % and 30 % 0.16-0.25 mm before, nothing or
-        // not all found; 0.019-0.027 mm after, all found; at 40 % still
-        // nothing, 0.21-0.32 mm.)
-        // (Drawn at random, in runs and gaps; glitches every third frame
-        // would spoil every second difference, where this estimate has
-        // nothing left to stand on.)
+        // (they spoil 67 % of its values here), and none was flagged; the
+        // passes now take it without the frames the pass before flagged.
+        // (Measured on a noisy taper in the unseen-track sweep's way: at
+        // 25 % and 30 % 0.16-0.25 mm before, nothing or not all found;
+        // 0.019-0.027 mm after, all found; at 40 % still nothing, 0.21-0.32
+        // mm.) The frames are drawn at random, in runs and gaps: glitches
+        // every third frame would spoil every second difference, where
+        // this estimate has nothing left to stand on.
         let glitches = [
             3, 6, 9, 10, 11, 13, 27, 29, 30, 32, 36, 37, 38, 41, 44, 46, 47, 54, 56, 62, 66, 69,
             72, 73,
