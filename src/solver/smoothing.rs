@@ -630,6 +630,9 @@ pub fn smooth_tips(
     // flagged): a smoother that interpolates a step has residuals of
     // nothing, against which every frame of the noise would be a glitch.
     let differences = difference_sigma(t, x, y, &vec![false; n]);
+    // The same estimate without the frames `outlier` marks, formed again
+    // whenever they change.
+    let mut unflagged = differences;
     // GCV's score, a residual sum of squares, is not robust: a glitch at
     // either end of the track, or two in a row, is cheaper to interpolate
     // than to smooth past, and the first pass's λ then interpolated every
@@ -672,9 +675,8 @@ pub fn smooth_tips(
             })
             .collect();
         robust_sigma = (1.4826 * median(components)).max(floor);
-        let beside = without(t, x, y, &outlier, differences);
         let sigma = glitch_sigma(
-            given_sigma_mm.unwrap_or(robust_sigma.max(0.5 * beside.sigma_mm)),
+            given_sigma_mm.unwrap_or(robust_sigma.max(0.5 * unflagged.sigma_mm)),
             length_mm,
         );
         let flags: Vec<bool> = (0..n)
@@ -686,6 +688,7 @@ pub fn smooth_tips(
             break;
         }
         outlier = flags;
+        unflagged = without(t, x, y, &outlier, differences);
         for k in 0..n {
             w[k] = if outlier[k] { 0.0 } else { 1.0 };
         }
@@ -706,9 +709,8 @@ pub fn smooth_tips(
     // values a few glitches spoil, not those of glitches on 15 % of the
     // frames (each spoils three), which had set the scale at ten times the
     // noise and given every flag back.
-    let mut beside_flags = without(t, x, y, &outlier, differences);
     let sigma = glitch_sigma(
-        given_sigma_mm.unwrap_or(robust_sigma.max(beside_flags.sigma_mm)),
+        given_sigma_mm.unwrap_or(robust_sigma.max(unflagged.sigma_mm)),
         length_mm,
     );
     let judge = |flagged: &[bool]| -> Vec<bool> {
@@ -748,7 +750,7 @@ pub fn smooth_tips(
         for k in 0..n {
             w[k] = if outlier[k] { 0.0 } else { 1.0 };
         }
-        beside_flags = without(t, x, y, &outlier, differences);
+        unflagged = without(t, x, y, &outlier, differences);
         current = None;
         // The capped score served to find the glitches; the frames given
         // back are motion, and the plain score chooses λ with them.
@@ -773,7 +775,7 @@ pub fn smooth_tips(
     // GCV search on every window).
     let sigma_mm = match given_sigma_mm {
         Some(given) => given,
-        None => checked_against_differences(t, x, y, &w, global, beside_flags),
+        None => checked_against_differences(t, x, y, &w, global, unflagged),
     };
     Some(TipSmoothing {
         sigma_mm: sigma_mm.max(floor),
