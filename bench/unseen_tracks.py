@@ -58,6 +58,19 @@ one sigma, and the burst's frames are neither noise at that sigma nor
 glitches. Noise growing from 0.02 to 0.1 mm along a track was fine
 (0.022 mm).
 
+Found (2026-12-22): tips rounded to whole pixels, and nothing else, read
+as noise-free (noise_mm 2e-6) where the tip rests or moves slowly, as the
+rounded tip then holds still for frames on end; every pixel step became
+an outlier (`pixels_0.2mm` 0.169 mm, 26 outliers; `pixels_0.5mm` 0.266;
+`pixels_0.2mm_glitches` 0.098, 20 outliers for 2 glitches). Fixed: the
+noise is never below the grid's rounding, step / sqrt(12) (0.041, 0.094,
+0.042 mm with the two glitches alone flagged; docs/accuracy-history.md).
+Still poor, and beyond what the tips alone can tell: noise correlated
+from frame to frame (`correlated_noise_rho0.8` 0.047 mm, `rho0.95`
+0.058, noise_mm 0.018 and 0.008: slow noise is motion to any smoother);
+noise of 0.08 mm in x and 0.02 in y (`anisotropic_x0.08_y0.02`, 0.036
+mm: one sigma for both coordinates).
+
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
 """
@@ -93,19 +106,28 @@ def joints(kappa, t):
     return np.stack([x[at], y[at]], axis=1)
 
 
-def case(name, times, kappa, sigma=0.05, glitches=None, seed=1):
-    """`sigma`: the tip noise (mm), or a function of the times giving it
-    frame by frame."""
+def case(name, times, kappa, sigma=0.05, glitches=None, seed=1, rho=0.0, pixel_mm=None):
+    """`sigma`: the tip noise (mm), a pair (x, y), or a function of the
+    times giving it frame by frame; `rho`: the noise's correlation from one
+    frame to the next (AR(1)); `pixel_mm`: the tips then rounded to whole
+    pixels of that size about an origin off the clamp, as a tracker that
+    reports pixels writes them."""
     rng = np.random.default_rng(seed)
     times = np.asarray(times, dtype=float)
     truth = np.array([joints(kappa, t) for t in times])
     tips = truth[:, -1, :].copy()
+    white = rng.normal(0.0, 1.0, tips.shape)
+    for k in range(1, len(white)):
+        white[k] = rho * white[k - 1] + math.sqrt(1.0 - rho * rho) * white[k]
     if callable(sigma):
-        tips += rng.normal(0.0, 1.0, tips.shape) * sigma(times)[:, None]
-    elif sigma > 0:
-        tips += rng.normal(0.0, sigma, tips.shape)
+        tips += white * sigma(times)[:, None]
+    else:
+        tips += white * np.broadcast_to(np.asarray(sigma, dtype=float), (2,))
     for k, jump in (glitches or {}).items():
         tips[k] += jump
+    if pixel_mm:
+        origin = np.array([-3.137, 0.071])
+        tips = np.round((tips - origin) / pixel_mm) * pixel_mm + origin
     return dict(name=name, times=times, truth=truth, tips=tips, glitches=sorted(glitches or {}))
 
 
@@ -195,6 +217,15 @@ def cases():
     yield case("small_glitches_0.3_0.6mm", grid(2, 40), taper, glitches=small)
     yield case("noise_burst_0.3_for_5s", grid(2, 40), taper,
                sigma=lambda t: np.where((t >= 15) & (t < 20), 0.3, 0.05))
+    yield case("pixels_0.2mm", grid(2, 40), taper, sigma=0.0, pixel_mm=0.2)
+    yield case("pixels_0.5mm", grid(2, 40), taper, sigma=0.0, pixel_mm=0.5)
+    yield case("pixels_0.2mm_glitches", grid(2, 40), taper, sigma=0.0, pixel_mm=0.2,
+               glitches={20: np.array([2.0, -2.0]), 50: np.array([-2.4, 2.2])})
+    yield case("pixels_0.2mm_noise_0.02_30fps", grid(30, 40),
+               lambda s, t: 0.04 * np.sin(2 * np.pi * t / 20) * (1 - 0.3 * s / L), sigma=0.02, pixel_mm=0.2)
+    yield case("correlated_noise_rho0.8", grid(2, 40), taper, rho=0.8)
+    yield case("correlated_noise_rho0.95", grid(2, 40), taper, rho=0.95)
+    yield case("anisotropic_x0.08_y0.02", grid(2, 40), taper, sigma=(0.08, 0.02))
     yield case("clean_quadratic_large", grid(2, 30),
                lambda s, t: -0.13 * rise(t, 6) * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2), sigma=0.0)
 

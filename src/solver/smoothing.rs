@@ -28,6 +28,11 @@
 //! the motion (interpolated a step, noise and all, or smoothed through a
 //! train of them) the two disagree, and the smoother's estimates on short
 //! windows, each with its own λ, decide (`checked_against_differences`).
+//! Neither estimate sees the error of tips rounded to a grid (a tracker
+//! that reports whole pixels) where the tip rests or moves slowly: the
+//! rounded tip then holds still for frames on end. So where each
+//! coordinate's values lie on one grid of step `q`, the estimate is never
+//! below the rounding's own `q / √12` ([`rounding_sigma`]).
 //! A frame is an **outlier** when its standardised residual
 //! `‖r_k‖ / √(1 − H_kk)` exceeds `T σ̂` with `T = √(−2 ln p)`: the radius a
 //! 2-D Gaussian error exceeds with probability `p = 10⁻⁶` (T ≈ 5.26), so a
@@ -76,6 +81,74 @@ pub const GLITCH_FLOOR_PER_LENGTH: f64 = 1e-4;
 pub fn glitch_sigma(sigma_mm: f64, length_mm: f64) -> f64 {
     sigma_mm.max(GLITCH_FLOOR_PER_LENGTH * length_mm)
 }
+
+/// The noise a track's own resolution implies (mm per coordinate): where
+/// each coordinate's values all lie on one grid (a tracker that reports
+/// whole pixels, or few decimals), rounding to a grid of step `q` adds an
+/// error of standard deviation `q / √12` (uniform over a cell) that no
+/// estimate from the track itself sees where the tip rests: there the
+/// rounded tip holds still, its differences are nothing, and on a slow
+/// track the differences and the smoother took 0.2 mm pixels (0.058 mm of
+/// rounding) for a noise-free track (σ̂ 2·10⁻⁶ mm; each pixel step then
+/// an outlier, 29 of 81 frames, 0.067 mm against the truth, 0.027 with
+/// the rounding's σ given). The two coordinates' rounding variances are
+/// averaged (σ is per coordinate); a coordinate with too few distinct
+/// values to show a grid of its own (a tip that hardly moves across) is
+/// taken on the other's step where its values fit it, and one on no grid
+/// counts nothing.
+pub fn rounding_sigma(x: &[f64], y: &[f64]) -> f64 {
+    let (qx, qy) = (grid_step(x), grid_step(y));
+    let qx = qx.or_else(|| qy.filter(|&q| on_grid(&distinct(x), q)));
+    let qy = qy.or_else(|| qx.filter(|&q| on_grid(&distinct(y), q)));
+    let variance = |q: Option<f64>| q.map_or(0.0, |q| q * q / 12.0);
+    (0.5 * (variance(qx) + variance(qy))).sqrt()
+}
+
+/// The finite values of `z` in increasing order, values closer than 10⁻⁹
+/// of their scale taken as one (a grid point printed or computed twice).
+fn distinct(z: &[f64]) -> Vec<f64> {
+    let mut v: Vec<f64> = z.iter().copied().filter(|a| a.is_finite()).collect();
+    v.sort_unstable_by(f64::total_cmp);
+    let same = 1e-9 * v.iter().fold(1.0_f64, |a, b| a.max(b.abs()));
+    v.dedup_by(|b, a| *b - *a <= same);
+    v
+}
+
+/// Whether every one of the increasing values `v` is a whole number of
+/// steps `q` (to a hundredth of one) from the smallest.
+fn on_grid(v: &[f64], q: f64) -> bool {
+    v.iter().all(|a| {
+        let cells = (a - v[0]) / q;
+        (cells - cells.round()).abs() <= 0.01
+    })
+}
+
+/// The step of the grid every value of `z` lies on, if there is one: the
+/// largest of the smallest gap between distinct values and its parts
+/// (halves, thirds, .. eighths: a tip that moves several cells a frame
+/// need not visit neighbouring ones) that every value fits
+/// ([`on_grid`]). Needs [`GRID_VALUES`] distinct values: each value
+/// beyond the two whose gap sets the step fits a given step by chance
+/// with odds 1 in 50, so values at full precision (noisy, or a
+/// noise-free track's few distinct levels, a drive switched between
+/// rests) pass one of the eight steps with odds below 10⁻⁹.
+fn grid_step(z: &[f64]) -> Option<f64> {
+    let v = distinct(z);
+    if v.len() < GRID_VALUES {
+        return None;
+    }
+    let gap = v
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .fold(f64::INFINITY, f64::min);
+    (1..=8)
+        .map(|parts| gap / parts as f64)
+        .find(|&q| on_grid(&v, q))
+}
+
+/// Distinct values a coordinate needs before [`grid_step`] calls them a
+/// grid.
+const GRID_VALUES: usize = 8;
 
 /// The robust smoothing of a tip track.
 #[derive(Debug, Clone)]
@@ -617,7 +690,9 @@ pub fn smooth_tips(
     given_sigma_mm: Option<f64>,
 ) -> Option<TipSmoothing> {
     let n = t.len();
-    let floor = NOISE_FLOOR_PER_LENGTH * length_mm;
+    // An estimate is never below the noise floor, nor below what rounding
+    // the tips to their own grid adds; a given σ stands.
+    let floor = (NOISE_FLOOR_PER_LENGTH * length_mm).max(rounding_sigma(x, y));
     let unit = median_step(t);
     let penalty = curvature_penalty(t, unit);
     let radius = outlier_radius();
@@ -774,11 +849,11 @@ pub fn smooth_tips(
     // A given σ stands; only an estimate is checked (the check may run a
     // GCV search on every window).
     let sigma_mm = match given_sigma_mm {
-        Some(given) => given,
-        None => checked_against_differences(t, x, y, &w, global, unflagged),
+        Some(given) => given.max(NOISE_FLOOR_PER_LENGTH * length_mm),
+        None => checked_against_differences(t, x, y, &w, global, unflagged).max(floor),
     };
     Some(TipSmoothing {
-        sigma_mm: sigma_mm.max(floor),
+        sigma_mm,
         lambda,
         effective_dof: f.trace,
         smoothed: (0..n).map(|k| Point::new(f.fx[k], f.fy[k])).collect(),
@@ -1102,5 +1177,63 @@ pub(crate) mod tests {
             72, 73,
         ];
         all_found(31, &glitches);
+    }
+
+    #[test]
+    fn a_trackers_pixel_grid_is_found_and_full_precision_values_lie_on_none() {
+        // Whole pixels of 0.2 mm about an origin off the clamp, as a
+        // tracker scaled to mm writes them: a slow coordinate visits
+        // neighbouring pixels, a fast one (5 pixels a frame and more)
+        // never does.
+        let pixel = |k: f64| -3.137 + 0.2 * k;
+        let slow: Vec<f64> = (0..81).map(|k| pixel((k as f64 / 3.0).floor())).collect();
+        let fast: Vec<f64> = (0..81).map(|k| pixel((5 * k + k * k % 7) as f64)).collect();
+        for z in [&slow, &fast] {
+            let q = grid_step(z).expect("a grid");
+            assert!((q - 0.2).abs() < 1e-9, "step {q}");
+        }
+        // A noisy track's values and a noise-free one's few levels (a
+        // drive switched between four rests) lie on no grid.
+        let mut seed = 3;
+        let noisy: Vec<f64> = (0..81)
+            .map(|k| 0.1 * k as f64 + 0.05 * noise(&mut seed))
+            .collect();
+        assert_eq!(grid_step(&noisy), None);
+        let levels = [0.0, 1.734_512_9, 2.911_048_3, 0.402_881_7];
+        let rests: Vec<f64> = (0..80).map(|k| levels[k / 20]).collect();
+        assert_eq!(grid_step(&rests), None);
+        assert_eq!(rounding_sigma(&noisy, &rests), 0.0);
+        // A coordinate of four pixels (the tip hardly moves across) is
+        // taken on the other's step: both round, q / √12 each.
+        let across: Vec<f64> = (0..81).map(|k| pixel(90.0 + (k / 21) as f64)).collect();
+        assert_eq!(grid_step(&across), None);
+        let sigma = rounding_sigma(&slow, &across);
+        assert!((sigma - 0.2 / 12f64.sqrt()).abs() < 1e-9, "{sigma}");
+    }
+
+    #[test]
+    fn tips_rounded_to_pixels_are_not_read_as_noise_free() {
+        // A slow rise rounded to 0.2 mm pixels, nothing else: the rounded
+        // tip holds still for frames on end, and the smoother had read the
+        // track as noise-free (σ̂ at the floor) with each pixel step an
+        // outlier.
+        let t: Vec<f64> = (0..81).map(|k| 0.5 * k as f64).collect();
+        let round = |v: f64| ((v + 0.071) / 0.2).round() * 0.2 - 0.071;
+        let x: Vec<f64> = t
+            .iter()
+            .map(|&t| round(7.0 * (1.0 - (-t / 8.0).exp())))
+            .collect();
+        let y: Vec<f64> = t
+            .iter()
+            .map(|&t| round(20.0 - 1.3 * (1.0 - (-t / 8.0).exp())))
+            .collect();
+        let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
+        let rounding = 0.2 / 12f64.sqrt();
+        assert!(
+            (0.99 * rounding..=1.25 * rounding).contains(&s.sigma_mm),
+            "σ̂ {} against the rounding's {rounding}",
+            s.sigma_mm
+        );
+        assert!(!s.outlier.contains(&true), "{:?}", s.outlier);
     }
 }

@@ -501,6 +501,61 @@ fn track_method_recovers_every_case_against_independent_truth() {
     assert!(failures.is_empty(), "{failures:#?}");
 }
 
+/// Tips a tracker reports in whole pixels: the tapered actuator's track
+/// rounded to a grid of `pixel_mm` whose origin is not the clamp's, and
+/// nothing else. Where the tip rests or moves slowly the rounded tip holds
+/// still for frames on end, so neither the tip smoother's residuals nor the
+/// second differences see the rounding's error (uniform over a pixel,
+/// `pixel / √12` per coordinate): before the rounding floor both tracks
+/// read as noise-free (noise_mm 0.0000), each pixel step became an outlier
+/// (26 and 23 of 81 frames) and the shapes were 0.166 and 0.112 mm from
+/// the truth. The rounding is not independent noise: where the tip rests
+/// its error is one offset for frames on end, which no fit can take out,
+/// so the bound is the measured level (0.039 and 0.023 mm) plus a margin,
+/// not the 0.03 mm of Gaussian noise.
+#[test]
+fn tips_rounded_to_whole_pixels_count_the_rounding_as_noise() {
+    let times = grid(2.0, 40.0);
+    let motion = actuated(|s, t| -0.045 * rise(t, 8.0) * (1.0 - 0.5 * s / L));
+    let truth: Vec<Box<dyn Backbone>> = times.iter().map(|&t| motion(t)).collect();
+    let origin = Point::new(-3.137, 0.071);
+    for pixel_mm in [0.2, 0.3] {
+        let rounded = |v: f64, o: f64| ((v - o) / pixel_mm).round() * pixel_mm + o;
+        let tips: Vec<Point> = truth
+            .iter()
+            .map(|b| {
+                let p = b.at(L);
+                Point::new(rounded(p.x, origin.x), rounded(p.y, origin.y))
+            })
+            .collect();
+        let solution = solve(
+            &track_of_tips(times.clone(), &tips),
+            &SolveOptions::default(),
+        );
+        assert_eq!(solution.method, Method::Track);
+        let fit = solution.fit.as_ref().unwrap();
+        let noise_mm = fit.noise_mm;
+        let rounding = pixel_mm / 12f64.sqrt();
+        let rms = track_backbone_rms(&solution, &truth);
+        let outliers = solution
+            .frames
+            .iter()
+            .filter(|f| f.status == FrameStatus::Outlier)
+            .count();
+        eprintln!(
+            "{pixel_mm} mm pixels: backbone {rms:.4} mm, noise_mm {noise_mm:.4} \
+             (rounding {rounding:.4}), {outliers} outliers, {} iterations",
+            fit.iterations
+        );
+        assert!(
+            (0.99 * rounding..=1.25 * rounding).contains(&noise_mm),
+            "{pixel_mm} mm: noise_mm {noise_mm} against the rounding's {rounding}"
+        );
+        assert_eq!(outliers, 0, "{pixel_mm} mm: a pixel step is not a glitch");
+        assert!(rms <= 0.05, "{pixel_mm} mm: backbone {rms:.4} mm");
+    }
+}
+
 #[test]
 fn every_constraint_holds_on_every_frame_including_user_rows() {
     // A user row that binds: the tip link may turn at most 0.45 rad from
