@@ -1149,6 +1149,8 @@ impl<'a> Problem<'a> {
         // leaves less than half a parameter goes to its limit in the next
         // round and stays there: see `evidence_step`.)
         let mut previous: Option<[f64; 4]> = None;
+        // Extrapolations that overshot bound the later ones (`Overshoots`).
+        let mut overshoots = Overshoots::default();
         // One linearisation a round serves the weights' update and then
         // one Gauss-Newton step: shapes and weights converge together.
         for round in 0..rounds {
@@ -1162,17 +1164,20 @@ impl<'a> Problem<'a> {
                 (next.sigma_mm / s.sigma_mm).ln(),
             ];
             let settled = steps.iter().all(|d| d.abs() < 0.05);
+            overshoots.observe(&steps);
             if let Some(before) = previous.take() {
                 // The three prior weights; σ (the last step) is left as the
                 // fixed point put it.
                 let weights: [&mut f64; 3] =
                     [&mut next.amplitude, &mut next.profile, &mut next.shape];
-                for ((value, d), b) in weights.into_iter().zip(steps).zip(before) {
-                    *value *= aitken_factor(b, d);
+                let mut jumps = [(0.0, 0.0); 3];
+                for (i, ((value, d), b)) in weights.into_iter().zip(steps).zip(before).enumerate() {
+                    let from = value.ln();
+                    *value *= overshoots.bound(i, from, aitken_factor(b, d));
+                    *value = value.clamp(1e-12, MAX_WEIGHT);
+                    jumps[i] = (from, value.ln());
                 }
-                for v in [&mut next.amplitude, &mut next.profile, &mut next.shape] {
-                    *v = v.clamp(1e-12, MAX_WEIGHT);
-                }
+                overshoots.jumped = Some(jumps);
             } else {
                 previous = Some(steps);
             }
@@ -1206,6 +1211,73 @@ impl<'a> Problem<'a> {
         self.add_data(&at.lin, &mut h);
         h.scale(1.0 / (s.sigma_mm * s.sigma_mm));
         h.into_factor()
+    }
+}
+
+/// What the evidence's extrapolations (in [`Problem::fit_hyper`]) have
+/// overshot. A jump the fixed point then walks back (its next step goes
+/// the other way) overshot: that weight's fixed point lies between where
+/// the jump left and where it landed, and a later jump that would land
+/// beyond that bracket lands halfway to its end instead. On tips rounded
+/// to 0.2 mm pixels, the noise held at the rounding's floor, the profile
+/// weight's plain steps were slow (+7 % and −5 % a round), each pair of
+/// them was extrapolated ×2.3 past the fixed point, and the weight cycled
+/// between 1.8·10⁴ and 5.2·10⁴ through both runs of 50 rounds (65 M
+/// instructions against 7.8 M once bounded).
+#[derive(Debug, Clone, Copy)]
+struct Overshoots {
+    /// Per prior weight, the range of its log its fixed point lies in.
+    bracket: [(f64, f64); 3],
+    /// Where the last round's jumps took each weight's log, from and to.
+    jumped: Option<[(f64, f64); 3]>,
+}
+
+impl Default for Overshoots {
+    fn default() -> Self {
+        Self {
+            bracket: [(f64::NEG_INFINITY, f64::INFINITY); 3],
+            jumped: None,
+        }
+    }
+}
+
+impl Overshoots {
+    /// Reads the round's plain steps in log space (the three weights, then
+    /// σ) against the jumps of the round before.
+    fn observe(&mut self, steps: &[f64; 4]) {
+        let Some(jumps) = self.jumped.take() else {
+            return;
+        };
+        for ((range, (from, to)), d) in self.bracket.iter_mut().zip(jumps).zip(steps) {
+            if (to - from) * d < 0.0 {
+                let (low, high) = (from.min(to), from.max(to));
+                *range = if range.0 <= high && low <= range.1 {
+                    (range.0.max(low), range.1.min(high))
+                } else {
+                    (low, high)
+                };
+            }
+        }
+    }
+
+    /// The extrapolation `factor` for weight `i`, whose log is `from`,
+    /// kept inside its bracket. A weight the plain steps took out of its
+    /// bracket has left a fixed point that has since moved (the shapes
+    /// were still leaving the start when it turned back): it is free again.
+    fn bound(&mut self, i: usize, from: f64, factor: f64) -> f64 {
+        let range = &mut self.bracket[i];
+        if !(range.0..=range.1).contains(&from) {
+            *range = (f64::NEG_INFINITY, f64::INFINITY);
+        }
+        let (low, high) = *range;
+        let to = from + factor.ln();
+        if to > high {
+            (0.5 * (high - from)).max(0.0).exp()
+        } else if to < low {
+            (0.5 * (low - from)).min(0.0).exp()
+        } else {
+            factor
+        }
     }
 }
 
@@ -1560,6 +1632,29 @@ mod tests {
         assert!((march.ln() - 0.1 * 0.95 / 0.05).abs() < 1e-12, "{march}");
         assert_eq!(aitken_factor(0.5, 0.5), 5f64.exp());
         assert_eq!(aitken_factor(-0.5, -0.5), (-5f64).exp());
+    }
+
+    #[test]
+    fn an_overshot_extrapolation_bounds_the_later_ones_until_the_weight_leaves() {
+        let mut o = Overshoots::default();
+        // No overshoot seen: any factor stands.
+        assert_eq!(o.bound(1, 1.0, 20.0), 20.0);
+        // The profile weight's log jumped 1 → 3 and the next plain step
+        // walked it back: its fixed point lies in (1, 3). The others went
+        // on the way they had jumped, or did not jump.
+        o.jumped = Some([(5.0, 6.0), (1.0, 3.0), (2.0, 2.0)]);
+        o.observe(&[0.1, -0.05, 0.3, 0.0]);
+        assert_eq!(o.bracket[0], (f64::NEG_INFINITY, f64::INFINITY));
+        assert_eq!(o.bracket[1], (1.0, 3.0));
+        assert_eq!(o.bracket[2], (f64::NEG_INFINITY, f64::INFINITY));
+        // From 2.5, a jump past 3 lands halfway there; one inside stands,
+        // and so does the other way within the bracket.
+        assert!((o.bound(1, 2.5, 2.0).ln() - 0.25).abs() < 1e-12);
+        assert_eq!(o.bound(1, 2.5, 1.2), 1.2);
+        assert!((o.bound(1, 2.5, (-3.0f64).exp()).ln() + 0.75).abs() < 1e-12);
+        // Plain steps that took the weight beyond 3 free it again.
+        assert_eq!(o.bound(1, 3.5, 20.0), 20.0);
+        assert_eq!(o.bracket[1], (f64::NEG_INFINITY, f64::INFINITY));
     }
 
     #[test]

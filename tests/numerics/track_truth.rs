@@ -553,6 +553,15 @@ fn tips_rounded_to_whole_pixels_count_the_rounding_as_noise() {
         );
         assert_eq!(outliers, 0, "{pixel_mm} mm: a pixel step is not a glitch");
         assert!(rms <= 0.05, "{pixel_mm} mm: backbone {rms:.4} mm");
+        // The evidence's fixed point settles: with the noise held at the
+        // rounding's floor, its extrapolations had cycled on the 0.2 mm
+        // track through both runs of 50 rounds (104 iterations, 10 on the
+        // 0.3 mm one), until an overshoot bounded the next jump.
+        assert!(
+            fit.iterations <= 30,
+            "{pixel_mm} mm: {} iterations",
+            fit.iterations
+        );
     }
 }
 
