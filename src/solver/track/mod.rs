@@ -1,0 +1,706 @@
+//! The `track` method: every frame of a noisy tip track fitted at once.
+//!
+//! # Why not frame by frame
+//!
+//! Per frame, two tip coordinates fix a two-parameter shape exactly, noise
+//! included: 0.05 mm of camera noise becomes 0.1-0.2 mm of shape error and
+//! angular velocities that are mostly noise. Across a track, though, the
+//! *profile* of the bend (how curvature is spread along the actuator)
+//! changes slowly while the noise is independent from frame to frame; so
+//! the profile is identified from the whole track and each frame's
+//! amplitude from its own tip and its neighbours.
+//!
+//! # The model
+//!
+//! Frame `k`'s curvature along `u = s / L` is
+//!
+//! ```text
+//! κ_k(s) = (α_k / L) · (1 + Σ_j b_kj P_j(2u − 1)),   j = 1..p
+//! ```
+//!
+//! with `P_j` the Legendre polynomials (`p = 2` by default: curvature
+//! quadratic in s, which holds arcs, tapers, tip loads and gravity). `α_k`
+//! is the tip's deflection (rad), the frame's **amplitude**; `b_k` is its
+//! **profile** (dimensionless: the `P_j` have zero mean, so `α / L` is the
+//! mean curvature). Link `i`'s angle is `θ_i = π/2 + ∫₀^{s_i} κ ds` at its
+//! midpoint, integrated exactly.
+//!
+//! Everything is fitted to all tips at once: the MAP estimate of
+//!
+//! ```text
+//! ½ Σ_k w_k ‖z_k − tip(α_k, b_k)‖² / σ²
+//!   + ½ λ_α Σ_m c_m (D²α)_m²                 amplitude: cubic-spline prior
+//!   + ½ λ_b Σ_m ‖b_{m+1} − b_m‖² / h_m        profile: random walk (drift)
+//!   + ½ λ_s Σ_k Σ_{j≥2} b_kj² + ½ Σ_k ‖b_k‖²   beyond-linear shrinkage, unit scale
+//! ```
+//!
+//! `D²` is the second divided difference over (any) time steps and `c_m` the
+//! time it covers: the amplitude moves smoothly; the profile is shared by
+//! the track and drifts only as far as the data demand; the quadratic term
+//! is kept only where the track supports it; and the unit prior on `b` is
+//! the scale the monotone-deflection constraint allows (see
+//! `evidence::PROFILE_RIDGE`). The unknowns couple neighbouring frames only, so
+//! Gauss-Newton's normal equations are banded (half-bandwidth `2 (p + 1)`):
+//! every solve is `O(frames)`, no `frames × frames` matrix exists.
+//!
+//! # Choosing the prior's strength from the data
+//!
+//! `λ_α`, `λ_b`, `λ_s` and the fit's `σ` (never below the tip smoother's
+//! noise estimate, [`super::smoothing`], or the user's, nor below the
+//! noise-free level [`NOISE_FREE_PER_LENGTH`]) maximise the
+//! **marginal likelihood** of the tips, in its Laplace approximation at the
+//! MAP (the improper amplitude prior handled as in REML):
+//!
+//! ```text
+//! log p(z | λ) ≈ −Φ(û) − ½ log det H(û) + ½ log det⁺ P(λ) − n_data log σ
+//! ```
+//!
+//! with `H` the Gauss-Newton matrix and `P` the prior precision. Its
+//! stationary point is found by MacKay's fixed point (`λ ← γ / uᵀQu`, `γ`
+//! the number of parameters that prior still determines), alternated with
+//! Gauss-Newton steps and accelerated by Aitken extrapolation: each round is
+//! one banded factorisation and the band of its inverse, no grid over λ.
+//! The priors are stated per unit of time, so their strength does not
+//! depend on the sampling: on a long track it is chosen on an evenly
+//! decimated copy of at most [`SELECTION_FRAMES`] frames and then used for
+//! the whole. A unit test checks that the fixed point is a maximum of the
+//! Laplace evidence.
+//!
+//! # Outliers and uncertainty
+//!
+//! Frames whose residual exceeds the outlier radius (`≈ 5.26 σ`, see
+//! [`super::smoothing`]) get weight 0 and are refitted from the model: the
+//! prior interpolates them from their neighbours. One whose tip the shapes
+//! reach (within that radius) at an amplitude between its neighbours' is
+//! motion caught mid-step, not a glitch: it takes the amplitude nearest
+//! its tip, keeps the interpolated profile and, conservatively, the
+//! interpolated uncertainty. The posterior covariance of each frame's
+//! parameters is a diagonal block of `H⁻¹`, read off the
+//! band of the inverse; mapped through the joints' Jacobian it gives each
+//! joint's standard deviation.
+//!
+//! # Where the parts are
+//!
+//! `family` is the shape family (each frame's angles, tip and Jacobian
+//! from its parameters); `evidence` the posterior above, its MAP by
+//! Gauss-Newton and its weights by the evidence; this module runs the two
+//! passes (weights on a decimated copy, then the whole track) and turns the
+//! fit into frames: constraints, outliers, noise-free tips, uncertainty.
+
+use std::ops::ControlFlow;
+
+use nalgebra::DMatrix;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::angleopt::Finish;
+use super::constraints::{self, BendDirection, FrameConstraints};
+use super::smoothing::{self, TipSmoothing};
+use super::{
+    AngleOpt, AngleOptOptions, Checkpoint, FrameFit, FrameSolution, FrameStatus, Method,
+    SolveOptions, TrackSolution, REACHED_MM,
+};
+use crate::error::InputError;
+use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
+use crate::track::TipTrack;
+
+mod evidence;
+mod family;
+
+pub use evidence::Smoothing;
+use evidence::{Problem, MAX_ITERATIONS};
+pub use family::ProfileFamily;
+
+/// The `track` method's options.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrackOptions {
+    /// The tip noise σ per coordinate (mm), when known; `null` (default)
+    /// estimates it from the track (from its smoothing-spline residuals).
+    #[schema(minimum = 0)]
+    pub noise_mm: Option<f64>,
+    /// Profile terms `p` beyond the uniform bend: 1 is a linear curvature
+    /// profile, 2 (default) a quadratic one, at most 4.
+    #[schema(minimum = 1, maximum = 4)]
+    pub profile_terms: usize,
+    /// Tracks with fewer frames run per-frame `angleopt` instead (the noise
+    /// and the prior cannot be estimated from a handful of frames).
+    #[schema(minimum = 8)]
+    pub min_frames: usize,
+}
+
+impl Default for TrackOptions {
+    fn default() -> Self {
+        Self {
+            noise_mm: None,
+            profile_terms: 2,
+            min_frames: 12,
+        }
+    }
+}
+
+impl TrackOptions {
+    /// Checks the options.
+    pub fn validate(&self) -> Result<(), InputError> {
+        if let Some(s) = self.noise_mm {
+            if !(s.is_finite() && s >= 0.0) {
+                return Err(InputError::invalid(
+                    "noise_mm",
+                    format!("must be a finite noise level ≥ 0 mm, got {s}"),
+                ));
+            }
+        }
+        if !(1..=MAX_PROFILE_TERMS).contains(&self.profile_terms) {
+            return Err(InputError::invalid(
+                "profile_terms",
+                format!(
+                    "must be 1 to {MAX_PROFILE_TERMS}, got {}",
+                    self.profile_terms
+                ),
+            ));
+        }
+        if self.min_frames < 8 {
+            return Err(InputError::invalid(
+                "min_frames",
+                format!(
+                    "must be at least 8 (the noise needs frames to be estimated), got {}",
+                    self.min_frames
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What the `track` method found about a track as a whole.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TrackSummary {
+    /// Tip noise σ per coordinate, mm (estimated, or the user's).
+    pub noise_mm: f64,
+    /// `estimated` or `given`.
+    pub noise_source: NoiseSource,
+    /// σ the shape fit used, mm: `noise_mm`, or the shape family's own
+    /// misfit where that is larger (noise-free tracks).
+    pub fit_sigma_mm: f64,
+    /// `λ_α`, the amplitude's smoothness (time in median steps).
+    pub amplitude_smoothing: f64,
+    /// `λ_b`, the profile's drift prior.
+    pub profile_smoothing: f64,
+    /// `λ_s`, the shrinkage of the profile terms beyond the linear one.
+    pub shape_smoothing: f64,
+    /// Profile terms `p`.
+    pub profile_terms: usize,
+    /// Frames left out as outliers.
+    pub outliers: usize,
+    /// Frames whose fitted shape broke a constraint and gave way to an
+    /// admissible one (the smoothest through its tip).
+    pub projected: usize,
+    /// Gauss-Newton iterations over all passes.
+    pub iterations: u32,
+}
+
+/// Where a track's noise level came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum NoiseSource {
+    /// From the track's smoothing-spline residuals.
+    Estimated,
+    /// From the options.
+    Given,
+}
+
+/// Solves a track with the `track` method (options already validated,
+/// at least [`TrackOptions::min_frames`] frames). `None` when the track
+/// cannot be fitted jointly (its tips cannot be smoothed: see
+/// [`smoothing::smooth_tips`]); the caller then solves it frame by frame.
+pub(crate) fn solve(
+    chain: &Chain,
+    track: &TipTrack,
+    options: &SolveOptions,
+    mut on_checkpoint: impl FnMut(Checkpoint<'_>) -> ControlFlow<()>,
+) -> Option<TrackSolution> {
+    let total = track.len();
+    let stopped = || TrackSolution {
+        method: Method::Track,
+        frames: Vec::new(),
+        fit: None,
+    };
+    let z: Vec<Point> = (0..total).map(|k| track.point(k)).collect();
+    let given = options.track.noise_mm;
+    let tips = smoothing::smooth_tips(
+        track.times(),
+        track.xs(),
+        track.ys(),
+        chain.length_mm(),
+        given,
+    )?;
+    let fit = fit_track(
+        chain,
+        track.times(),
+        &z,
+        &tips,
+        given.is_none(),
+        options.track.profile_terms,
+        |(done, passes)| {
+            on_checkpoint(Checkpoint {
+                done: done * total / passes,
+                total,
+                frames: &[],
+            })
+        },
+    );
+    let Some(fit) = fit else {
+        return Some(stopped());
+    };
+
+    // Every AngleOPT constraint on every output frame: a fitted shape that
+    // breaks one gives way to the smoothest admissible shape through its
+    // tip (on a noise-free track the measured one, met to rounding; else
+    // the fitted one, an estimate, met to first order; where none reaches
+    // it, the one whose tip comes closest): AngleOPT's own answer for that
+    // tip. Where its SQPs do not settle, the admissible shape nearest the
+    // fitted angles.
+    let c = &options.angleopt.constraints;
+    let user_rows = constraints::user_rows(c);
+    let mut projected = 0;
+    let mut sign = -1.0;
+    let mut frames: Vec<FrameSolution> = Vec::with_capacity(total);
+    let outliers = fit.frames.iter().filter(|f| f.outlier).count();
+    // AngleOPT for the exact problem, made when a frame first needs it.
+    let mut smoothest: Option<Option<AngleOpt>> = None;
+    let exact = || {
+        let options = AngleOptOptions {
+            tip_tolerance_mm: 0.0,
+            temporal_weight: Some(0.0),
+            ..options.angleopt.clone()
+        };
+        AngleOpt::new(chain, &options).ok()
+    };
+    for (k, f) in fit.frames.into_iter().enumerate() {
+        sign = match c.bend {
+            BendDirection::Clockwise => -1.0,
+            BendDirection::CounterClockwise => 1.0,
+            BendDirection::Auto if f.parameters[0] < 0.0 => -1.0,
+            BendDirection::Auto if f.parameters[0] > 0.0 => 1.0,
+            BendDirection::Auto => sign,
+        };
+        let previous = frames
+            .last()
+            .map(|p| (p.angles.as_slice(), track.times()[k] - track.times()[k - 1]));
+        let set = FrameConstraints::for_frame(chain, c, sign, previous, user_rows.as_ref());
+        let mut angles = f.angles;
+        if set.violation(&angles) > 1e-12 {
+            let (tip, finish) = if fit.noise_free && !f.outlier {
+                (z[k], Finish::Settled)
+            } else {
+                (chain.tip(&angles), Finish::FirstAdmissible)
+            };
+            let onto = smoothest
+                .get_or_insert_with(exact)
+                .as_ref()
+                .and_then(|a| a.smoothest_through(tip, &angles, &set, finish))
+                .filter(|a| set.violation(a) <= 1e-9);
+            let nearest = || set.nearest(&angles).map(|x| x.as_slice().to_vec());
+            if let Some(a) = onto.or_else(nearest) {
+                angles = a;
+                projected += 1;
+            }
+        }
+        let mut solution = FrameSolution::new(chain, angles, z[k], fit.iterations, FrameStatus::Ok);
+        // On a noisy track the residual is the noise; on a noise-free one a
+        // tip the shapes cannot meet is unreachable, as for AngleOPT.
+        if f.outlier {
+            solution.status = FrameStatus::Outlier;
+        } else if fit.noise_free && solution.residual_mm > REACHED_MM {
+            solution.status = FrameStatus::Unreachable;
+        }
+        solution.fit = Some(FrameFit {
+            parameters: f.parameters,
+            joints_sd_mm: f.joints_sd_mm,
+        });
+        frames.push(solution);
+    }
+    let progress = Checkpoint {
+        done: total,
+        total,
+        frames: &frames,
+    };
+    if on_checkpoint(progress).is_break() {
+        return Some(stopped());
+    }
+    let summary = TrackSummary {
+        noise_mm: fit.noise_mm,
+        noise_source: if fit.noise_estimated {
+            NoiseSource::Estimated
+        } else {
+            NoiseSource::Given
+        },
+        fit_sigma_mm: fit.smoothing.sigma_mm,
+        amplitude_smoothing: fit.smoothing.amplitude,
+        profile_smoothing: fit.smoothing.profile,
+        shape_smoothing: fit.smoothing.shape,
+        profile_terms: fit.profile_terms,
+        outliers,
+        projected,
+        iterations: fit.iterations,
+    };
+    Some(TrackSolution {
+        method: Method::Track,
+        frames,
+        fit: Some(summary),
+    })
+}
+
+/// Largest number of frames the prior's strength is chosen on; longer
+/// tracks are decimated evenly for the choice (not for the fit).
+pub const SELECTION_FRAMES: usize = 600;
+
+/// Largest number of profile terms (curvature up to degree 4 in s).
+pub const MAX_PROFILE_TERMS: usize = 4;
+/// One frame of the fit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FittedFrame {
+    /// `[α, b_1, .., b_p]`.
+    pub parameters: Vec<f64>,
+    /// Link angles of the fitted shape.
+    pub angles: Vec<f64>,
+    /// Standard deviation of each joint's x and y (n + 1 joints), mm.
+    pub joints_sd_mm: Vec<Point>,
+    /// Whether the frame was left out as an outlier.
+    pub outlier: bool,
+}
+
+/// The joint fit of a whole track: every frame's shape parameters with
+/// their uncertainties, and what the fit learnt about the track.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackFit {
+    /// The frames, in time order.
+    pub frames: Vec<FittedFrame>,
+    /// Tip noise σ used (estimated or given), mm.
+    pub noise_mm: f64,
+    /// Whether `noise_mm` was estimated from the track.
+    pub noise_estimated: bool,
+    /// The prior strengths chosen.
+    pub smoothing: Smoothing,
+    /// Gauss-Newton iterations over all passes.
+    pub iterations: u32,
+    /// Profile terms `p`.
+    pub profile_terms: usize,
+    /// Whether the track was taken as noise-free (its shapes then meet
+    /// their tips exactly).
+    pub noise_free: bool,
+}
+/// Where a fit is, for progress reports: `(done, total)` in passes.
+pub type FitProgress = (usize, usize);
+
+/// Below this tip noise (per mm of actuator: 0.2 µm on 20 mm, far below
+/// any camera) a track is taken as noise-free, and each fitted shape is
+/// conditioned on its tip exactly.
+pub const NOISE_FREE_PER_LENGTH: f64 = 1e-5;
+
+/// Fits a whole track. `tips` is the tip smoother's result for the same
+/// track (noise, outliers, a start); `on_pass` is called between
+/// Gauss-Newton iterations and may stop the fit (`None` then).
+pub fn fit_track(
+    chain: &Chain,
+    t: &[f64],
+    z: &[Point],
+    tips: &TipSmoothing,
+    noise_estimated: bool,
+    profile_terms: usize,
+    mut on_pass: impl FnMut(FitProgress) -> ControlFlow<()>,
+) -> Option<TrackFit> {
+    let family = ProfileFamily::new(chain, profile_terms);
+    let m = family.parameters();
+    let n = t.len();
+    let length = chain.length_mm();
+    let unit = smoothing::median_step(t);
+    let times: Vec<f64> = t.iter().map(|v| v / unit).collect();
+    let outlier = tips.outlier.clone();
+    let weights: Vec<f64> = outlier.iter().map(|&o| if o { 0.0 } else { 1.0 }).collect();
+
+    // Start: the arc through each smoothed tip (its chord makes half the
+    // tip's deflection with +y), straight profile.
+    let mut u = vec![0.0; n * m];
+    for (k, p) in tips.smoothed.iter().enumerate() {
+        u[k * m] = 2.0 * (p.y.atan2(p.x) - NEUTRAL_ANGLE);
+    }
+    // The fit's σ never goes below the tips' noise, nor below the level at
+    // which a track counts as noise-free: there the shapes are fitted as
+    // smoothly as at that level and then conditioned on each tip exactly,
+    // rather than bending model error into the profile.
+    // Initial hyperparameters: the tip smoother's λ carried over (x ≈ α L / 2
+    // near neutral; both in units of the median step); the profile's
+    // priors of unit scale.
+    let sigma0 = tips.sigma_mm.max(NOISE_FREE_PER_LENGTH * length);
+    let mut s = Smoothing {
+        amplitude: (tips.lambda * (0.5 * length).powi(2) / (sigma0 * sigma0)).max(1e-12),
+        profile: 1.0,
+        shape: 1.0,
+        sigma_mm: sigma0,
+    };
+
+    let total_passes = 4;
+    let mut pass = 0;
+    let mut iterations = 0;
+    let mut progress = |pass: usize| on_pass((pass.min(total_passes - 1), total_passes));
+    if progress(pass).is_break() {
+        return None;
+    }
+
+    // Choose the hyperparameters on the track (decimated when long).
+    let stride = n.div_ceil(SELECTION_FRAMES).max(1);
+    let pick: Vec<usize> = (0..n).step_by(stride).collect();
+    let sub_times: Vec<f64> = pick.iter().map(|&k| times[k]).collect();
+    let sub = Problem::new(
+        &family,
+        &sub_times,
+        pick.iter().map(|&k| z[k]).collect(),
+        pick.iter().map(|&k| weights[k]).collect(),
+    );
+    let mut us: Vec<f64> = pick
+        .iter()
+        .flat_map(|&k| u[k * m..(k + 1) * m].to_vec())
+        .collect();
+    // A second run of the fixed point, from where the first stopped, when
+    // that one did not settle within its rounds. The choice is passes 1
+    // and 2 of the four either way.
+    let mut map = None;
+    for run in 1..=2 {
+        let chosen = sub.fit_hyper(&mut us, s, sigma0, 50);
+        s = chosen.smoothing;
+        iterations += chosen.iterations;
+        if progress(run).is_break() {
+            return None;
+        }
+        if chosen.map.is_some() {
+            map = chosen.map;
+            break;
+        }
+    }
+    pass = 2;
+    let problem;
+    let problem = if stride == 1 {
+        u = us;
+        &sub
+    } else {
+        // The decimated solution, interpolated, starts the full fit.
+        let mut jac = vec![0.0; 2 * m];
+        for k in 0..n {
+            let i = (k / stride).min(pick.len() - 1);
+            let j = (i + 1).min(pick.len() - 1);
+            let f = if j == i {
+                0.0
+            } else {
+                (times[k] - sub_times[i]) / (sub_times[j] - sub_times[i])
+            };
+            for c in 0..m {
+                u[k * m + c] = us[i * m + c] * (1.0 - f) + us[j * m + c] * f;
+            }
+            // The amplitude moved onto the frame's smoothed tip by one
+            // Gauss-Newton step for that profile: the tip is so nearly linear
+            // in it that more steps change nothing the full fit would not
+            // (on 9,000 frames, four steps instead of one moved no angle by
+            // more than 1e-10 rad and saved no full-track step, at three
+            // walks a frame).
+            let q = &mut u[k * m..(k + 1) * m];
+            if let Some(step) = family.amplitude_step(q, tips.smoothed[k], &mut jac) {
+                q[0] += step;
+            }
+        }
+        problem = Problem::new(&family, &times, z.to_vec(), weights);
+        &problem
+    };
+    // On an undecimated track whose weights settled, the choice ended at
+    // their MAP.
+    let converged = match map.filter(|_| stride == 1) {
+        Some(map) => map,
+        None => problem
+            .converge(&mut u, s, MAX_ITERATIONS, || progress(pass))
+            .ok()?,
+    };
+    iterations += converged.iterations;
+    pass += 1;
+    if progress(pass).is_break() {
+        return None;
+    }
+
+    let inverse = problem
+        .hessian_factor(converged, s)
+        .map(|f| f.inverse_band());
+    // Posterior covariance blocks.
+    let covariance = |k: usize| -> Vec<f64> {
+        (0..m * m)
+            .map(|ab| {
+                inverse
+                    .as_ref()
+                    .map_or(0.0, |i| i.get(k * m + ab / m, k * m + ab % m))
+            })
+            .collect()
+    };
+    let noise_free = tips.sigma_mm <= NOISE_FREE_PER_LENGTH * length;
+    // A flagged frame whose tip the shapes reach on the way between its
+    // neighbours' is caught mid-transition, not a glitch (see
+    // `reached_between`): within the outlier radius of the noise, as the
+    // smoother's own check measures it.
+    let reach_mm = smoothing::outlier_radius() * smoothing::glitch_sigma(tips.sigma_mm, length);
+    let kept: Vec<usize> = (0..n).filter(|&k| !outlier[k]).collect();
+    let frames = (0..n)
+        .map(|k| {
+            let cov = covariance(k);
+            let mut q = u[k * m..(k + 1) * m].to_vec();
+            let mut left_out = outlier[k];
+            if left_out {
+                let at = kept.partition_point(|&j| j < k);
+                let sides = (at.checked_sub(1).map(|i| kept[i]), kept.get(at).copied());
+                let amplitude = |j: usize| u[j * m];
+                // Between the neighbours; at an end of the track, where
+                // the motion may go either way from its one side, anywhere
+                // from that side along the path.
+                let way = match sides {
+                    (Some(a), Some(b)) => Some((amplitude(a), Some(amplitude(b)))),
+                    (Some(a), None) | (None, Some(a)) => Some((amplitude(a), None)),
+                    (None, None) => None,
+                };
+                if let Some(way) = way {
+                    left_out = !reached_between(&family, &mut q, way, z[k], reach_mm);
+                }
+            }
+            if noise_free && !left_out {
+                condition_on_tip(&family, &mut q, &DMatrix::from_row_slice(m, m, &cov), z[k]);
+            }
+            let joints_sd_mm = family.joint_sds(&q, &cov);
+            FittedFrame {
+                angles: family.angles(&q),
+                parameters: q,
+                joints_sd_mm,
+                outlier: left_out,
+            }
+        })
+        .collect();
+    Some(TrackFit {
+        frames,
+        noise_mm: tips.sigma_mm,
+        noise_estimated,
+        smoothing: s,
+        iterations,
+        profile_terms,
+        noise_free,
+    })
+}
+
+/// Whether some amplitude on the `way` between two neighbours' amplitudes
+/// (rad; with only one, `(α, None)`: any amplitude, reached from `α`),
+/// with the profile of `q`, puts the tip within `reach_mm` of `target`; if
+/// so `q`'s amplitude becomes the nearest such one.
+///
+/// A frame the tip smoother flags may be caught half-way through a step of
+/// the drive that takes about a frame interval (a 0.1 s response filmed at
+/// 2 frames a second), or at the start of a track, mid-rise: no side of it
+/// predicts it, as none predicts a glitch, but its tip lies on the path
+/// the actuator's shapes trace from its neighbours, where a glitch, a jump
+/// in any direction, lands only by chance (at 2.8 mm within 5.26 σ = 0.26
+/// mm of the path about one time in twenty; between neighbours at rest,
+/// hardly ever). Left out, such frames were shaped by the model from their
+/// neighbours: 0.5 mm from the truth mid-step, 2 mm at a start.
+fn reached_between(
+    family: &ProfileFamily,
+    q: &mut [f64],
+    way: (f64, Option<f64>),
+    target: Point,
+    reach_mm: f64,
+) -> bool {
+    let m = q.len();
+    let (lo, hi, start) = match way {
+        (from, None) => (-std::f64::consts::PI, std::f64::consts::PI, from),
+        (a, Some(b)) => (a.min(b), a.max(b), 0.5 * (a + b)),
+    };
+    let mut trial = q.to_vec();
+    let mut jac = vec![0.0; 2 * m];
+    // Gauss-Newton on the amplitude alone, kept on the way; from its
+    // middle, or from the one neighbour (the tip is nearly linear in it).
+    trial[0] = start.clamp(lo, hi);
+    for _ in 0..20 {
+        let Some(step) = family.amplitude_step(&trial, target, &mut jac) else {
+            break;
+        };
+        let next = (trial[0] + step).clamp(lo, hi);
+        let moved = (next - trial[0]).abs();
+        trial[0] = next;
+        if moved < 1e-12 {
+            break;
+        }
+    }
+    let reached = (target - family.tip(&trial)).norm() <= reach_mm;
+    if reached {
+        q[0] = trial[0];
+    }
+    reached
+}
+
+/// The smallest change of `q`, in the metric of its posterior covariance
+/// `cov`, that puts the tip on `target`: Gauss-Newton on the constraint,
+/// each step `Δ = Σ Jᵀ (J Σ Jᵀ)⁻¹ r` (a Kalman update with a noise-free
+/// measurement). Leaves `q` as it is when it does not converge.
+fn condition_on_tip(family: &ProfileFamily, q: &mut [f64], cov: &DMatrix<f64>, target: Point) {
+    let m = q.len();
+    // The posterior metric first; the plain one if that does not get there
+    // (a covariance too small to move, or too curved a path).
+    // Last, from the straight profile: where the amplitude vanishes the
+    // profile is only the prior's, and can leave the tip insensitive.
+    let mut uniform = vec![0.0; m];
+    uniform[0] = 2.0 * (target.y.atan2(target.x) - NEUTRAL_ANGLE);
+    let identity = DMatrix::identity(m, m);
+    let tries = [
+        (q.to_vec(), cov),
+        (q.to_vec(), &identity),
+        (uniform, &identity),
+    ];
+    for (start, metric) in tries.iter().filter(|(_, c)| c.trace() > 1e-30) {
+        if let Some(onto) = project_onto_tip(family, start, metric, target) {
+            q.copy_from_slice(&onto);
+            return;
+        }
+    }
+}
+
+/// Gauss-Newton onto `tip(q) = target` with steps `Σ Jᵀ (J Σ Jᵀ)⁻¹ r`,
+/// halved until the tip error falls; `None` if it does not converge.
+fn project_onto_tip(
+    family: &ProfileFamily,
+    start: &[f64],
+    metric: &DMatrix<f64>,
+    target: Point,
+) -> Option<Vec<f64>> {
+    let m = start.len();
+    let tolerance = 1e-12 * family.length_mm();
+    let mut q = start.to_vec();
+    let mut jac = vec![0.0; 2 * m];
+    let mut r = target - family.tip_and_jacobian(&q, &mut jac);
+    for _ in 0..50 {
+        if r.norm() <= tolerance {
+            return Some(q);
+        }
+        let j = DMatrix::from_row_slice(2, m, &jac);
+        let sjt = metric * j.transpose();
+        let step =
+            &sjt * (&j * &sjt).try_inverse()? * nalgebra::DVector::from_column_slice(&[r.x, r.y]);
+        let mut scale = 1.0;
+        loop {
+            let trial: Vec<f64> = (0..m).map(|a| q[a] + scale * step[a]).collect();
+            let mut trial_jac = vec![0.0; 2 * m];
+            let trial_r = target - family.tip_and_jacobian(&trial, &mut trial_jac);
+            if trial_r.norm() < r.norm() {
+                q = trial;
+                r = trial_r;
+                jac = trial_jac;
+                break;
+            }
+            scale *= 0.5;
+            if scale < 1e-9 {
+                return None;
+            }
+        }
+    }
+    (r.norm() <= tolerance).then_some(q)
+}
