@@ -6,25 +6,26 @@
 use super::spline::{best_lambda, curvature_penalty, median_step};
 
 /// The noise a track's own resolution implies (mm per coordinate): where
-/// each coordinate's values all lie on one grid (a tracker that reports
-/// whole pixels, or few decimals), rounding to a grid of step `q` adds an
-/// error of standard deviation `q / √12` (uniform over a cell) that no
-/// estimate from the track itself sees where the tip rests: there the
-/// rounded tip holds still, its differences are nothing, and on a slow
-/// track the differences and the smoother took 0.2 mm pixels (0.058 mm of
-/// rounding) for a noise-free track (σ̂ 2·10⁻⁶ mm; each pixel step then
-/// an outlier, 29 of 81 frames, 0.067 mm against the truth, 0.027 with
-/// the rounding's σ given). The two coordinates' rounding variances are
-/// averaged (σ is per coordinate); a coordinate with too few distinct
-/// values to show a grid of its own (a tip that hardly moves across) is
-/// taken on the other's step where its values fit it, and one on no grid
-/// counts nothing.
+/// the tips lie on a grid (a tracker that reports whole pixels, or few
+/// decimals), rounding to a grid of step `q` adds an error of standard
+/// deviation `q / √12` (uniform over a cell) that no estimate from the
+/// track itself sees where the tip rests: there the rounded tip holds
+/// still and its differences are nothing. (The elastica taper of the
+/// truth tests rounded to 0.2 mm pixels, 0.058 mm of rounding, had read as
+/// noise-free, σ̂ 2·10⁻⁶ mm, with 26 of its 81 frames outliers and the
+/// shapes 0.166 mm from the truth; 0.039 mm at this floor.) Both
+/// coordinates must be on a grid, as a tracker rounds both: a coordinate
+/// with too few distinct values to show one of its own (a tip that hardly
+/// moves across) counts when its values fit the other's step; their
+/// rounding variances are averaged (σ is per coordinate). Otherwise 0.
 pub fn rounding_sigma(x: &[f64], y: &[f64]) -> f64 {
     let (qx, qy) = (grid_step(x), grid_step(y));
     let qx = qx.or_else(|| qy.filter(|&q| on_grid(&distinct(x), q)));
     let qy = qy.or_else(|| qx.filter(|&q| on_grid(&distinct(y), q)));
-    let variance = |q: Option<f64>| q.map_or(0.0, |q| q * q / 12.0);
-    (0.5 * (variance(qx) + variance(qy))).sqrt()
+    match (qx, qy) {
+        (Some(a), Some(b)) => ((a * a + b * b) / 24.0).sqrt(),
+        _ => 0.0,
+    }
 }
 
 /// The finite values of `z` in increasing order, values closer than 10⁻⁹
@@ -312,6 +313,9 @@ mod tests {
         let rests: Vec<f64> = (0..80).map(|k| levels[k / 20]).collect();
         assert_eq!(grid_step(&rests), None);
         assert_eq!(rounding_sigma(&noisy, &rests), 0.0);
+        // One coordinate on a grid is not a tracker's rounding (a
+        // synthetic ramp in whole steps beside a computed y).
+        assert_eq!(rounding_sigma(&slow, &noisy), 0.0);
         // A coordinate of four pixels (the tip hardly moves across) is
         // taken on the other's step: both round, q / √12 each.
         let across: Vec<f64> = (0..81).map(|k| pixel(90.0 + (k / 21) as f64)).collect();
