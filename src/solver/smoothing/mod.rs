@@ -131,8 +131,12 @@ pub fn smooth_tips(
 ) -> Option<TipSmoothing> {
     let n = t.len();
     // An estimate is never below the noise floor, nor below what rounding
-    // the tips to their own grid adds; a given σ stands.
-    let floor = (NOISE_FLOOR_PER_LENGTH * length_mm).max(rounding_sigma(x, y));
+    // the tips to their own grid adds; a given σ stands (and the floor
+    // serves only the estimate).
+    let floor = match given_sigma_mm {
+        Some(_) => NOISE_FLOOR_PER_LENGTH * length_mm,
+        None => (NOISE_FLOOR_PER_LENGTH * length_mm).max(rounding_sigma(x, y)),
+    };
     let unit = median_step(t);
     let penalty = curvature_penalty(t, unit);
     let radius = outlier_radius();

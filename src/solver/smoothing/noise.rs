@@ -19,9 +19,10 @@ use super::spline::{best_lambda, curvature_penalty, median_step};
 /// moves across) counts when its values fit the other's step; their
 /// rounding variances are averaged (σ is per coordinate). Otherwise 0.
 pub fn rounding_sigma(x: &[f64], y: &[f64]) -> f64 {
-    let (qx, qy) = (grid_step(x), grid_step(y));
-    let qx = qx.or_else(|| qy.filter(|&q| on_grid(&distinct(x), q)));
-    let qy = qy.or_else(|| qx.filter(|&q| on_grid(&distinct(y), q)));
+    let (vx, vy) = (distinct(x), distinct(y));
+    let (qx, qy) = (grid_step(&vx), grid_step(&vy));
+    let qx = qx.or_else(|| qy.filter(|&q| on_grid(&vx, q)));
+    let qy = qy.or_else(|| qx.filter(|&q| on_grid(&vy, q)));
     match (qx, qy) {
         (Some(a), Some(b)) => ((a * a + b * b) / 24.0).sqrt(),
         _ => 0.0,
@@ -47,7 +48,8 @@ fn on_grid(v: &[f64], q: f64) -> bool {
     })
 }
 
-/// The step of the grid every value of `z` lies on, if there is one: the
+/// The step of the grid every one of the distinct values `v` (as
+/// [`distinct`] gives them) lies on, if there is one: the
 /// largest of the smallest gap between distinct values and its parts
 /// (halves, thirds, .. eighths: a tip that moves several cells a frame
 /// need not visit neighbouring ones) that every value fits
@@ -56,8 +58,7 @@ fn on_grid(v: &[f64], q: f64) -> bool {
 /// with odds 1 in 50, so values at full precision (noisy, or a
 /// noise-free track's few distinct levels, a drive switched between
 /// rests) pass one of the eight steps with odds below 10⁻⁹.
-fn grid_step(z: &[f64]) -> Option<f64> {
-    let v = distinct(z);
+fn grid_step(v: &[f64]) -> Option<f64> {
     if v.len() < GRID_VALUES {
         return None;
     }
@@ -67,7 +68,7 @@ fn grid_step(z: &[f64]) -> Option<f64> {
         .fold(f64::INFINITY, f64::min);
     (1..=8)
         .map(|parts| gap / parts as f64)
-        .find(|&q| on_grid(&v, q))
+        .find(|&q| on_grid(v, q))
 }
 
 /// Distinct values a coordinate needs before [`grid_step`] calls them a
@@ -299,7 +300,7 @@ mod tests {
         let slow: Vec<f64> = (0..81).map(|k| pixel((k as f64 / 3.0).floor())).collect();
         let fast: Vec<f64> = (0..81).map(|k| pixel((5 * k + k * k % 7) as f64)).collect();
         for z in [&slow, &fast] {
-            let q = grid_step(z).expect("a grid");
+            let q = grid_step(&distinct(z)).expect("a grid");
             assert!((q - 0.2).abs() < 1e-9, "step {q}");
         }
         // A noisy track's values and a noise-free one's few levels (a
@@ -308,10 +309,10 @@ mod tests {
         let noisy: Vec<f64> = (0..81)
             .map(|k| 0.1 * k as f64 + 0.05 * noise(&mut seed))
             .collect();
-        assert_eq!(grid_step(&noisy), None);
+        assert_eq!(grid_step(&distinct(&noisy)), None);
         let levels = [0.0, 1.734_512_9, 2.911_048_3, 0.402_881_7];
         let rests: Vec<f64> = (0..80).map(|k| levels[k / 20]).collect();
-        assert_eq!(grid_step(&rests), None);
+        assert_eq!(grid_step(&distinct(&rests)), None);
         assert_eq!(rounding_sigma(&noisy, &rests), 0.0);
         // One coordinate on a grid is not a tracker's rounding (a
         // synthetic ramp in whole steps beside a computed y).
@@ -319,7 +320,7 @@ mod tests {
         // A coordinate of four pixels (the tip hardly moves across) is
         // taken on the other's step: both round, q / √12 each.
         let across: Vec<f64> = (0..81).map(|k| pixel(90.0 + (k / 21) as f64)).collect();
-        assert_eq!(grid_step(&across), None);
+        assert_eq!(grid_step(&distinct(&across)), None);
         let sigma = rounding_sigma(&slow, &across);
         assert!((sigma - 0.2 / 12f64.sqrt()).abs() < 1e-9, "{sigma}");
     }

@@ -607,14 +607,9 @@ impl<'a> Problem<'a> {
                 // fixed point put it.
                 let weights: [&mut f64; 3] =
                     [&mut next.amplitude, &mut next.profile, &mut next.shape];
-                let mut jumps = [(0.0, 0.0); 3];
                 for (i, ((value, d), b)) in weights.into_iter().zip(steps).zip(before).enumerate() {
-                    let from = value.ln();
-                    *value *= overshoots.bound(i, from, aitken_factor(b, d));
-                    *value = value.clamp(1e-12, MAX_WEIGHT);
-                    jumps[i] = (from, value.ln());
+                    *value = overshoots.jump(i, *value, aitken_factor(b, d));
                 }
-                overshoots.jumped = Some(jumps);
             } else {
                 previous = Some(steps);
             }
@@ -697,24 +692,30 @@ impl Overshoots {
         }
     }
 
-    /// The extrapolation `factor` for weight `i`, whose log is `from`,
-    /// kept inside its bracket. A weight the plain steps took out of its
-    /// bracket has left a fixed point that has since moved (the shapes
-    /// were still leaving the start when it turned back): it is free again.
-    fn bound(&mut self, i: usize, from: f64, factor: f64) -> f64 {
+    /// Weight `i` at `value` moved on by the extrapolation `factor`, kept
+    /// inside its bracket and within the weights' range; the jump is
+    /// recorded for the next round's [`Self::observe`]. A weight the plain
+    /// steps took out of its bracket has left a fixed point that has since
+    /// moved (the shapes were still leaving the start when it turned
+    /// back): it is free again.
+    fn jump(&mut self, i: usize, value: f64, factor: f64) -> f64 {
+        let from = value.ln();
         let range = &mut self.bracket[i];
         if !(range.0..=range.1).contains(&from) {
             *range = (f64::NEG_INFINITY, f64::INFINITY);
         }
         let (low, high) = *range;
         let to = from + factor.ln();
-        if to > high {
+        let factor = if to > high {
             (0.5 * (high - from)).max(0.0).exp()
         } else if to < low {
             (0.5 * (low - from)).min(0.0).exp()
         } else {
             factor
-        }
+        };
+        let next = (value * factor).clamp(1e-12, MAX_WEIGHT);
+        self.jumped.get_or_insert([(0.0, 0.0); 3])[i] = (from, next.ln());
+        next
     }
 }
 
@@ -759,25 +760,30 @@ mod tests {
 
     #[test]
     fn an_overshot_extrapolation_bounds_the_later_ones_until_the_weight_leaves() {
+        let e = f64::exp;
         let mut o = Overshoots::default();
-        // No overshoot seen: any factor stands.
-        assert_eq!(o.bound(1, 1.0, 20.0), 20.0);
+        // No overshoot seen: any factor stands, and the jump is recorded.
+        assert_eq!(o.jump(1, e(1.0), 20.0), e(1.0) * 20.0);
+        assert_eq!(o.jumped.unwrap()[1], (1.0, (e(1.0) * 20.0).ln()));
         // The profile weight's log jumped 1 → 3 and the next plain step
         // walked it back: its fixed point lies in (1, 3). The others went
         // on the way they had jumped, or did not jump.
         o.jumped = Some([(5.0, 6.0), (1.0, 3.0), (2.0, 2.0)]);
         o.observe(&[0.1, -0.05, 0.3, 0.0]);
+        assert_eq!(o.jumped, None);
         assert_eq!(o.bracket[0], (f64::NEG_INFINITY, f64::INFINITY));
         assert_eq!(o.bracket[1], (1.0, 3.0));
         assert_eq!(o.bracket[2], (f64::NEG_INFINITY, f64::INFINITY));
         // From 2.5, a jump past 3 lands halfway there; one inside stands,
         // and so does the other way within the bracket.
-        assert!((o.bound(1, 2.5, 2.0).ln() - 0.25).abs() < 1e-12);
-        assert_eq!(o.bound(1, 2.5, 1.2), 1.2);
-        assert!((o.bound(1, 2.5, (-3.0f64).exp()).ln() + 0.75).abs() < 1e-12);
+        assert!((o.jump(1, e(2.5), 2.0).ln() - 2.75).abs() < 1e-12);
+        assert_eq!(o.jump(1, e(2.5), 1.2), e(2.5) * 1.2);
+        assert!((o.jump(1, e(2.5), e(-3.0)).ln() - 1.75).abs() < 1e-12);
         // Plain steps that took the weight beyond 3 free it again.
-        assert_eq!(o.bound(1, 3.5, 20.0), 20.0);
+        assert_eq!(o.jump(1, e(3.5), 20.0), e(3.5) * 20.0);
         assert_eq!(o.bracket[1], (f64::NEG_INFINITY, f64::INFINITY));
+        // The weights' range holds whatever the factor.
+        assert_eq!(o.jump(0, 1e9, 1e3), MAX_WEIGHT);
     }
     #[test]
     fn the_evidence_fixed_point_is_a_maximum_of_the_laplace_evidence() {
