@@ -133,9 +133,10 @@ pub fn smooth_tips(
     // An estimate is never below the noise floor, nor below what rounding
     // the tips to their own grid adds; a given σ stands (and the floor
     // serves only the estimate).
+    let noise_floor = NOISE_FLOOR_PER_LENGTH * length_mm;
     let floor = match given_sigma_mm {
-        Some(_) => NOISE_FLOOR_PER_LENGTH * length_mm,
-        None => (NOISE_FLOOR_PER_LENGTH * length_mm).max(rounding_sigma(x, y)),
+        Some(_) => noise_floor,
+        None => noise_floor.max(rounding_sigma(x, y)),
     };
     let unit = median_step(t);
     let penalty = curvature_penalty(t, unit);
@@ -293,11 +294,11 @@ pub fn smooth_tips(
     // A given σ stands; only an estimate is checked (the check may run a
     // GCV search on every window).
     let sigma_mm = match given_sigma_mm {
-        Some(given) => given.max(NOISE_FLOOR_PER_LENGTH * length_mm),
-        None => checked_against_differences(t, x, y, &w, global, unflagged).max(floor),
+        Some(given) => given,
+        None => checked_against_differences(t, x, y, &w, global, unflagged),
     };
     Some(TipSmoothing {
-        sigma_mm,
+        sigma_mm: sigma_mm.max(floor),
         lambda,
         effective_dof: f.trace,
         smoothed: (0..n).map(|k| Point::new(f.fx[k], f.fy[k])).collect(),
@@ -523,15 +524,21 @@ pub(crate) mod tests {
                 x[k] += jump.x;
                 y[k] += jump.y;
             }
-            let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
-            let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
-            assert_eq!(flagged, glitches);
-            assert!(
-                (s.sigma_mm - 0.05).abs() < 0.25 * 0.05,
-                "{glitches:?}: σ̂ = {}",
-                s.sigma_mm
-            );
+            finds_exactly(&t, &x, &y, &glitches);
         }
+    }
+
+    /// Checks that the smoother flags exactly `glitches` on the track and
+    /// finds its 0.05 mm noise to 25 %.
+    fn finds_exactly(t: &[f64], x: &[f64], y: &[f64], glitches: &[usize]) {
+        let s = smooth_tips(t, x, y, 20.0, None).unwrap();
+        let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
+        assert_eq!(flagged, glitches);
+        assert!(
+            (s.sigma_mm - 0.05).abs() < 0.25 * 0.05,
+            "{glitches:?}: σ̂ = {}",
+            s.sigma_mm
+        );
     }
 
     /// `glitches`' frames of [`noisy_rise`] jumped by 2-3 mm, alternately
@@ -551,14 +558,7 @@ pub(crate) mod tests {
     /// [`glitched_rise`] and finds its noise.
     fn all_found(seed: u64, glitches: &[usize]) {
         let (t, x, y) = glitched_rise(seed, glitches);
-        let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
-        let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
-        assert_eq!(flagged, glitches);
-        assert!(
-            (s.sigma_mm - 0.05).abs() < 0.25 * 0.05,
-            "σ̂ = {}",
-            s.sigma_mm
-        );
+        finds_exactly(&t, &x, &y, glitches);
     }
 
     #[test]
