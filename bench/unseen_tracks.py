@@ -71,6 +71,23 @@ from frame to frame (`correlated_noise_rho0.8` 0.047 mm, `rho0.95`
 noise of 0.08 mm in x and 0.02 in y (`anisotropic_x0.08_y0.02`, 0.036
 mm: one sigma for both coordinates).
 
+Found (2026-12-22, second session): `fast_sine_undersampled` was not the
+smoother's fault alone. Its noise hidden, the track counted as noise-free
+and each shape was conditioned on its noisy tip, as on every drive too
+fast for the frame rate. The joint fit's misfit is white there and is now
+taken as the noise (docs/accuracy-history.md): `fast_sine_undersampled`
+0.085 -> 0.024 mm, `fast_sine_period2.5` 0.107 -> 0.023,
+`fast_sine_sigma0.02` 0.035 -> 0.010, `fast_sine_drifting_profile` 0.067 ->
+0.028, `fast_quadratic_noisy` 0.060 -> 0.045; clean, and with clean shapes
+outside the family at that rate (whose misfit is smooth in the amplitude),
+the tips are met exactly as before (`fast_sine_clean`,
+`fast_quadratic_clean`). Still poor: a drive that jumps to a new random
+level at every frame (`random_level_every_frame`: a pseudo-random test
+signal whose response is faster than the frame interval): its motion is
+white in time, the smoother takes it all for noise (noise_mm 1.7 mm) and
+the fit averages it away, 1.56 mm where per-frame AngleOPT is at 0.003
+clean and 0.138 noisy; the evidence never leaves the mode it starts in.
+
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
 """
@@ -226,6 +243,19 @@ def cases():
     yield case("correlated_noise_rho0.8", grid(2, 40), taper, rho=0.8)
     yield case("correlated_noise_rho0.95", grid(2, 40), taper, rho=0.95)
     yield case("anisotropic_x0.08_y0.02", grid(2, 40), taper, sigma=(0.08, 0.02))
+    fast = lambda s, t: 0.035 * np.sin(2 * np.pi * t / 4) * (1 - 0.3 * s / L)
+    fast_quadratic = lambda s, t: -0.1 * np.sin(2 * np.pi * t / 4) ** 2 * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2)
+    yield case("fast_sine_clean", grid(2, 32), fast, sigma=0.0)
+    yield case("fast_sine_sigma0.02", grid(2, 32), fast, sigma=0.02)
+    yield case("fast_sine_period2.5", grid(2, 32),
+               lambda s, t: 0.035 * np.sin(2 * np.pi * t / 2.5) * (1 - 0.3 * s / L))
+    yield case("fast_sine_drifting_profile", grid(2, 40),
+               lambda s, t: 0.04 * np.sin(2 * np.pi * t / 4) * (1 + 0.4 * np.sin(2 * np.pi * t / 40) * u(s)))
+    yield case("fast_quadratic_clean", grid(2, 30), fast_quadratic, sigma=0.0)
+    yield case("fast_quadratic_noisy", grid(2, 30), fast_quadratic)
+    levels = np.random.default_rng(9).uniform(0, 1, 61)
+    yield case("random_level_every_frame", np.arange(61) * 0.5,
+               lambda s, t: -0.06 * np.interp(t, np.arange(61) * 0.5, levels) * (1 - 0.3 * s / L))
     yield case("clean_quadratic_large", grid(2, 30),
                lambda s, t: -0.13 * rise(t, 6) * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2), sigma=0.0)
 

@@ -380,14 +380,23 @@ fn run(
 
 /// Per-frame AngleOPT's backbone RMS on the clean track of `truth`: what
 /// `track` must equal on clean tracks ("as exact as today").
-fn per_frame_clean_rms(case: &Case, truth: &[Box<dyn Backbone>]) -> f64 {
+fn per_frame_clean_rms(times: &[f64], truth: &[Box<dyn Backbone>]) -> f64 {
     let tips: Vec<Point> = truth.iter().map(|b| b.at(L)).collect();
     let options = SolveOptions {
         method: Method::AngleOpt,
         ..SolveOptions::default()
     };
-    let solution = solve(&track_of_tips(case.times.clone(), &tips), &options);
+    let solution = solve(&track_of_tips(times.to_vec(), &tips), &options);
     track_backbone_rms(&solution, truth)
+}
+
+/// How many frames of `solution` have `status`.
+fn frames_with(solution: &eapshape::solver::TrackSolution, status: FrameStatus) -> usize {
+    solution
+        .frames
+        .iter()
+        .filter(|f| f.status == status)
+        .count()
 }
 
 /// Backbone RMS over all frames of `solution` and 41 arc lengths each.
@@ -418,7 +427,7 @@ fn track_method_recovers_every_case_against_independent_truth() {
         let truth: Vec<Box<dyn Backbone>> = case.times.iter().map(|&t| (case.motion)(t)).collect();
         let (clean, _) = run(&case, &truth, false, &options);
         let (noisy, report) = run(&case, &truth, true, &options);
-        let per_frame = per_frame_clean_rms(&case, &truth);
+        let per_frame = per_frame_clean_rms(&case.times, &truth);
         eprintln!(
             "{:<26} | {:.4} {:.4} | {:>5.1} % | {:.4} | {:.4}",
             case.name,
@@ -537,11 +546,7 @@ fn tips_rounded_to_whole_pixels_count_the_rounding_as_noise() {
         let noise_mm = fit.noise_mm;
         let rounding = pixel_mm / 12f64.sqrt();
         let rms = track_backbone_rms(&solution, &truth);
-        let outliers = solution
-            .frames
-            .iter()
-            .filter(|f| f.status == FrameStatus::Outlier)
-            .count();
+        let outliers = frames_with(&solution, FrameStatus::Outlier);
         eprintln!(
             "{pixel_mm} mm pixels: backbone {rms:.4} mm, noise_mm {noise_mm:.4} \
              (rounding {rounding:.4}), {outliers} outliers, {} iterations",
@@ -562,6 +567,75 @@ fn tips_rounded_to_whole_pixels_count_the_rounding_as_noise() {
             "{pixel_mm} mm: {} iterations",
             fit.iterations
         );
+    }
+}
+
+/// A drive too fast for the frame rate: a sine of period 4 s filmed at 2
+/// frames a second, 8 frames a period. The tip smoother, which sees noise
+/// only as what a smooth curve in time leaves, interpolated it noise and
+/// all (noise_mm 1.4e-5 at σ = 0.05 mm), the track counted as noise-free
+/// and each shape was conditioned on its noisy tip: 0.085 mm from the
+/// truth, per-frame AngleOPT's level, 17 noisy tips beyond reach
+/// `unreachable`. The shape fit's misfit is white, so it is noise. Clean,
+/// the same drive must still be met exactly, and so must a clean track
+/// whose shapes the family does not hold (a tip load swinging both ways
+/// at the same rate): that misfit is model error, smooth in the amplitude.
+#[test]
+fn motion_too_fast_for_the_frame_rate_does_not_hide_the_noise() {
+    let times = grid(2.0, 32.0);
+    let fast = |s: f64, t: f64| 0.035 * (2.0 * PI * t / 4.0).sin() * (1.0 - 0.3 * s / L);
+    let sine = actuated(fast);
+    let load: Motion = Box::new(|t| {
+        let f = 0.006 * (2.0 * PI * t / 4.0).sin();
+        Box::new(elastica(|_| 0.0, Point::new(f, 0.0), Point::zeros()))
+    });
+    for (name, motion, sigma) in [
+        ("fast sine, noisy", &sine, SIGMA),
+        ("fast sine, clean", &sine, 0.0),
+        ("fast tip load, clean", &load, 0.0),
+    ] {
+        let truth: Vec<Box<dyn Backbone>> = times.iter().map(|&t| motion(t)).collect();
+        let mut noise = Noise::new(5);
+        let tips: Vec<Point> = truth
+            .iter()
+            .map(|b| b.at(L) + Point::new(noise.normal(sigma), noise.normal(sigma)))
+            .collect();
+        let solution = solve(
+            &track_of_tips(times.clone(), &tips),
+            &SolveOptions::default(),
+        );
+        assert_eq!(solution.method, Method::Track, "{name}");
+        let noise_mm = solution.fit.as_ref().unwrap().noise_mm;
+        let rms = track_backbone_rms(&solution, &truth);
+        let worst_residual = solution
+            .frames
+            .iter()
+            .map(|f| f.residual_mm)
+            .fold(0.0, f64::max);
+        let unreachable = frames_with(&solution, FrameStatus::Unreachable);
+        eprintln!(
+            "{name}: backbone {rms:.4} mm, noise_mm {noise_mm:.4}, worst residual \
+             {worst_residual:.2e} mm, {unreachable} unreachable"
+        );
+        if sigma > 0.0 {
+            assert!(
+                (noise_mm - sigma).abs() <= 0.25 * sigma,
+                "{name}: noise_mm {noise_mm}"
+            );
+            assert!(rms <= 0.03, "{name}: backbone {rms:.4} mm");
+            assert_eq!(unreachable, 0, "{name}: a noisy tip beyond reach is noise");
+        } else {
+            assert!(noise_mm <= 1e-5 * L, "{name}: noise_mm {noise_mm}");
+            assert!(
+                worst_residual <= 1e-6,
+                "{name}: tips met to {worst_residual}"
+            );
+            let per_frame = per_frame_clean_rms(&times, &truth);
+            assert!(
+                rms <= per_frame.max(0.01) + 1e-4,
+                "{name}: backbone {rms:.4} mm, per-frame AngleOPT {per_frame:.4}"
+            );
+        }
     }
 }
 

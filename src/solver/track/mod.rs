@@ -47,7 +47,9 @@
 //!
 //! `λ_α`, `λ_b`, `λ_s` and the fit's `σ` (never below the tip smoother's
 //! noise estimate, [`super::smoothing`], or the user's, nor below the
-//! noise-free level [`NOISE_FREE_PER_LENGTH`]) maximise the
+//! noise-free level [`NOISE_FREE_PER_LENGTH`]; on a track the smoother
+//! read as noise-free, this σ is the noise where the fit's residuals are
+//! white, see `misfit_like_noise`) maximise the
 //! **marginal likelihood** of the tips, in its Laplace approximation at the
 //! MAP (the improper amplitude prior handled as in REML):
 //!
@@ -116,7 +118,8 @@ pub use family::ProfileFamily;
 #[serde(default, deny_unknown_fields)]
 pub struct TrackOptions {
     /// The tip noise σ per coordinate (mm), when known; `null` (default)
-    /// estimates it from the track (from its smoothing-spline residuals).
+    /// estimates it from the track (from its smoothing-spline residuals,
+    /// or the shape fit's where the spline interpolates them).
     #[schema(minimum = 0)]
     pub noise_mm: Option<f64>,
     /// Profile terms `p` beyond the uniform bend: 1 is a linear curvature
@@ -180,7 +183,8 @@ pub struct TrackSummary {
     /// `estimated` or `given`.
     pub noise_source: NoiseSource,
     /// σ the shape fit used, mm: `noise_mm`, or the shape family's own
-    /// misfit where that is larger (noise-free tracks).
+    /// misfit where that is larger (on a noise-free track, its model
+    /// error).
     pub fit_sigma_mm: f64,
     /// `λ_α`, the amplitude's smoothness (time in median steps).
     pub amplitude_smoothing: f64,
@@ -203,7 +207,9 @@ pub struct TrackSummary {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum NoiseSource {
-    /// From the track's smoothing-spline residuals.
+    /// From the track's smoothing-spline residuals, or, where the spline
+    /// interpolated the tips and the shape fit's residuals are white, from
+    /// those.
     Estimated,
     /// From the options.
     Given,
@@ -398,6 +404,82 @@ pub type FitProgress = (usize, usize);
 /// conditioned on its tip exactly.
 pub const NOISE_FREE_PER_LENGTH: f64 = 1e-5;
 
+/// A noise-free track's fitted σ counts as noise the tip smoother missed
+/// only above this multiple of the noise-free level (below it the evidence's
+/// σ sits at its floor, and what little it finds is rounding).
+const UNSEEN_NOISE_FACTOR: f64 = 2.0;
+
+/// The von Neumann ratio below which a fit's residuals count as smooth
+/// (model error) rather than white (noise), see [`misfit_like_noise`].
+/// White residuals give about 1; the family's misfit on clean tracks is
+/// near 0 in time order or in amplitude order (figures in
+/// docs/accuracy-history.md). For white Gaussian residuals the ratio's
+/// spread is 0.25 on 12 frames (the fewest `track` fits) and 0.14 on 40,
+/// and it falls below 0.5 on 1.3 % of 12-frame tracks and under 0.1 % from
+/// 20 frames (simulated); such a track stays noise-free, as before the
+/// check.
+const WHITE_RATIO: f64 = 0.5;
+
+/// Whether the fit's residuals at the kept frames, `z_k − tip(u_k)`, are
+/// noise rather than the family's model error. Noise is independent from
+/// frame to frame, so its residuals are white in any order of the frames;
+/// model error is a smooth function of the frame's shape, so its residuals
+/// are smooth in time (where the motion is, at the frame rate) or in the
+/// amplitude (where the profile holds still, however fast the motion).
+/// Smoothness is measured by the von Neumann ratio, half the mean squared
+/// difference of successive residuals over their mean square (trimmed,
+/// [`von_neumann_ratio`]): about 1 for white residuals, near 0 for smooth
+/// ones. The misfit is noise when both orders give at least
+/// [`WHITE_RATIO`].
+fn misfit_like_noise(family: &ProfileFamily, u: &[f64], z: &[Point], outlier: &[bool]) -> bool {
+    let m = family.parameters();
+    let kept: Vec<usize> = (0..z.len()).filter(|&k| !outlier[k]).collect();
+    let residual: Vec<Point> = kept
+        .iter()
+        .map(|&k| z[k] - family.tip(&u[k * m..(k + 1) * m]))
+        .collect();
+    let mut by_amplitude: Vec<usize> = (0..kept.len()).collect();
+    by_amplitude.sort_by(|&a, &b| u[kept[a] * m].total_cmp(&u[kept[b] * m]));
+    let by_time: Vec<usize> = (0..kept.len()).collect();
+    [by_time, by_amplitude]
+        .iter()
+        .all(|order| von_neumann_ratio(&residual, order) >= WHITE_RATIO)
+}
+
+/// Half the mean squared difference of successive `values` in `order`
+/// over their mean square, each mean without its largest tenth (not
+/// centred: a constant offset is as smooth as model error gets). About 1
+/// for white Gaussian residuals, whose squares and successive differences'
+/// squares are `σ² χ²₂` and `2 σ² χ²₂`, trimmed alike; near 0 for smooth
+/// ones. Trimmed, so that a glitch no one flagged (two differences and one
+/// square) does not make a smooth misfit look white; by a tenth, not to
+/// the median, which would triple the spread (simulated, 12 white
+/// frames: 0.25 trimmed, 0.48 by medians). 0 for fewer than two values or
+/// none non-zero.
+fn von_neumann_ratio(values: &[Point], order: &[usize]) -> f64 {
+    if order.len() < 2 {
+        return 0.0;
+    }
+    let square = trimmed_mean(order.iter().map(|&i| values[i].norm_squared()).collect());
+    if square == 0.0 {
+        return 0.0;
+    }
+    let successive = trimmed_mean(
+        order
+            .windows(2)
+            .map(|w| (values[w[1]] - values[w[0]]).norm_squared())
+            .collect(),
+    );
+    0.5 * successive / square
+}
+
+/// The mean of `values` (not empty) without their largest tenth.
+fn trimmed_mean(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let kept = values.len() - values.len() / 10;
+    values[..kept].iter().sum::<f64>() / kept as f64
+}
+
 /// Fits a whole track. `tips` is the tip smoother's result for the same
 /// track (noise, outliers, a start); `on_pass` is called between
 /// Gauss-Newton iterations and may stop the fit (`None` then).
@@ -538,12 +620,31 @@ pub fn fit_track(
             })
             .collect()
     };
-    let noise_free = tips.sigma_mm <= NOISE_FREE_PER_LENGTH * length;
+    // The tip smoother sees noise only where the motion is smooth in time
+    // at the frame rate: a motion too fast for it (a 0.25 Hz sine filmed
+    // at 2 frames a second) it interpolates, noise and all, and such a
+    // track read as noise-free had each shape conditioned on its noisy tip
+    // (0.085 mm from the truth at σ = 0.05 mm, per-frame AngleOPT's
+    // level; 0.024 fitted). The shape family sees the noise whatever the
+    // timing: the fit's σ is its misfit (0.041 mm there). That misfit is
+    // noise, not the family's model error, when it is white; see
+    // [`misfit_like_noise`].
+    let level = NOISE_FREE_PER_LENGTH * length;
+    let unseen_noise = noise_estimated
+        && tips.sigma_mm <= level
+        && s.sigma_mm > UNSEEN_NOISE_FACTOR * level
+        && misfit_like_noise(&family, &u, z, &outlier);
+    let noise_mm = if unseen_noise {
+        s.sigma_mm
+    } else {
+        tips.sigma_mm
+    };
+    let noise_free = noise_mm <= level;
     // A flagged frame whose tip the shapes reach on the way between its
     // neighbours' is caught mid-transition, not a glitch (see
-    // `reached_between`): within the outlier radius of the noise, as the
-    // smoother's own check measures it.
-    let reach_mm = smoothing::outlier_radius() * smoothing::glitch_sigma(tips.sigma_mm, length);
+    // `reached_between`): within the outlier radius of the track's noise,
+    // as the smoother's own check measures it.
+    let reach_mm = smoothing::outlier_radius() * smoothing::glitch_sigma(noise_mm, length);
     let kept: Vec<usize> = (0..n).filter(|&k| !outlier[k]).collect();
     let frames = (0..n)
         .map(|k| {
@@ -580,7 +681,7 @@ pub fn fit_track(
         .collect();
     Some(TrackFit {
         frames,
-        noise_mm: tips.sigma_mm,
+        noise_mm,
         noise_estimated,
         smoothing: s,
         iterations,
@@ -703,4 +804,76 @@ fn project_onto_tip(
         }
     }
     (r.norm() <= tolerance).then_some(q)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::solver::smoothing::tests::noise;
+
+    #[test]
+    fn the_von_neumann_ratio_is_one_for_white_residuals_and_near_zero_for_smooth_ones() {
+        let mut seed = 3;
+        let white: Vec<Point> = (0..400)
+            .map(|_| Point::new(noise(&mut seed), noise(&mut seed)))
+            .collect();
+        let order: Vec<usize> = (0..400).collect();
+        let ratio = von_neumann_ratio(&white, &order);
+        assert!((0.85..=1.15).contains(&ratio), "white: {ratio}");
+        // In any order.
+        let shuffled: Vec<usize> = (0..400).map(|k| (k * 7) % 400).collect();
+        let ratio = von_neumann_ratio(&white, &shuffled);
+        assert!((0.85..=1.15).contains(&ratio), "white, shuffled: {ratio}");
+        let smooth: Vec<Point> = (0..400)
+            .map(|k| Point::new((k as f64 / 30.0).sin(), 0.3))
+            .collect();
+        assert!(von_neumann_ratio(&smooth, &order) < 0.01);
+        // A constant offset is as smooth as residuals get; nothing to judge
+        // in fewer than two or all zero.
+        assert_eq!(
+            von_neumann_ratio(&[Point::new(0.2, -0.1); 9], &order[..9]),
+            0.0
+        );
+        assert_eq!(von_neumann_ratio(&white, &order[..1]), 0.0);
+        assert_eq!(von_neumann_ratio(&[Point::zeros(); 5], &order[..5]), 0.0);
+    }
+
+    /// Frames whose amplitudes jump about from frame to frame (a drive too
+    /// fast for the frame rate), the profile a taper: noise on their tips is
+    /// noise; a misfit that is a smooth function of the amplitude, or of the
+    /// time, is model error; a glitch left out is not judged.
+    #[test]
+    fn a_misfit_is_noise_only_when_white_in_time_and_in_amplitude() {
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let family = ProfileFamily::new(&chain, 2);
+        let m = family.parameters();
+        let frames = 60;
+        let mut seed = 7;
+        let amplitude = |k: usize| 0.8 * (2.0 * std::f64::consts::PI * k as f64 / 7.3).sin();
+        let u: Vec<f64> = (0..frames)
+            .flat_map(|k| [amplitude(k), -0.3, 0.0])
+            .collect();
+        assert_eq!(m, 3);
+        let tip = |k: usize| family.tip(&u[k * m..(k + 1) * m]);
+        let mut outlier = vec![false; frames];
+        let noisy: Vec<Point> = (0..frames)
+            .map(|k| tip(k) + 0.05 * Point::new(noise(&mut seed), noise(&mut seed)))
+            .collect();
+        assert!(misfit_like_noise(&family, &u, &noisy, &outlier));
+        let in_amplitude: Vec<Point> = (0..frames)
+            .map(|k| tip(k) + 0.01 * Point::new(amplitude(k).powi(2), amplitude(k)))
+            .collect();
+        assert!(!misfit_like_noise(&family, &u, &in_amplitude, &outlier));
+        let in_time: Vec<Point> = (0..frames)
+            .map(|k| tip(k) + 0.01 * Point::new((k as f64 / 20.0).cos(), 0.5))
+            .collect();
+        assert!(!misfit_like_noise(&family, &u, &in_time, &outlier));
+        // A glitch no one flagged does not make model error white (the
+        // ratio is trimmed), and a frame left out is not judged.
+        let mut glitched = in_amplitude.clone();
+        glitched[30] += Point::new(2.0, -2.0);
+        assert!(!misfit_like_noise(&family, &u, &glitched, &outlier));
+        outlier[30] = true;
+        assert!(!misfit_like_noise(&family, &u, &glitched, &outlier));
+    }
 }
