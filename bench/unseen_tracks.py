@@ -81,12 +81,14 @@ taken as the noise (docs/accuracy-history.md): `fast_sine_undersampled`
 0.028, `fast_quadratic_noisy` 0.060 -> 0.045; clean, and with clean shapes
 outside the family at that rate (whose misfit is smooth in the amplitude),
 the tips are met exactly as before (`fast_sine_clean`,
-`fast_quadratic_clean`). Still poor: a drive that jumps to a new random
-level at every frame (`random_level_every_frame`: a pseudo-random test
-signal whose response is faster than the frame interval): its motion is
-white in time, the smoother takes it all for noise (noise_mm 1.7 mm) and
-the fit averages it away, 1.56 mm where per-frame AngleOPT is at 0.003
-clean and 0.138 noisy; the evidence never leaves the mode it starts in.
+`fast_quadratic_clean`). And a drive that jumps to a new random level at
+every frame (`random_level_every_frame`: a pseudo-random test signal whose
+response is faster than the frame interval) had been averaged away: its
+motion is white in time, the smoother took it all for noise (noise_mm 1.7
+mm) and the evidence never left that mode, 1.56 mm where per-frame
+AngleOPT is at 0.003 clean and 0.138 noisy. Its misfit lies along the tip
+path, and the evidence run from each frame's own tip is now tried there:
+0.023 mm (noise_mm 0.042).
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.

@@ -270,9 +270,7 @@ impl Factor {
         );
     }
 
-    /// `log det A = Σ log d_i` (for the Laplace evidence the tests check
-    /// the fits against).
-    #[cfg(test)]
+    /// `log det A = Σ log d_i` (for the Laplace evidence).
     pub(crate) fn log_det(&self) -> f64 {
         self.band.iter().step_by(self.w + 1).map(|d| d.ln()).sum()
     }

@@ -595,48 +595,86 @@ fn motion_too_fast_for_the_frame_rate_does_not_hide_the_noise() {
         ("fast tip load, clean", &load, 0.0),
     ] {
         let truth: Vec<Box<dyn Backbone>> = times.iter().map(|&t| motion(t)).collect();
-        let mut noise = Noise::new(5);
-        let tips: Vec<Point> = truth
-            .iter()
-            .map(|b| b.at(L) + Point::new(noise.normal(sigma), noise.normal(sigma)))
-            .collect();
-        let solution = solve(
-            &track_of_tips(times.clone(), &tips),
-            &SolveOptions::default(),
-        );
-        assert_eq!(solution.method, Method::Track, "{name}");
-        let noise_mm = solution.fit.as_ref().unwrap().noise_mm;
-        let rms = track_backbone_rms(&solution, &truth);
-        let worst_residual = solution
-            .frames
-            .iter()
-            .map(|f| f.residual_mm)
-            .fold(0.0, f64::max);
-        let unreachable = frames_with(&solution, FrameStatus::Unreachable);
-        eprintln!(
-            "{name}: backbone {rms:.4} mm, noise_mm {noise_mm:.4}, worst residual \
-             {worst_residual:.2e} mm, {unreachable} unreachable"
-        );
-        if sigma > 0.0 {
-            assert!(
-                (noise_mm - sigma).abs() <= 0.25 * sigma,
-                "{name}: noise_mm {noise_mm}"
-            );
-            assert!(rms <= 0.03, "{name}: backbone {rms:.4} mm");
-            assert_eq!(unreachable, 0, "{name}: a noisy tip beyond reach is noise");
-        } else {
-            assert!(noise_mm <= 1e-5 * L, "{name}: noise_mm {noise_mm}");
-            assert!(
-                worst_residual <= 1e-6,
-                "{name}: tips met to {worst_residual}"
-            );
-            let per_frame = per_frame_clean_rms(&times, &truth);
-            assert!(
-                rms <= per_frame.max(0.01) + 1e-4,
-                "{name}: backbone {rms:.4} mm, per-frame AngleOPT {per_frame:.4}"
-            );
-        }
+        recovered_with_its_noise(name, &times, &truth, sigma);
     }
+}
+
+/// Solves the track of `truth`'s tips at `times` with Gaussian noise
+/// `sigma` (seeded), and checks it as the truth tests do: noisy, the noise
+/// found within 25 %, the backbone within 0.03 mm and no frame
+/// `unreachable` (a noisy tip beyond reach is noise); clean, the track
+/// taken as noise-free, every tip met to 1e-6 mm and the backbone as close
+/// as per-frame AngleOPT's (or 0.01 mm).
+fn recovered_with_its_noise(name: &str, times: &[f64], truth: &[Box<dyn Backbone>], sigma: f64) {
+    let mut noise = Noise::new(5);
+    let tips: Vec<Point> = truth
+        .iter()
+        .map(|b| b.at(L) + Point::new(noise.normal(sigma), noise.normal(sigma)))
+        .collect();
+    let solution = solve(
+        &track_of_tips(times.to_vec(), &tips),
+        &SolveOptions::default(),
+    );
+    assert_eq!(solution.method, Method::Track, "{name}");
+    let noise_mm = solution.fit.as_ref().unwrap().noise_mm;
+    let rms = track_backbone_rms(&solution, truth);
+    let worst_residual = solution
+        .frames
+        .iter()
+        .map(|f| f.residual_mm)
+        .fold(0.0, f64::max);
+    let unreachable = frames_with(&solution, FrameStatus::Unreachable);
+    eprintln!(
+        "{name}: backbone {rms:.4} mm, noise_mm {noise_mm:.4}, worst residual \
+         {worst_residual:.2e} mm, {unreachable} unreachable"
+    );
+    if sigma > 0.0 {
+        assert!(
+            (noise_mm - sigma).abs() <= 0.25 * sigma,
+            "{name}: noise_mm {noise_mm}"
+        );
+        assert!(rms <= 0.03, "{name}: backbone {rms:.4} mm");
+        assert_eq!(unreachable, 0, "{name}: a noisy tip beyond reach is noise");
+    } else {
+        assert!(noise_mm <= 1e-5 * L, "{name}: noise_mm {noise_mm}");
+        assert!(
+            worst_residual <= 1e-6,
+            "{name}: tips met to {worst_residual}"
+        );
+        let per_frame = per_frame_clean_rms(times, truth);
+        assert!(
+            rms <= per_frame.max(0.01) + 1e-4,
+            "{name}: backbone {rms:.4} mm, per-frame AngleOPT {per_frame:.4}"
+        );
+    }
+}
+
+/// A drive that jumps to a new random level at every frame (a
+/// pseudo-random test signal whose response is faster than the 0.5 s
+/// between frames). Its motion is white in time, so the tip smoother took
+/// it all for noise (noise_mm 1.7 mm) and the evidence, never below that
+/// σ, kept one shape for every frame: 1.56 mm from the truth in the
+/// unseen-track sweep, where per-frame AngleOPT is at 0.003 mm clean and
+/// 0.14 noisy. Motion moves the tips along the shapes' tip path, noise
+/// scatters them every way: the evidence run from each frame's own tip
+/// finds the track's mode.
+#[test]
+fn a_drive_that_jumps_every_frame_is_motion_not_noise() {
+    let times = grid(2.0, 30.0);
+    let mut draw = Noise::new(9);
+    let levels: Vec<f64> = times.iter().map(|_| draw.uniform()).collect();
+    let truth: Vec<Box<dyn Backbone>> = levels
+        .iter()
+        .map(|&level| -> Box<dyn Backbone> {
+            Box::new(elastica(
+                move |s| -0.06 * level * (1.0 - 0.3 * s / L),
+                Point::zeros(),
+                Point::zeros(),
+            ))
+        })
+        .collect();
+    recovered_with_its_noise("random level every frame, noisy", &times, &truth, SIGMA);
+    recovered_with_its_noise("random level every frame, clean", &times, &truth, 0.0);
 }
 
 #[test]

@@ -29,6 +29,14 @@ const PROFILE_RIDGE: f64 = 1.0;
 /// one σ), and the banded factorisations stay well conditioned.
 const MAX_WEIGHT: f64 = 1e10;
 
+/// How many times the misfit's squares along the tip path must exceed
+/// those across it for the misfit to count as motion the fit did not
+/// follow ([`Problem::misfit_along_path`]). For noise the two are about
+/// equal (their ratio's spread about `2 / √K` on `K` frames, 0.6 on 12
+/// frames); for a tip that jumps along its path, the across part is the
+/// path's own bend over the jumps.
+const ALONG_PATH: f64 = 4.0;
+
 /// Gauss-Newton iterations towards the MAP of the starting weights before
 /// the weights are first updated: enough for the profile to leave the
 /// straight start, since the rounds after converge shapes and weights
@@ -413,9 +421,43 @@ impl<'a> Problem<'a> {
         }
     }
 
+    /// Whether the misfit at `u` lies along the shapes' tip path rather
+    /// than about it: the residuals' squares along each frame's amplitude
+    /// direction `∂tip/∂α` exceed those across it [`ALONG_PATH`]-fold.
+    /// Noise scatters tips alike in every direction (the two are about
+    /// equal, the along part a little less where the amplitudes follow
+    /// it); motion the fit did not follow moves them along the path. Read
+    /// off the data term's linearisation (`at`'s where the weights settled
+    /// there): the amplitude's gradient is `J_αᵀ r` and its diagonal entry
+    /// `‖J_α‖²`, so the part along is their quotient's sum.
+    pub(super) fn misfit_along_path(&self, at: Option<&Converged>, u: &[f64]) -> bool {
+        let fresh;
+        let lin = match at {
+            Some(c) => &c.lin,
+            None => {
+                fresh = self.linearise(u);
+                &fresh
+            }
+        };
+        let m = self.m();
+        let per_frame = m * (m + 1) / 2;
+        let along: f64 = (0..self.frames())
+            .filter(|&k| self.w[k] > 0.0 && lin.blocks[k * per_frame] > 0.0)
+            .map(|k| lin.grad[k * m].powi(2) / (self.w[k] * lin.blocks[k * per_frame]))
+            .sum();
+        let across = 2.0 * lin.misfit - along;
+        along > ALONG_PATH * across
+    }
+
+    /// Laplace log evidence of `s` with the model linearised at `u`, its
+    /// MAP for `s`: what compares two modes of the evidence that the fixed
+    /// point reached from different starts (see `fit_track`).
+    pub(super) fn log_evidence_at(&self, u: &[f64], s: Smoothing) -> f64 {
+        self.log_evidence(&self.linearise(u), u, s)
+    }
+
     /// Laplace log evidence of `s` on the model linearised at `u` (what
     /// [`Self::evidence_step`] makes stationary; the tests check that).
-    #[cfg(test)]
     fn log_evidence(&self, lin: &Linear, u: &[f64], s: Smoothing) -> f64 {
         let prior = self.prior(s);
         let pu = prior.mul(u);
@@ -785,6 +827,35 @@ mod tests {
         // The weights' range holds whatever the factor.
         assert_eq!(o.jump(0, 1e9, 1e3), MAX_WEIGHT);
     }
+    /// Tips about one shape: scattered by noise in every direction, the
+    /// misfit is not along the path; moved by a drive to a new amplitude
+    /// at every frame, it is (the path's bend over the jumps is across).
+    #[test]
+    fn a_misfit_of_motion_lies_along_the_tip_path_and_noise_does_not() {
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let family = ProfileFamily::new(&chain, 2);
+        let mut seed = 5u64;
+        let frames = 40;
+        let t: Vec<f64> = (0..frames).map(|k| k as f64).collect();
+        let rest = [-0.5, -0.2, 0.0];
+        let u: Vec<f64> = (0..frames).flat_map(|_| rest).collect();
+        let misfit = |z: Vec<Point>| {
+            Problem::new(&family, &t, z, vec![1.0; frames]).misfit_along_path(None, &u)
+        };
+        let at_rest = family.tip(&rest);
+        let noisy: Vec<Point> = (0..frames)
+            .map(|_| {
+                let mut d = || 0.05 * smoothing::tests::noise(&mut seed);
+                at_rest + Point::new(d(), d())
+            })
+            .collect();
+        assert!(!misfit(noisy));
+        let jumping: Vec<Point> = (0..frames)
+            .map(|k| family.tip(&[-0.5 + 0.6 * ((k * 7) % 11) as f64 / 11.0 - 0.3, -0.2, 0.0]))
+            .collect();
+        assert!(misfit(jumping));
+    }
+
     #[test]
     fn the_evidence_fixed_point_is_a_maximum_of_the_laplace_evidence() {
         // A taper actuator's step response with seeded 0.05 mm noise.

@@ -66,7 +66,10 @@
 //! depend on the sampling: on a long track it is chosen on an evenly
 //! decimated copy of at most [`SELECTION_FRAMES`] frames and then used for
 //! the whole. A unit test checks that the fixed point is a maximum of the
-//! Laplace evidence.
+//! Laplace evidence. Where the misfit it ends at lies along the shapes'
+//! tip path (motion the fit did not follow, not noise), it is run once
+//! more from each frame's own tip, and the mode of decisively higher
+//! evidence kept.
 //!
 //! # Outliers and uncertainty
 //!
@@ -420,6 +423,18 @@ const UNSEEN_NOISE_FACTOR: f64 = 2.0;
 /// check.
 const WHITE_RATIO: f64 = 0.5;
 
+/// The amplitude weight the evidence starts from where it is run from each
+/// frame's own tip: loose enough that the first steps follow the tips
+/// (the weights then move to their fixed point).
+const LOOSE_AMPLITUDE: f64 = 1e-6;
+
+/// How much higher (nats) the evidence of the mode reached from each
+/// frame's own tip must be to replace the one reached from the smoothed
+/// tips: odds of e¹⁰ ≈ 2·10⁴, far beyond the evidence's own rounding and
+/// the small shifts a second start finds on ordinary tracks (0.4 nats on
+/// the noisy taper); on the tracks it is for, hundreds.
+const DECISIVE_EVIDENCE: f64 = 10.0;
+
 /// Whether the fit's residuals at the kept frames, `z_k − tip(u_k)`, are
 /// noise rather than the family's model error. Noise is independent from
 /// frame to frame, so its residuals are white in any order of the frames;
@@ -503,10 +518,15 @@ pub fn fit_track(
 
     // Start: the arc through each smoothed tip (its chord makes half the
     // tip's deflection with +y), straight profile.
-    let mut u = vec![0.0; n * m];
-    for (k, p) in tips.smoothed.iter().enumerate() {
-        u[k * m] = 2.0 * (p.y.atan2(p.x) - NEUTRAL_ANGLE);
-    }
+    let arcs_through = |points: &mut dyn Iterator<Item = &Point>| -> Vec<f64> {
+        let mut u = Vec::with_capacity(n * m);
+        for p in points {
+            u.push(2.0 * (p.y.atan2(p.x) - NEUTRAL_ANGLE));
+            u.extend(std::iter::repeat_n(0.0, m - 1));
+        }
+        u
+    };
+    let mut u = arcs_through(&mut tips.smoothed.iter());
     // The fit's σ never goes below the tips' noise, nor below the level at
     // which a track counts as noise-free: there the shapes are fitted as
     // smoothly as at that level and then conditioned on each tip exactly,
@@ -560,6 +580,38 @@ pub fn fit_track(
             break;
         }
     }
+    // A drive that moves the tip to a new level at every frame (a
+    // pseudo-random test signal whose response is faster than the frame
+    // interval) is white in time: the tip smoother takes the motion for
+    // noise (1.7 mm on such a track), and the evidence, never below that σ,
+    // keeps one shape for every frame. But noise scatters the tips about
+    // the shapes' tip path in every direction, and motion moves them along
+    // it; where the misfit lies along the path, the evidence is also run
+    // from the other end, each frame's arc through its own tip and σ at
+    // the noise-free level, and that mode kept where its evidence is
+    // decisively higher. Then the smoother's σ says nothing.
+    let level = NOISE_FREE_PER_LENGTH * length;
+    let mut from_own_tips = false;
+    if noise_estimated && sub.misfit_along_path(map.as_ref(), &us) {
+        let mut alternative = arcs_through(&mut pick.iter().map(|&k| &z[k]));
+        let start = Smoothing {
+            amplitude: LOOSE_AMPLITUDE,
+            profile: 1.0,
+            shape: 1.0,
+            sigma_mm: level,
+        };
+        let chosen = sub.fit_hyper(&mut alternative, start, level, 50);
+        iterations += chosen.iterations;
+        let gain =
+            sub.log_evidence_at(&alternative, chosen.smoothing) - sub.log_evidence_at(&us, s);
+        if gain > DECISIVE_EVIDENCE {
+            us = alternative;
+            s = chosen.smoothing;
+            map = chosen.map;
+            from_own_tips = true;
+        }
+    }
+    let smoother_sigma = if from_own_tips { level } else { tips.sigma_mm };
     pass = 2;
     let problem;
     let problem = if stride == 1 {
@@ -586,7 +638,12 @@ pub fn fit_track(
             // more than 1e-10 rad and saved no full-track step, at three
             // walks a frame).
             let q = &mut u[k * m..(k + 1) * m];
-            if let Some(step) = family.amplitude_step(q, tips.smoothed[k], &mut jac) {
+            let anchor = if from_own_tips {
+                z[k]
+            } else {
+                tips.smoothed[k]
+            };
+            if let Some(step) = family.amplitude_step(q, anchor, &mut jac) {
                 q[0] += step;
             }
         }
@@ -629,15 +686,14 @@ pub fn fit_track(
     // timing: the fit's σ is its misfit (0.041 mm there). That misfit is
     // noise, not the family's model error, when it is white; see
     // [`misfit_like_noise`].
-    let level = NOISE_FREE_PER_LENGTH * length;
     let unseen_noise = noise_estimated
-        && tips.sigma_mm <= level
+        && smoother_sigma <= level
         && s.sigma_mm > UNSEEN_NOISE_FACTOR * level
         && misfit_like_noise(&family, &u, z, &outlier);
     let noise_mm = if unseen_noise {
         s.sigma_mm
     } else {
-        tips.sigma_mm
+        smoother_sigma
     };
     let noise_free = noise_mm <= level;
     // A flagged frame whose tip the shapes reach on the way between its
