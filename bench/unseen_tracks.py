@@ -88,7 +88,11 @@ motion is white in time, the smoother took it all for noise (noise_mm 1.7
 mm) and the evidence never left that mode, 1.56 mm where per-frame
 AngleOPT is at 0.003 clean and 0.138 noisy. Its misfit lies along the tip
 path, and the evidence run from each frame's own tip is now tried there:
-0.023 mm (noise_mm 0.042).
+0.023 mm (noise_mm 0.042); on 1,201 frames, with the weights then chosen
+on the whole track, 0.024 (`random_level_1201_frames`). Still poor: such
+a drive with a glitch (0.051: the smoother flags nothing at its sigma of
+1.7 mm), and with levels of both signs (0.238; 0.024 with
+`--no-adaptive`, whose per-frame bounds assume smooth motion).
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
@@ -258,6 +262,9 @@ def cases():
     levels = np.random.default_rng(9).uniform(0, 1, 61)
     yield case("random_level_every_frame", np.arange(61) * 0.5,
                lambda s, t: -0.06 * np.interp(t, np.arange(61) * 0.5, levels) * (1 - 0.3 * s / L))
+    many_levels = np.random.default_rng(7).uniform(0, 1, 1201)
+    yield case("random_level_1201_frames", np.arange(1201) * 0.5,
+               lambda s, t: -0.06 * np.interp(t, np.arange(1201) * 0.5, many_levels) * (1 - 0.3 * s / L))
     yield case("clean_quadratic_large", grid(2, 30),
                lambda s, t: -0.13 * rise(t, 6) * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2), sigma=0.0)
 

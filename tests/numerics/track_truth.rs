@@ -660,21 +660,28 @@ fn recovered_with_its_noise(name: &str, times: &[f64], truth: &[Box<dyn Backbone
 /// finds the track's mode.
 #[test]
 fn a_drive_that_jumps_every_frame_is_motion_not_noise() {
-    let times = grid(2.0, 30.0);
-    let mut draw = Noise::new(9);
-    let levels: Vec<f64> = times.iter().map(|_| draw.uniform()).collect();
-    let truth: Vec<Box<dyn Backbone>> = levels
-        .iter()
-        .map(|&level| -> Box<dyn Backbone> {
-            Box::new(elastica(
-                move |s| -0.06 * level * (1.0 - 0.3 * s / L),
-                Point::zeros(),
-                Point::zeros(),
-            ))
-        })
-        .collect();
-    recovered_with_its_noise("random level every frame, noisy", &times, &truth, SIGMA);
-    recovered_with_its_noise("random level every frame, clean", &times, &truth, 0.0);
+    // 61 frames, and 1,201 (whose priors are chosen on the whole track: on
+    // a decimated copy, frames 1.5 s apart, the amplitude weight smoothed
+    // the jumps away, 0.121 mm in the sweep).
+    for (frames, name) in [(61, "61 frames"), (1201, "1,201 frames")] {
+        let times: Vec<f64> = (0..frames).map(|k| 0.5 * k as f64).collect();
+        let mut draw = Noise::new(9);
+        let truth: Vec<Box<dyn Backbone>> = times
+            .iter()
+            .map(|_| -> Box<dyn Backbone> {
+                let level = draw.uniform();
+                Box::new(elastica(
+                    move |s| -0.06 * level * (1.0 - 0.3 * s / L),
+                    Point::zeros(),
+                    Point::zeros(),
+                ))
+            })
+            .collect();
+        for (sigma, noise) in [(SIGMA, "noisy"), (0.0, "clean")] {
+            let case = format!("random level every frame, {name}, {noise}");
+            recovered_with_its_noise(&case, &times, &truth, sigma);
+        }
+    }
 }
 
 #[test]

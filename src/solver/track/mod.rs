@@ -648,11 +648,23 @@ pub fn fit_track(
             }
         }
         problem = Problem::new(&family, &times, z.to_vec(), weights);
+        if from_own_tips {
+            // Motion white in time has no time scale for the priors'
+            // strength per unit time to carry from the decimated copy
+            // (frames 3 steps apart gave the 1,201-frame track an amplitude
+            // weight that smoothed its jumps away): chosen again on the
+            // whole track, a cost only such tracks pay.
+            let chosen = problem.fit_hyper(&mut u, s, level, 50);
+            iterations += chosen.iterations;
+            s = chosen.smoothing;
+            map = chosen.map;
+        }
         &problem
     };
-    // On an undecimated track whose weights settled, the choice ended at
-    // their MAP.
-    let converged = match map.filter(|_| stride == 1) {
+    // On a track whose weights settled on all its frames, the choice ended
+    // at their MAP.
+    let chosen_on_all = stride == 1 || from_own_tips;
+    let converged = match map.filter(|_| chosen_on_all) {
         Some(map) => map,
         None => problem
             .converge(&mut u, s, MAX_ITERATIONS, || progress(pass))
