@@ -51,7 +51,7 @@ pub const MAX_FRAME_INDEX: u64 = (1 << 53) - 1;
 
 impl FrameRange {
     /// A range as a client wrote it, each end checked against
-    /// [`MAX_FRAME_INDEX`] under the name the front end gives it.
+    /// `MAX_FRAME_INDEX` (2⁵³ − 1) under the name the front end gives it.
     pub fn new(from: Option<u64>, to: Option<u64>, names: [&str; 2]) -> Result<Self, InputError> {
         for (value, name) in [(from, names[0]), (to, names[1])] {
             if let Some(v) = value.filter(|v| *v > MAX_FRAME_INDEX) {

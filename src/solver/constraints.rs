@@ -351,7 +351,7 @@ impl FrameConstraints {
 
     /// The largest violation of any constraint by `theta` (0 when feasible),
     /// the bounds the monotone rows imply included (a breach of one of
-    /// those is shared among several rows of [`Self::as_matrix`]; this is
+    /// those is shared among several rows of `as_matrix`; this is
     /// the stricter measure, for admissibility).
     pub fn violation(&self, theta: &[f64]) -> f64 {
         self.worst(theta, Implied::Read).map_or(0.0, |(_, v)| v)

@@ -78,7 +78,7 @@
 //! noisy tip's family member often bends against the monotone or adaptive
 //! constraints — and for the frames with a tip tolerance that the fast
 //! path above leaves to it): Newton's method on the optimality conditions, each step
-//! a QP solved by the dual active-set method of [`super::active_set`] in a
+//! a QP solved by the dual active-set method of `solver::active_set` in a
 //! few microseconds. The tip condition
 //! is linearised as two equalities (τ = 0) or as a polygon of 16 tangents
 //! to the tip's disc turned to touch it where the tip lies (τ > 0); every

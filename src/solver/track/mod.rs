@@ -937,11 +937,18 @@ mod tests {
             .collect();
         assert!(!misfit_like_noise(&family, &u, &in_time, &outlier));
         // A glitch no one flagged does not make model error white (the
-        // ratio is trimmed), and a frame left out is not judged.
+        // ratio is trimmed); glitches on more frames than the trim would,
+        // and frames left out are not judged.
         let mut glitched = in_amplitude.clone();
         glitched[30] += Point::new(2.0, -2.0);
         assert!(!misfit_like_noise(&family, &u, &glitched, &outlier));
-        outlier[30] = true;
+        for k in [5, 12, 20, 27, 41, 48, 55] {
+            glitched[k] += Point::new(-2.0, 1.5);
+        }
+        assert!(misfit_like_noise(&family, &u, &glitched, &outlier));
+        for k in [5, 12, 20, 27, 30, 41, 48, 55] {
+            outlier[k] = true;
+        }
         assert!(!misfit_like_noise(&family, &u, &glitched, &outlier));
     }
 }
