@@ -827,6 +827,7 @@ mod tests {
         // The weights' range holds whatever the factor.
         assert_eq!(o.jump(0, 1e9, 1e3), MAX_WEIGHT);
     }
+
     /// Tips about one shape: scattered by noise in every direction, the
     /// misfit is not along the path; moved by a drive to a new amplitude
     /// at every frame, it is (the path's bend over the jumps is across).

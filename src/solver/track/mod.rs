@@ -602,6 +602,9 @@ pub fn fit_track(
         };
         let chosen = sub.fit_hyper(&mut alternative, start, level, 50);
         iterations += chosen.iterations;
+        if progress(2).is_break() {
+            return None;
+        }
         let gain =
             sub.log_evidence_at(&alternative, chosen.smoothing) - sub.log_evidence_at(&us, s);
         if gain > DECISIVE_EVIDENCE {
@@ -658,6 +661,9 @@ pub fn fit_track(
             iterations += chosen.iterations;
             s = chosen.smoothing;
             map = chosen.map;
+            if progress(pass).is_break() {
+                return None;
+            }
         }
         &problem
     };
