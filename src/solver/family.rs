@@ -9,6 +9,7 @@ use std::f64::consts::FRAC_PI_2;
 use nalgebra::{Matrix2, Vector2};
 
 use crate::kinematics::{Chain, Heading, Point, NEUTRAL_ANGLE};
+use crate::solver::halved_until_closer;
 
 /// The linear-curvature family `κ(s) = a + b s / L`, written as
 /// `θ_i = π/2 + a·A_i + b·B_i`.
@@ -84,22 +85,11 @@ impl CurvatureFamily {
             let step = (mtm + Matrix2::identity() * damping)
                 .lu()
                 .solve(&(m.transpose() * r))?;
-            let mut scale = 1.0;
-            loop {
+            ((p, m), r) = halved_until_closer(r.norm(), 1e-6, |scale| {
                 let trial = p + step * scale;
-                let (t_tip, t_m) = self.tip_and_jacobian(chain, trial);
-                let t_r = target - t_tip;
-                if t_r.norm() < r.norm() {
-                    p = trial;
-                    m = t_m;
-                    r = t_r;
-                    break;
-                }
-                scale *= 0.5;
-                if scale < 1e-6 {
-                    return None;
-                }
-            }
+                let (tip, jacobian) = self.tip_and_jacobian(chain, trial);
+                ((trial, jacobian), target - tip)
+            })?;
         }
         (r.norm() <= tol).then_some((p, max_iterations))
     }

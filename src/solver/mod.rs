@@ -53,6 +53,30 @@ pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
+/// Backtracking along a Newton step towards a tip: the first trial at
+/// `scale` = 1, ½, ¼, … (no smaller than `floor`) whose tip residual is
+/// shorter than `current_mm`, with that residual; `None` when none is.
+/// `at(scale)` makes the trial and its residual. The one step-halving rule
+/// of the families' Newton iterations onto a tip (the linear-curvature
+/// family's `reach`, the track fit's conditioning on a noise-free tip).
+pub(crate) fn halved_until_closer<T>(
+    current_mm: f64,
+    floor: f64,
+    mut at: impl FnMut(f64) -> (T, Point),
+) -> Option<(T, Point)> {
+    let mut scale = 1.0;
+    loop {
+        let (trial, r) = at(scale);
+        if r.norm() < current_mm {
+            return Some((trial, r));
+        }
+        scale *= 0.5;
+        if scale < floor {
+            return None;
+        }
+    }
+}
+
 /// `y += a x` over the shorter slice's length, the solvers' one axpy. The
 /// loop runs over two slices cut to one length, so the compiler drops the
 /// bounds checks and vectorises it (a zip of the two had cost a third more

@@ -369,11 +369,7 @@ fn run(
             .filter(|(_, f)| f.status == FrameStatus::Outlier)
             .map(|(k, _)| k)
             .collect(),
-        max_clean_residual: solution
-            .frames
-            .iter()
-            .map(|f| f.residual_mm)
-            .fold(0.0, f64::max),
+        max_clean_residual: worst_residual(&solution),
     };
     (outcome, report)
 }
@@ -388,6 +384,15 @@ fn per_frame_clean_rms(times: &[f64], truth: &[Box<dyn Backbone>]) -> f64 {
     };
     let solution = solve(&track_of_tips(times.to_vec(), &tips), &options);
     track_backbone_rms(&solution, truth)
+}
+
+/// The largest tip residual of `solution`'s frames, mm.
+fn worst_residual(solution: &eapshape::solver::TrackSolution) -> f64 {
+    solution
+        .frames
+        .iter()
+        .map(|f| f.residual_mm)
+        .fold(0.0, f64::max)
 }
 
 /// How many frames of `solution` have `status`.
@@ -618,11 +623,7 @@ fn recovered_with_its_noise(name: &str, times: &[f64], truth: &[Box<dyn Backbone
     assert_eq!(solution.method, Method::Track, "{name}");
     let noise_mm = solution.fit.as_ref().unwrap().noise_mm;
     let rms = track_backbone_rms(&solution, truth);
-    let worst_residual = solution
-        .frames
-        .iter()
-        .map(|f| f.residual_mm)
-        .fold(0.0, f64::max);
+    let worst_residual = worst_residual(&solution);
     let unreachable = frames_with(&solution, FrameStatus::Unreachable);
     eprintln!(
         "{name}: backbone {rms:.4} mm, noise_mm {noise_mm:.4}, worst residual \

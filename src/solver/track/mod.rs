@@ -102,8 +102,8 @@ use super::angleopt::Finish;
 use super::constraints::{self, BendDirection, FrameConstraints};
 use super::smoothing::{self, TipSmoothing};
 use super::{
-    AngleOpt, AngleOptOptions, Checkpoint, FrameFit, FrameSolution, FrameStatus, Method,
-    SolveOptions, TrackSolution, REACHED_MM,
+    halved_until_closer, AngleOpt, AngleOptOptions, Checkpoint, FrameFit, FrameSolution,
+    FrameStatus, Method, SolveOptions, TrackSolution, REACHED_MM,
 };
 use crate::error::InputError;
 use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
@@ -860,22 +860,12 @@ fn project_onto_tip(
         let sjt = metric * j.transpose();
         let step =
             &sjt * (&j * &sjt).try_inverse()? * nalgebra::DVector::from_column_slice(&[r.x, r.y]);
-        let mut scale = 1.0;
-        loop {
+        ((q, jac), r) = halved_until_closer(r.norm(), 1e-9, |scale| {
             let trial: Vec<f64> = (0..m).map(|a| q[a] + scale * step[a]).collect();
             let mut trial_jac = vec![0.0; 2 * m];
-            let trial_r = target - family.tip_and_jacobian(&trial, &mut trial_jac);
-            if trial_r.norm() < r.norm() {
-                q = trial;
-                r = trial_r;
-                jac = trial_jac;
-                break;
-            }
-            scale *= 0.5;
-            if scale < 1e-9 {
-                return None;
-            }
-        }
+            let r = target - family.tip_and_jacobian(&trial, &mut trial_jac);
+            ((trial, trial_jac), r)
+        })?;
     }
     (r.norm() <= tolerance).then_some(q)
 }
