@@ -94,6 +94,21 @@ a drive with a glitch (0.051: the smoother flags nothing at its sigma of
 1.7 mm), and with levels of both signs (0.238; 0.024 with
 `--no-adaptive`, whose per-frame bounds assume smooth motion).
 
+Found (2026-12-22, third session): `small_glitches_0.3_0.6mm` (0.5-0.75
+mm glitches) was the sides' fault alone: the passes flagged all six, and
+the quadratic through the three frames on one side of each, noise gain
+sqrt(20), explained it as motion. Each side now predicts from the longest
+window (3-16 frames) whose quadratic agrees with every shorter window's
+(Lepski's rule, docs/accuracy-history.md): 0.0457 -> 0.0250 mm, all six
+flagged (over 8 noise draws 0.041 -> 0.019, 46 of 48 flagged);
+`rise_0.4s_at_2fps` 0.0195 -> 0.0155 (noise_mm 0.034 -> 0.047),
+`anisotropic_x0.08_y0.02` 0.0357 -> 0.0325, `noise_burst_0.3_for_5s`
+0.055 -> 0.049 (over 8 draws 0.049 -> 0.047, three draws worse, one
+0.031 -> 0.065: the burst's frames are neither noise at one sigma nor
+glitches, whatever is flagged), every other kind the same. Still poor:
+`three_glitches_in_a_row` on two of 8 noise draws (0.11-0.12 mm, none of
+the three flagged; 0.016-0.026 on the others), either version.
+
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
 """

@@ -279,6 +279,27 @@ fn cases() -> Vec<Case> {
                 actuated(|s, t| -0.045 * rise(t, 8.0) * (1.0 - 0.5 * s / L)),
             )
         },
+        // Glitches of a few pixels (0.7-1.0 mm, 14-20 σ): the quadratic
+        // through the three frames on one side of each had explained it
+        // as motion (its noise gain let 1.2 mm pass), and all six were
+        // bent into the shapes.
+        Case {
+            glitches: [8, 21, 34, 47, 58, 70]
+                .iter()
+                .enumerate()
+                .map(|(i, &k)| {
+                    let size = 0.7 + 0.06 * i as f64;
+                    let direction = 1.1 + 2.3 * i as f64;
+                    (k, size * Point::new(direction.cos(), direction.sin()))
+                })
+                .collect(),
+            ..case(
+                "glitches of 0.7-1.0 mm",
+                (0.01, 0.03),
+                grid(2.0, 40.0),
+                actuated(|s, t| -0.045 * rise(t, 8.0) * (1.0 - 0.5 * s / L)),
+            )
+        },
         case(
             "30 fps, 600 frames",
             (0.01, 0.03),

@@ -48,9 +48,12 @@
 //! the outlier radius. A flag stands only where no side of the frame
 //! continues to it, each side grown a frame at a time through a run of
 //! flags (`continuing_sides`: the frames beside a step continue their own
-//! side), and the frame also disagrees with the cubic through its
-//! neighbours on both sides (`far_from_neighbours`); the frames beside a
-//! glitch are judged too, as the spline may have followed one between two.
+//! side; each side predicts by the least-squares quadratic through the
+//! longest of its windows, up to 16 frames, that agrees with every
+//! shorter one, Lepski's rule), and the frame also disagrees with the
+//! cubic through its neighbours on both sides (`far_from_neighbours`); the
+//! frames beside a glitch are judged too, as the spline may have followed
+//! one between two.
 //!
 //! # Where the parts are
 //!
@@ -234,7 +237,7 @@ pub fn smooth_tips(
         length_mm,
     );
     let judge = |flagged: &[bool]| -> Vec<bool> {
-        let continues = continuing_sides(t, x, y, flagged, radius * sigma);
+        let continues = continuing_sides(t, x, y, flagged, sigma);
         // Frames that continue a side are motion, and neighbours like any.
         let kept: Vec<usize> = (0..n).filter(|&k| !flagged[k] || continues[k]).collect();
         (0..n)
@@ -592,6 +595,26 @@ pub(crate) mod tests {
             72, 73,
         ];
         all_found(31, &glitches);
+    }
+
+    #[test]
+    fn glitches_of_a_few_pixels_are_found() {
+        // Glitches of 0.8 mm (16 σ) at four frames of noisy rises, in
+        // every direction. Each had been explained as motion by the
+        // quadratic through the three frames on one side of it, whose noise
+        // gain (√20) let glitches up to 1.2 mm pass: on 40 such tracks one
+        // glitch of 160 was flagged; each side now fits its longest window
+        // that a quadratic explains (`glitches::side_predicts`).
+        for seed in 0..20u64 {
+            let (t, mut x, mut y) = noisy_rise(1000 + seed);
+            let glitches = [9 + seed as usize % 5, 33, 50 + seed as usize % 7, 71];
+            for (i, &k) in glitches.iter().enumerate() {
+                let direction = 0.7 * i as f64 + seed as f64;
+                x[k] += 0.8 * direction.cos();
+                y[k] += 0.8 * direction.sin();
+            }
+            finds_exactly(&t, &x, &y, &glitches);
+        }
     }
 
     #[test]
