@@ -37,7 +37,9 @@
 //! `‖r_k‖ / √(1 − H_kk)` exceeds `T σ̂` with `T = √(−2 ln p)`: the radius a
 //! 2-D Gaussian error exceeds with probability `p = 10⁻⁶` (T ≈ 5.26), so a
 //! 100,000-frame track of pure noise flags about one frame in ten. Outlier
-//! frames get weight 0 and the fit is repeated until the set is stable; a
+//! frames (and any frame between two of them, which the spline, its
+//! neighbours left out, is free to follow) get weight 0 and the fit is
+//! repeated until the set is stable; a
 //! tracking glitch thus stops pulling on its neighbours, and during the
 //! robust passes `σ̂` comes from the median absolute residual, which the
 //! glitches themselves cannot inflate (and the difference estimate is
@@ -202,9 +204,21 @@ pub fn smooth_tips(
             given_sigma_mm.unwrap_or(robust_sigma.max(0.5 * unflagged.sigma_mm)),
             length_mm,
         );
-        let flags: Vec<bool> = (0..n)
+        let mut flags: Vec<bool> = (0..n)
             .map(|k| standardised(k).norm() > radius * sigma)
             .collect();
+        // A frame between two flagged ones is left out with them: its
+        // neighbours left out, the spline is free to bend to it, so its
+        // own small residual says nothing. Of three 2-3 mm glitches in a
+        // row the spline had followed the middle one, flagged the frames
+        // beside the burst instead, and (the middle glitch alone among
+        // frames left out) GCV's next λ interpolated it: on a quarter of
+        // the noise draws none of the three was found.
+        for k in 1..n.saturating_sub(1) {
+            if flags[k - 1] && flags[k + 1] {
+                flags[k] = true;
+            }
+        }
         // Never drop so many frames that the rest cannot be smoothed.
         if flags.iter().filter(|o| !**o).count() < 4 || flags == outlier {
             current = Some(f);
@@ -595,6 +609,31 @@ pub(crate) mod tests {
             72, 73,
         ];
         all_found(31, &glitches);
+    }
+
+    #[test]
+    fn three_glitches_in_a_row_are_found_on_any_noise_draw() {
+        // 2.5-3.1 mm glitches at frames 30-32 of noisy rises, 40 noise
+        // draws. On 10 of them none of the three had been found: the first
+        // pass's spline followed the middle glitch and flagged the frames
+        // beside the burst, and the next pass interpolated the middle one
+        // (see the passes' rule for a frame between two flagged ones).
+        let mut missed = Vec::new();
+        for seed in 0..40u64 {
+            let (t, mut x, mut y) = noisy_rise(2000 + seed);
+            let glitches = [30, 31, 32];
+            for (i, &k) in glitches.iter().enumerate() {
+                let size = [1.0, 1.1, 0.9][i];
+                x[k] += 2.0 * size;
+                y[k] -= 2.0 * size;
+            }
+            let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
+            let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
+            if flagged != glitches {
+                missed.push((seed, flagged));
+            }
+        }
+        assert!(missed.is_empty(), "{missed:?}");
     }
 
     #[test]
