@@ -105,9 +105,27 @@ flagged (over 8 noise draws 0.041 -> 0.019, 46 of 48 flagged);
 `anisotropic_x0.08_y0.02` 0.0357 -> 0.0325, `noise_burst_0.3_for_5s`
 0.055 -> 0.049 (over 8 draws 0.049 -> 0.047, three draws worse, one
 0.031 -> 0.065: the burst's frames are neither noise at one sigma nor
-glitches, whatever is flagged), every other kind the same. Still poor:
-`three_glitches_in_a_row` on two of 8 noise draws (0.11-0.12 mm, none of
-the three flagged; 0.016-0.026 on the others), either version.
+glitches, whatever is flagged), every other kind the same. And
+`three_glitches_in_a_row` on other noise draws: none of the three was
+flagged on two of 8 (0.11-0.12 mm), as the spline followed the middle
+one and then interpolated it alone among frames left out; a frame
+between two flagged ones is now flagged with them (8 draws 0.044 ->
+0.019 mm, all found). Still poor: the anisotropic noise, its x noise
+flagged under one sigma for both coordinates (0.0395 on the default
+draw, 0.025-0.041 on the others).
+
+Added the same session, to try both changes on glitches they were not
+made on (start of session -> end): `four_glitches_in_a_row` and
+`glitches_every_other_frame` 0.024 either way (all found);
+`small_glitches_30fps_sine` (12 glitches of 0.5-1 mm on 1,201 frames)
+0.0109 -> 0.0067 mm, none -> all flagged; `glitch_beside_a_step` (a 2 mm
+glitch on the frame after a square wave's jump) 0.0265 either way, found.
+Still poor: `small_glitches_both_ways_flips` (0.6-0.8 mm glitches on a
+4 fps sine swinging +-8 mm) 0.0403 -> 0.0321 mm, one of four flagged:
+the judgement's scale is never below the second-difference estimate,
+which the drive's own second differences inflate there (0.071 mm at
+sigma = 0.05; it guards step drives, whose passes' median falls to 0.6
+sigma), so the other three are still explained as motion.
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
@@ -280,6 +298,20 @@ def cases():
     many_levels = np.random.default_rng(7).uniform(0, 1, 1201)
     yield case("random_level_1201_frames", np.arange(1201) * 0.5,
                lambda s, t: -0.06 * np.interp(t, np.arange(1201) * 0.5, many_levels) * (1 - 0.3 * s / L))
+    yield case("four_glitches_in_a_row", grid(2, 40), taper,
+               glitches={30: g, 31: 1.1 * g, 32: 0.9 * g, 33: 1.05 * g})
+    yield case("glitches_every_other_frame", grid(2, 40), taper,
+               glitches={30: g, 32: -1.1 * g, 34: 0.9 * g})
+    few_pixels = {int(k): rng.uniform(0.5, 1.0) * np.array([math.cos(a), math.sin(a)])
+                  for k, a in zip(rng.choice(np.arange(10, 1190), 12, replace=False), rng.uniform(0, 6.3, 12))}
+    yield case("small_glitches_30fps_sine", grid(30, 40),
+               lambda s, t: 0.04 * np.sin(2 * np.pi * t / 20) * (1 - 0.3 * s / L), glitches=few_pixels)
+    yield case("small_glitches_both_ways_flips", grid(4, 40),
+               lambda s, t: 0.04 * np.sin(2 * np.pi * t / 10) * (1 + 0.4 * np.sin(2 * np.pi * t / 40) * u(s)),
+               glitches={20: np.array([0.6, 0.3]), 57: np.array([-0.5, 0.5]), 101: np.array([0.4, -0.7]),
+                         140: np.array([-0.8, -0.2])})
+    yield case("glitch_beside_a_step", grid(2, 39.5), lambda s, t: -0.04 * switched(t, 0.01) * (1 - 0.3 * s / L),
+               glitches={21: np.array([1.5, -1.5])})
     yield case("clean_quadratic_large", grid(2, 30),
                lambda s, t: -0.13 * rise(t, 6) * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2), sigma=0.0)
 
