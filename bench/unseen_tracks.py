@@ -120,12 +120,14 @@ made on (start of session -> end): `four_glitches_in_a_row` and
 `small_glitches_30fps_sine` (12 glitches of 0.5-1 mm on 1,201 frames)
 0.0109 -> 0.0067 mm, none -> all flagged; `glitch_beside_a_step` (a 2 mm
 glitch on the frame after a square wave's jump) 0.0265 either way, found.
-Still poor: `small_glitches_both_ways_flips` (0.6-0.8 mm glitches on a
-4 fps sine swinging +-8 mm) 0.0403 -> 0.0321 mm, one of four flagged:
-the judgement's scale is never below the second-difference estimate,
+And `small_glitches_both_ways_flips` (0.6-0.8 mm glitches on a 4 fps
+sine swinging +-8 mm): 0.0403 -> 0.0321 mm with one of four flagged, as
+the judgement's scale was never below the second-difference estimate,
 which the drive's own second differences inflate there (0.071 mm at
 sigma = 0.05; it guards step drives, whose passes' median falls to 0.6
-sigma), so the other three are still explained as motion.
+sigma); where that estimate is well above the passes' median, the
+smoother's own estimates on windows now set the scale: 0.0246, three of
+four flagged (`square_wave_at_2fps` 0.0279 -> 0.0290).
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.

@@ -72,7 +72,7 @@ use crate::kinematics::Point;
 
 use glitches::{continuing_sides, far_from_neighbours};
 pub use noise::rounding_sigma;
-use noise::{checked_against_differences, difference_sigma, median, without};
+use noise::{checked_against_differences, difference_sigma, median, window_sigmas, without};
 pub use spline::SCAN_FRAMES;
 use spline::{best_lambda, decimated_lambda, fit, Fit};
 pub(crate) use spline::{curvature_penalty, drift_penalty, median_step};
@@ -246,10 +246,29 @@ pub fn smooth_tips(
     // values a few glitches spoil, not those of glitches on 15 % of the
     // frames (each spoils three), which had set the scale at ten times the
     // noise and given every flag back.
-    let sigma = glitch_sigma(
-        given_sigma_mm.unwrap_or(robust_sigma.max(unflagged.sigma_mm)),
-        length_mm,
-    );
+    //
+    // A motion fast for its frame rate adds second differences of its own,
+    // and the difference estimate then errs high (0.071 mm at σ = 0.05 on
+    // a 4 fps sine swinging ±8 mm, whose 0.6-0.8 mm glitches were explained
+    // at that scale as motion). So where it lies beyond three of its
+    // standard errors above the passes' median and there are flags to
+    // judge, it gives way to the median of the smoother's own estimates on
+    // windows, each with its own λ, which follows such a motion and which
+    // a step spoils only in its own window (`noise::window_sigmas`).
+    let judged_scale = if outlier.contains(&true)
+        && unflagged.sigma_mm > robust_sigma * (1.0 + 3.0 * unflagged.spread())
+    {
+        let (local, _) = window_sigmas(t, x, y, &w, f64::INFINITY);
+        let windows = if local.is_empty() {
+            unflagged.sigma_mm
+        } else {
+            median(local).min(unflagged.sigma_mm)
+        };
+        robust_sigma.max(windows)
+    } else {
+        robust_sigma.max(unflagged.sigma_mm)
+    };
+    let sigma = glitch_sigma(given_sigma_mm.unwrap_or(judged_scale), length_mm);
     let judge = |flagged: &[bool]| -> Vec<bool> {
         let continues = continuing_sides(t, x, y, flagged, sigma);
         // Frames that continue a side are motion, and neighbours like any.
@@ -545,6 +564,14 @@ pub(crate) mod tests {
         }
     }
 
+    /// The frames the smoother flags on the track, where they are not
+    /// exactly `glitches`.
+    fn other_flags(t: &[f64], x: &[f64], y: &[f64], glitches: &[usize]) -> Option<Vec<usize>> {
+        let s = smooth_tips(t, x, y, 20.0, None).unwrap();
+        let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
+        (flagged != glitches).then_some(flagged)
+    }
+
     /// Checks that the smoother flags exactly `glitches` on the track and
     /// finds its 0.05 mm noise to 25 %.
     fn finds_exactly(t: &[f64], x: &[f64], y: &[f64], glitches: &[usize]) {
@@ -627,9 +654,39 @@ pub(crate) mod tests {
                 x[k] += 2.0 * size;
                 y[k] -= 2.0 * size;
             }
-            let s = smooth_tips(&t, &x, &y, 20.0, None).unwrap();
-            let flagged: Vec<usize> = (0..t.len()).filter(|&k| s.outlier[k]).collect();
-            if flagged != glitches {
+            if let Some(flagged) = other_flags(&t, &x, &y, &glitches) {
+                missed.push((seed, flagged));
+            }
+        }
+        assert!(missed.is_empty(), "{missed:?}");
+    }
+
+    #[test]
+    fn glitches_on_a_drive_fast_for_its_frame_rate_are_found() {
+        // A sine swinging the tip ±8 mm every 10 s, filmed at 4 frames a
+        // second, σ = 0.05 mm, with 1 mm glitches at four frames: the
+        // drive's own second differences put the difference estimate at
+        // 0.07 mm, and at that scale 14 of these 80 glitches had been
+        // explained as motion (the judgement now takes the windows'
+        // estimate there).
+        let mut missed = Vec::new();
+        for seed in 0..20u64 {
+            let mut draw = 3000 + seed;
+            let t: Vec<f64> = (0..161).map(|k| 0.25 * k as f64).collect();
+            let swing = |t: f64| 0.8 * (2.0 * std::f64::consts::PI * t / 10.0).sin();
+            let mut x: Vec<f64> = t.iter().map(|&t| 10.0 * swing(t)).collect();
+            let mut y: Vec<f64> = t.iter().map(|&t| 20.0 - 4.0 * swing(t).powi(2)).collect();
+            for k in 0..t.len() {
+                x[k] += 0.05 * noise(&mut draw);
+                y[k] += 0.05 * noise(&mut draw);
+            }
+            let glitches = [20 + seed as usize % 7, 57, 101, 140 - seed as usize % 5];
+            for (i, &k) in glitches.iter().enumerate() {
+                let direction = 0.7 * i as f64 + seed as f64;
+                x[k] += direction.cos();
+                y[k] += direction.sin();
+            }
+            if let Some(flagged) = other_flags(&t, &x, &y, &glitches) {
                 missed.push((seed, flagged));
             }
         }

@@ -201,6 +201,13 @@ pub(super) struct Differences {
 /// The difference estimate's relative standard deviation times `√K`.
 const DIFFERENCE_SPREAD: f64 = 1.15;
 
+impl Differences {
+    /// The estimate's relative standard deviation over its values.
+    pub(super) fn spread(&self) -> f64 {
+        DIFFERENCE_SPREAD / (self.values.max(1) as f64).sqrt()
+    }
+}
+
 /// Frames a window of [`checked_against_differences`] spans.
 const NOISE_WINDOW_FRAMES: usize = 16;
 
@@ -232,8 +239,7 @@ pub(super) fn checked_against_differences(
     differences: Differences,
 ) -> f64 {
     let d = differences.sigma_mm;
-    let spread = DIFFERENCE_SPREAD / (differences.values.max(1) as f64).sqrt();
-    let high = d * (1.0 + 3.0 * spread);
+    let high = d * (1.0 + 3.0 * differences.spread());
     // Below the band the smoother may have interpolated a step, or the
     // differences may be a smooth motion's own (every noise-free track):
     // only differences that correlate as noise say the former. (Without
@@ -243,6 +249,30 @@ pub(super) fn checked_against_differences(
     if (0.5 * d..=high).contains(&global) || below_explained {
         return global;
     }
+    let (local, spoiled) = window_sigmas(t, x, y, w, high);
+    match (local.is_empty(), spoiled > 0) {
+        // Steps in every window: the difference estimate, which they spoil
+        // least.
+        (true, true) => d,
+        // Every window interpolated: a motion too fast for its frame rate
+        // everywhere, whose second differences are its own, not noise.
+        (true, false) => global.min(d),
+        (false, _) => median(local).min(d),
+    }
+}
+
+/// The smoother's own noise estimates on consecutive windows of about
+/// [`NOISE_WINDOW_FRAMES`] frames, each with its own λ, and how many
+/// windows were spoiled: those above `high` (smoothed through a step)
+/// are not estimates, nor are those without residual freedom (their
+/// frames interpolated), which are not counted as spoiled either.
+pub(super) fn window_sigmas(
+    t: &[f64],
+    x: &[f64],
+    y: &[f64],
+    w: &[f64],
+    high: f64,
+) -> (Vec<f64>, usize) {
     let n = t.len();
     let windows = (n / NOISE_WINDOW_FRAMES).max(1);
     let mut local = Vec::with_capacity(windows);
@@ -256,9 +286,6 @@ pub(super) fn checked_against_differences(
         {
             let free = f.used - f.trace;
             let sigma = (f.rss / (2.0 * free)).sqrt();
-            // A window above the band smoothed through a step; one with no
-            // residual freedom interpolated its frames: neither says what
-            // the noise is.
             if free > 0.5 && sigma <= high {
                 local.push(sigma);
             } else if free > 0.5 {
@@ -266,15 +293,7 @@ pub(super) fn checked_against_differences(
             }
         }
     }
-    match (local.is_empty(), spoiled > 0) {
-        // Steps in every window: the difference estimate, which they spoil
-        // least.
-        (true, true) => d,
-        // Every window interpolated: a motion too fast for its frame rate
-        // everywhere, whose second differences are its own, not noise.
-        (true, false) => global.min(d),
-        (false, _) => median(local).min(d),
-    }
+    (local, spoiled)
 }
 
 pub(super) fn median(mut v: Vec<f64>) -> f64 {
