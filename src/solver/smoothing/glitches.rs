@@ -142,11 +142,12 @@ const AGREEMENT: f64 = 3.0;
 /// every shorter window (from 3 frames, the quadratic through them). A
 /// longer window averages the noise (gain √20 through 3 frames of an even
 /// grid, 2.1 through 6, 1.3 through 16) until the motion is no longer a
-/// quadratic across it, which the shorter windows then tell. Through 3 frames alone a side had
-/// "explained" glitches of up to 1.2 mm at σ = 0.05 mm (5.26 σ times √20):
-/// of 160 glitches of 0.8 mm (16 σ) on noisy rises one was flagged (now
-/// all), and 0.5-0.75 mm glitches were bent into the shapes (0.046 mm
-/// from the truth in the unseen-track sweep, 0.025 with them found).
+/// quadratic across it, which the shorter windows then tell. Through 3
+/// frames alone a side had "explained" glitches of up to 1.2 mm at σ =
+/// 0.05 mm (5.26 σ times √20): of 160 glitches of 0.8 mm (16 σ) on noisy
+/// rises one was flagged (now all), and 0.5-0.75 mm glitches were bent
+/// into the shapes (0.046 mm from the truth in the unseen-track sweep,
+/// 0.025 with them found).
 fn side_predicts(t: &[f64], x: &[f64], y: &[f64], side: &[usize], k: usize, sigma: f64) -> bool {
     let windows: Vec<(Vec<f64>, Point)> = (3..=side.len())
         .map_while(|w| {

@@ -39,15 +39,14 @@
 //! 100,000-frame track of pure noise flags about one frame in ten. Outlier
 //! frames (and any frame between two of them, which the spline, its
 //! neighbours left out, is free to follow) get weight 0 and the fit is
-//! repeated until the set is stable; a
-//! tracking glitch thus stops pulling on its neighbours, and during the
-//! robust passes `σ̂` comes from the median absolute residual, which the
-//! glitches themselves cannot inflate (and the difference estimate is
-//! taken again without the frames flagged). GCV itself is not robust: where its
-//! first λ interpolates a track whose second differences are noise's (a
-//! glitch at either end, or two in a row, are cheaper to interpolate than
-//! to smooth past), its score is taken again with each residual capped at
-//! the outlier radius. A flag stands only where no side of the frame
+//! repeated until the set is stable; a tracking glitch thus stops pulling
+//! on its neighbours, and during the robust passes `σ̂` comes from the
+//! median absolute residual, which the glitches themselves cannot inflate
+//! (and the difference estimate is taken again without the frames
+//! flagged). GCV itself is not robust: where its first λ interpolates a
+//! track whose second differences are noise's (a glitch at either end, or
+//! two in a row, are cheaper to interpolate than to smooth past), its
+//! score is taken again with each residual capped at the outlier radius. A flag stands only where no side of the frame
 //! continues to it, each side grown a frame at a time through a run of
 //! flags (`continuing_sides`: the frames beside a step continue their own
 //! side; each side predicts by the least-squares quadratic through the
@@ -209,8 +208,8 @@ pub fn smooth_tips(
             .collect();
         // A frame between two flagged ones is left out with them: its
         // neighbours left out, the spline is free to bend to it, so its
-        // own small residual says nothing. Of three 2-3 mm glitches in a
-        // row the spline had followed the middle one, flagged the frames
+        // own small residual says nothing. Of three 2.5-3.1 mm glitches in
+        // a row the spline had followed the middle one, flagged the frames
         // beside the burst instead, and (the middle glitch alone among
         // frames left out) GCV's next λ interpolated it: on a quarter of
         // the noise draws none of the three was found.
