@@ -254,16 +254,19 @@ pub fn smooth_tips(
     // judge, it gives way to the median of the smoother's own estimates on
     // windows, each with its own λ, which follows such a motion and which
     // a step spoils only in its own window (`noise::window_sigmas`).
+    // (The windows' estimates are kept for the reported noise while the
+    // weights stay as they are.)
+    let mut windows: Option<Vec<f64>> = None;
     let judged_scale = if outlier.contains(&true)
         && unflagged.sigma_mm > robust_sigma * (1.0 + 3.0 * unflagged.spread())
     {
-        let (local, _) = window_sigmas(t, x, y, &w, f64::INFINITY);
-        let windows = if local.is_empty() {
+        let local = windows.insert(window_sigmas(t, x, y, &w));
+        let scale = if local.is_empty() {
             unflagged.sigma_mm
         } else {
-            median(local).min(unflagged.sigma_mm)
+            median(local.clone()).min(unflagged.sigma_mm)
         };
-        robust_sigma.max(windows)
+        robust_sigma.max(scale)
     } else {
         robust_sigma.max(unflagged.sigma_mm)
     };
@@ -307,6 +310,7 @@ pub fn smooth_tips(
         }
         unflagged = without(t, x, y, &outlier, differences);
         current = None;
+        windows = None;
         // The capped score served to find the glitches; the frames given
         // back are motion, and the plain score chooses λ with them.
         if clip.is_finite() {
@@ -330,7 +334,7 @@ pub fn smooth_tips(
     // GCV search on every window).
     let sigma_mm = match given_sigma_mm {
         Some(given) => given,
-        None => checked_against_differences(t, x, y, &w, global, unflagged),
+        None => checked_against_differences(t, x, y, &w, global, unflagged, windows),
     };
     Some(TipSmoothing {
         sigma_mm: sigma_mm.max(floor),

@@ -229,7 +229,8 @@ const NOISE_WINDOW_FRAMES: usize = 16;
 /// estimate itself. Measured on step-driven tracks at σ = 0.05 mm
 /// (square waves, 0.02-0.8 s responses at 2 frames a second, a 0.4 s rise
 /// then rest): 0.036-0.069 mm, against 10⁻⁵ mm before. `w` holds the
-/// frames' weights (0 for a glitch), as the smoother's.
+/// frames' weights (0 for a glitch), as the smoother's; `windows`, where
+/// known, the windows' estimates with those weights ([`window_sigmas`]).
 pub(super) fn checked_against_differences(
     t: &[f64],
     x: &[f64],
@@ -237,6 +238,7 @@ pub(super) fn checked_against_differences(
     w: &[f64],
     global: f64,
     differences: Differences,
+    windows: Option<Vec<f64>>,
 ) -> f64 {
     let d = differences.sigma_mm;
     let high = d * (1.0 + 3.0 * differences.spread());
@@ -249,7 +251,12 @@ pub(super) fn checked_against_differences(
     if (0.5 * d..=high).contains(&global) || below_explained {
         return global;
     }
-    let (local, spoiled) = window_sigmas(t, x, y, w, high);
+    // A window above the band smoothed through a step: not an estimate.
+    let (local, spoiled): (Vec<f64>, Vec<f64>) = windows
+        .unwrap_or_else(|| window_sigmas(t, x, y, w))
+        .into_iter()
+        .partition(|&sigma| sigma <= high);
+    let spoiled = spoiled.len();
     match (local.is_empty(), spoiled > 0) {
         // Steps in every window: the difference estimate, which they spoil
         // least.
@@ -262,38 +269,23 @@ pub(super) fn checked_against_differences(
 }
 
 /// The smoother's own noise estimates on consecutive windows of about
-/// [`NOISE_WINDOW_FRAMES`] frames, each with its own λ, and how many
-/// windows were spoiled: those above `high` (smoothed through a step)
-/// are not estimates, nor are those without residual freedom (their
-/// frames interpolated), which are not counted as spoiled either.
-pub(super) fn window_sigmas(
-    t: &[f64],
-    x: &[f64],
-    y: &[f64],
-    w: &[f64],
-    high: f64,
-) -> (Vec<f64>, usize) {
+/// [`NOISE_WINDOW_FRAMES`] frames, each with its own λ, of the windows
+/// with residual freedom left (one without interpolated its frames and
+/// says nothing of the noise).
+pub(super) fn window_sigmas(t: &[f64], x: &[f64], y: &[f64], w: &[f64]) -> Vec<f64> {
     let n = t.len();
     let windows = (n / NOISE_WINDOW_FRAMES).max(1);
-    let mut local = Vec::with_capacity(windows);
-    let mut spoiled = 0;
-    for i in 0..windows {
-        let (a, b) = (i * n / windows, (i + 1) * n / windows);
-        let ts = &t[a..b];
-        let penalty = curvature_penalty(ts, median_step(ts));
-        if let (_, Some(f)) =
-            best_lambda(&penalty, &w[a..b], &x[a..b], &y[a..b], None, f64::INFINITY)
-        {
+    (0..windows)
+        .filter_map(|i| {
+            let (a, b) = (i * n / windows, (i + 1) * n / windows);
+            let ts = &t[a..b];
+            let penalty = curvature_penalty(ts, median_step(ts));
+            let (_, f) = best_lambda(&penalty, &w[a..b], &x[a..b], &y[a..b], None, f64::INFINITY);
+            let f = f?;
             let free = f.used - f.trace;
-            let sigma = (f.rss / (2.0 * free)).sqrt();
-            if free > 0.5 && sigma <= high {
-                local.push(sigma);
-            } else if free > 0.5 {
-                spoiled += 1;
-            }
-        }
-    }
-    (local, spoiled)
+            (free > 0.5).then(|| (f.rss / (2.0 * free)).sqrt())
+        })
+        .collect()
 }
 
 pub(super) fn median(mut v: Vec<f64>) -> f64 {
