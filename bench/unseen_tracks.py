@@ -110,9 +110,11 @@ glitches, whatever is flagged), every other kind the same. And
 flagged on two of 8 (0.11-0.12 mm), as the spline followed the middle
 one and then interpolated it alone among frames left out; a frame
 between two flagged ones is now flagged with them (8 draws 0.044 ->
-0.019 mm, all found). Still poor: the anisotropic noise, its x noise
-flagged under one sigma for both coordinates (0.0395 on the default
-draw, 0.025-0.041 on the others).
+0.019 mm, all found). Still poor: the anisotropic noise (0.0395 on the
+default draw, 0.025-0.041 on the others): the joint fit is given one
+noise level for both coordinates (noise_mm 0.037 against their RMS of
+0.058); a sigma per coordinate in the glitch judgement alone, tried,
+left the figure at 0.0396.
 
 Added the same session, to try both changes on glitches they were not
 made on (start of session -> end): `four_glitches_in_a_row` and
