@@ -131,6 +131,16 @@ sigma); where that estimate is well above the passes' median, the
 smoother's own estimates on windows now set the scale: 0.0246, three of
 four flagged (`square_wave_at_2fps` 0.0279 -> 0.0290).
 
+Seen over 4 noise draws of every kind (the figures above are the default
+draw's), and left for the next session: `quadratic_grows` 0.062 mm on the
+default draw but 0.165-0.169 on the other three, where per-frame AngleOPT
+is at 0.107-0.117 (`track` worse than the per-frame method);
+`fast_sine_drifting_profile` 0.028 and 0.033 on two draws, 0.085 on the
+other two, which read as noise-free (noise_mm 0.0000: the joint fit's
+misfit did not pass as white noise there) and so are per-frame
+AngleOPT's level. As wide as their noise makes them: the noise burst
+0.017-0.104, correlated noise at rho = 0.95 0.021-0.059.
+
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
 """
