@@ -255,9 +255,10 @@ pub fn smooth_tips(
     // windows, each with its own λ, which follows such a motion and which
     // a step spoils only in its own window (`noise::window_sigmas`).
     // (The windows' estimates are kept for the reported noise while the
-    // weights stay as they are.)
+    // weights stay as they are; a given σ needs neither.)
     let mut windows: Option<Vec<f64>> = None;
-    let judged_scale = if outlier.contains(&true)
+    let judged_scale = if given_sigma_mm.is_none()
+        && outlier.contains(&true)
         && unflagged.sigma_mm > robust_sigma * (1.0 + 3.0 * unflagged.spread())
     {
         let local = windows.insert(window_sigmas(t, x, y, &w));
