@@ -141,6 +141,19 @@ misfit did not pass as white noise there) and so are per-frame
 AngleOPT's level. As wide as their noise makes them: the noise burst
 0.017-0.104, correlated noise at rho = 0.95 0.021-0.059.
 
+Fixed (2026-12-22, fourth session): `quadratic_grows` on those three
+draws, 0.165-0.169 -> 0.052-0.063 mm. A transient of the evidence's fixed
+point (one Gauss-Newton step a round) had held the profile constant, at
+a fit sigma of 0.077 mm against the tips' 0.045; where a fit ends so, it
+is run again with the shapes at each round's MAP, and that mode kept on
+decisively higher evidence (36 nats there). Every other of the 212 runs
+(53 kinds x 4 draws) byte-identical. Seen in the same runs and left: on
+the fourth draw the smoother's noise_mm is 0.028-0.036 mm on rises at 2
+frames a second (`gap_16s`, `large_deflection`, `rise_0.4s_at_2fps`,
+`late_start_t1000`, `counter_clockwise`) where the draw's own RMS is
+0.049 and the fit's sigma 0.042-0.049; the at-rest tracks of the same
+draw read 0.0494.
+
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
 """

@@ -883,3 +883,64 @@ fn a_noise_level_still_settling_is_not_extrapolated_into_a_constant_profile() {
         assert!(b1 * sign > 0.1, "t = {t} s: profile {b1}");
     }
 }
+
+#[test]
+fn a_profile_that_grows_is_followed_when_a_transient_would_hold_it() {
+    // `tests/data/quadratic_grows/track_noisy.csv`: a rest curvature that
+    // rises with a 5 s time constant while its profile grows, linearly in
+    // time over 40 s, from uniform to a distributed load's, `3 (1 − s/L)²`
+    // (b = (−1.5, 0.5) in the fit's Legendre terms), filmed at 2 frames a
+    // second with 0.05 mm Gaussian noise: the unseen-track sweep's
+    // `quadratic_grows` on its second noise draw (numpy, seed 2). There the
+    // evidence's fixed point, one Gauss-Newton step a round, met a
+    // transient: one step after the quadratic term's weight went to its
+    // limit, the shapes' misfit read as σ = 0.36 mm, the profile's drift
+    // weight went to its own limit at that level and stayed, and the fit
+    // ended with one profile for the whole track at σ = 0.077 mm against
+    // the tips' 0.045 mm noise: 0.169 mm from the truth, worse than
+    // per-frame AngleOPT (0.107). Run again with the shapes at the MAP of
+    // every round's weights, the profile follows its growth.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/quadratic_grows");
+    let track =
+        TipTrack::parse(&std::fs::read_to_string(dir.join("track_noisy.csv")).unwrap()).unwrap();
+    let motion = actuated(|s, t| {
+        let grown = t / 40.0;
+        -0.04 * rise(t, 5.0) * ((1.0 - grown) + grown * 3.0 * (1.0 - s / L).powi(2))
+    });
+    let truth: Vec<Box<dyn Backbone>> = track.times().iter().map(|&t| motion(t)).collect();
+    let solution = solve(&track, &SolveOptions::default());
+    let fit = solution.fit.as_ref().unwrap();
+    let rms = track_backbone_rms(&solution, &truth);
+    let per_frame = {
+        let options = SolveOptions {
+            method: Method::AngleOpt,
+            ..SolveOptions::default()
+        };
+        track_backbone_rms(&solve(&track, &options), &truth)
+    };
+    eprintln!(
+        "quadratic_grows: backbone {rms:.4} mm (per-frame AngleOPT {per_frame:.4}), noise_mm \
+         {:.4}, fit σ {:.4} mm, drift weight {:.3e}",
+        fit.noise_mm, fit.fit_sigma_mm, fit.profile_smoothing
+    );
+    assert!(rms < 0.75 * per_frame, "backbone {rms:.4} mm");
+    assert!(rms <= 0.08, "backbone {rms:.4} mm");
+    // The fit's σ is the noise's, not the misfit of a profile held still.
+    assert!(
+        fit.fit_sigma_mm <= 1.25 * fit.noise_mm,
+        "fit σ {} mm, noise {} mm",
+        fit.fit_sigma_mm,
+        fit.noise_mm
+    );
+    // The linear profile term follows the truth's, b₁ = −1.5 t / 40 (at
+    // 5 s −0.19, at 35 s −1.31): it falls by most of that.
+    let b1 = |t: f64| {
+        let k = track
+            .times()
+            .iter()
+            .position(|&s| (s - t).abs() < 1e-9)
+            .unwrap();
+        solution.frames[k].fit.as_ref().unwrap().parameters[1]
+    };
+    assert!(b1(35.0) - b1(5.0) < -0.6, "b₁ {} → {}", b1(5.0), b1(35.0));
+}

@@ -96,6 +96,16 @@ pub struct Smoothing {
     /// where that is larger (a noise-free track).
     pub sigma_mm: f64,
 }
+
+impl Smoothing {
+    /// Whether the profile's drift weight is at its limit: one profile
+    /// for the whole track, where the weight stays once there (see
+    /// `evidence_step`).
+    pub fn profile_held(&self) -> bool {
+        self.profile >= MAX_WEIGHT
+    }
+}
+
 /// The problem on one time grid.
 pub(super) struct Problem<'a> {
     family: &'a ProfileFamily,
@@ -130,6 +140,24 @@ pub(super) struct Converged {
     prior: SymBanded,
     /// The damping it ended with, and its buffers, for steps that follow.
     descent: Descent,
+}
+
+/// How far the shapes go towards the MAP of one round's weights before
+/// [`Problem::fit_hyper`] updates the weights again.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Pace {
+    /// One Gauss-Newton step a round: shapes and weights converge
+    /// together, one linearisation serving both (the first choice, and
+    /// the cheapest).
+    Together,
+    /// Steps until the shapes are at the MAP of the round's weights, where
+    /// MacKay's update is exact. One step a round can leave the shapes far
+    /// from it where a weight has just jumped (to its limit, or by an
+    /// extrapolation): the noise level then read off their misfit can be
+    /// several times the noise, and a profile weight that leaves the data
+    /// less than half a parameter at that level goes to its limit, where
+    /// it stays. So the mode this pace reaches can differ.
+    ShapesFirst,
 }
 
 /// Where [`Problem::fit_hyper`] ended.
@@ -581,14 +609,15 @@ impl<'a> Problem<'a> {
         Some(next)
     }
 
-    /// Alternates Gauss-Newton and [`Self::evidence_step`] until the
-    /// weights settle (to 5 % in each, or `rounds` steps).
+    /// Alternates Gauss-Newton, at `pace`, and [`Self::evidence_step`]
+    /// until the weights settle (to 5 % in each, or `rounds` steps).
     pub(super) fn fit_hyper(
         &self,
         u: &mut [f64],
         mut s: Smoothing,
         sigma_floor: f64,
         rounds: usize,
+        pace: Pace,
     ) -> Chosen {
         // Towards the MAP of the starting weights: the weights' first update
         // must see shapes fitted to the data, not the start's straight
@@ -658,8 +687,19 @@ impl<'a> Problem<'a> {
             s = next;
             prior = self.prior(s);
             let negligible = NEGLIGIBLE_GAIN * s.sigma_mm * s.sigma_mm;
-            let moved = self.step(u, &mut lin, &prior, &mut descent, negligible);
+            let mut moved = self.step(u, &mut lin, &prior, &mut descent, negligible);
             iterations += 1;
+            if pace == Pace::ShapesFirst {
+                // At the MAP by `converge`'s measure: negligible per frame.
+                let at_map = negligible * self.frames() as f64;
+                for _ in 1..MAX_ITERATIONS {
+                    if moved.is_none_or(|p| p <= at_map) {
+                        break;
+                    }
+                    moved = self.step(u, &mut lin, &prior, &mut descent, negligible);
+                    iterations += 1;
+                }
+            }
             // No step taken: `u` is the MAP of the final weights, and `lin`
             // is linearised there.
             if round > 0 && settled && moved.is_none_or(|p| p <= negligible) {
@@ -874,20 +914,27 @@ mod tests {
             })
             .collect();
         let problem = Problem::new(&family, &t, z.clone(), vec![1.0; t.len()]);
-        let mut u = vec![0.0; t.len() * 3];
-        for (k, p) in z.iter().enumerate() {
-            u[k * 3] = 2.0 * (p.y.atan2(p.x) - NEUTRAL_ANGLE);
+        // At either pace (the shapes at each round's MAP or not).
+        for pace in [Pace::Together, Pace::ShapesFirst] {
+            let mut u = vec![0.0; t.len() * 3];
+            for (k, p) in z.iter().enumerate() {
+                u[k * 3] = 2.0 * (p.y.atan2(p.x) - NEUTRAL_ANGLE);
+            }
+            evidence_is_at_a_maximum(&problem, &mut u, pace);
         }
+    }
+
+    fn evidence_is_at_a_maximum(problem: &Problem, u: &mut [f64], pace: Pace) {
         let start = Smoothing {
             amplitude: 1e3,
             profile: 1.0,
             shape: 1.0,
             sigma_mm: 0.05,
         };
-        let chosen = problem.fit_hyper(&mut u, start, 1e-3, 500);
+        let chosen = problem.fit_hyper(u, start, 1e-3, 500, pace);
         let s = chosen.smoothing;
         let lin = chosen.map.expect("the weights settle").lin;
-        let best = problem.log_evidence(&lin, &u, s);
+        let best = problem.log_evidence(&lin, u, s);
         let fields: [fn(&mut Smoothing) -> &mut f64; 4] = [
             |s| &mut s.amplitude,
             |s| &mut s.profile,
@@ -902,14 +949,14 @@ mod tests {
                     continue; // at its limit: the evidence is flat there
                 }
                 *v *= factor;
-                let e = problem.log_evidence(&lin, &u, other);
+                let e = problem.log_evidence(&lin, u, other);
                 assert!(
                     e <= best + 1e-6 * best.abs(),
-                    "weight {i} × {factor}: {e} > {best} ({s:?})"
+                    "{pace:?}: weight {i} × {factor}: {e} > {best} ({s:?})"
                 );
             }
         }
         // σ comes out at the noise that was added.
-        assert!((s.sigma_mm - 0.05).abs() < 0.01, "{s:?}");
+        assert!((s.sigma_mm - 0.05).abs() < 0.01, "{pace:?}: {s:?}");
     }
 }

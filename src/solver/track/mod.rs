@@ -69,7 +69,10 @@
 //! Laplace evidence. Where the misfit it ends at lies along the shapes'
 //! tip path (motion the fit did not follow, not noise), it is run once
 //! more from each frame's own tip, and the mode of decisively higher
-//! evidence kept.
+//! evidence kept. Where it ends with one profile for the whole track and a
+//! σ far above the tips' noise, it is run once more from the same start
+//! with the shapes at the MAP of every round's weights (`evidence::Pace`),
+//! and again the mode of decisively higher evidence kept.
 //!
 //! # Outliers and uncertainty
 //!
@@ -113,7 +116,7 @@ mod evidence;
 mod family;
 
 pub use evidence::Smoothing;
-use evidence::{Problem, MAX_ITERATIONS};
+use evidence::{Chosen, Pace, Problem, MAX_ITERATIONS};
 pub use family::ProfileFamily;
 
 /// The `track` method's options.
@@ -435,6 +438,58 @@ const LOOSE_AMPLITUDE: f64 = 1e-6;
 /// the noisy taper); on the tracks it is for, hundreds.
 const DECISIVE_EVIDENCE: f64 = 10.0;
 
+/// Another run of the evidence's fixed point on the same problem, to
+/// compare with the mode the first one reached.
+struct Run {
+    /// Where the shapes start.
+    u: Vec<f64>,
+    /// Where the weights start.
+    start: Smoothing,
+    /// The least σ the fit may take.
+    sigma_floor: f64,
+    /// How far the shapes go between two updates of the weights.
+    pace: Pace,
+}
+
+impl Run {
+    /// Runs to where the weights settle (adding its Gauss-Newton steps to
+    /// `iterations`): that mode, where its Laplace evidence is over
+    /// [`DECISIVE_EVIDENCE`] above that of `current` (its shapes and
+    /// weights).
+    fn decisive(
+        mut self,
+        problem: &Problem,
+        current: (&[f64], Smoothing),
+        iterations: &mut u32,
+    ) -> Option<(Vec<f64>, Chosen)> {
+        let chosen = problem.fit_hyper(&mut self.u, self.start, self.sigma_floor, 50, self.pace);
+        *iterations += chosen.iterations;
+        let gain = problem.log_evidence_at(&self.u, chosen.smoothing)
+            - problem.log_evidence_at(current.0, current.1);
+        (gain > DECISIVE_EVIDENCE).then_some((self.u, chosen))
+    }
+}
+
+/// How many standard errors of two noise estimates' log ratio the fit's σ
+/// must lie above the tips' noise for [`misfit_beyond_noise`]. The check
+/// only decides whether a second run of the evidence's fixed point is
+/// worth its cost (the evidence then decides which run is kept), so a
+/// false alarm costs time, not accuracy.
+const NOISE_AGREEMENT: f64 = 3.0;
+
+/// Whether the fit's σ (`fit_mm`) exceeds the tips' noise `noise_mm` by
+/// more than two estimates of one noise level differ, on `kept` frames.
+/// Each is a mean square of about `2 · kept` residual coordinates, so the
+/// log of its square spreads by `√(1 / kept)` (a noise level the user
+/// gave spreads by nothing); the test is [`NOISE_AGREEMENT`] of their
+/// combined spread. (The smoother's robust estimate spreads more than a
+/// mean square: this errs towards running the check.)
+fn misfit_beyond_noise(fit_mm: f64, noise_mm: f64, kept: usize, noise_estimated: bool) -> bool {
+    let estimates = if noise_estimated { 2.0 } else { 1.0 };
+    let spread = (estimates / kept.max(1) as f64).sqrt();
+    2.0 * (fit_mm / noise_mm).ln() > NOISE_AGREEMENT * spread
+}
+
 /// Whether the fit's residuals at the kept frames, `z_k − tip(u_k)`, are
 /// noise rather than the family's model error. Noise is independent from
 /// frame to frame, so its residuals are white in any order of the frames;
@@ -564,12 +619,14 @@ pub fn fit_track(
         .iter()
         .flat_map(|&k| u[k * m..(k + 1) * m].to_vec())
         .collect();
+    // Where the fixed point starts, for a run at the other pace (below).
+    let (start_u, start_s) = (us.clone(), s);
     // A second run of the fixed point, from where the first stopped, when
     // that one did not settle within its rounds. The choice is passes 1
     // and 2 of the four either way.
     let mut map = None;
     for run in 1..=2 {
-        let chosen = sub.fit_hyper(&mut us, s, sigma0, 50);
+        let chosen = sub.fit_hyper(&mut us, s, sigma0, 50, Pace::Together);
         s = chosen.smoothing;
         iterations += chosen.iterations;
         if progress(run).is_break() {
@@ -578,6 +635,39 @@ pub fn fit_track(
         if chosen.map.is_some() {
             map = chosen.map;
             break;
+        }
+    }
+    // The fit's σ exceeds the tips' noise only by the family's model
+    // error. Where it does by far more than two estimates of one noise
+    // level differ, and the profile is held constant, a transient of the
+    // fixed point may have taken the drift weight to its limit, where it
+    // stays (see `Pace`): on a profile growing from uniform to a
+    // distributed load's, the shapes one step after the quadratic term's
+    // weight jumped to its limit read as σ = 0.36 mm, and the fit ended
+    // with one profile for the whole track at σ = 0.077 mm, the tips'
+    // noise 0.045 (0.169 mm from the truth, per-frame AngleOPT 0.107). The
+    // fixed point is then run again from the same start with the shapes at
+    // the MAP of every round's weights, and that mode kept where its
+    // evidence is decisively higher (there by 36 nats: 0.062 mm). A track
+    // read as noise-free has no noise level to compare with.
+    let kept = pick.iter().filter(|&&k| weights[k] > 0.0).count();
+    if tips.sigma_mm > NOISE_FREE_PER_LENGTH * length
+        && s.profile_held()
+        && misfit_beyond_noise(s.sigma_mm, tips.sigma_mm, kept, noise_estimated)
+    {
+        let run = Run {
+            u: start_u,
+            start: start_s,
+            sigma_floor: sigma0,
+            pace: Pace::ShapesFirst,
+        };
+        if let Some((alternative, chosen)) = run.decisive(&sub, (&us, s), &mut iterations) {
+            us = alternative;
+            s = chosen.smoothing;
+            map = chosen.map;
+        }
+        if progress(2).is_break() {
+            return None;
         }
     }
     // A drive that moves the tip to a new level at every frame (a
@@ -593,25 +683,25 @@ pub fn fit_track(
     let level = NOISE_FREE_PER_LENGTH * length;
     let mut from_own_tips = false;
     if noise_estimated && sub.misfit_along_path(map.as_ref(), &us) {
-        let mut alternative = arcs_through(&mut pick.iter().map(|&k| &z[k]));
-        let start = Smoothing {
-            amplitude: LOOSE_AMPLITUDE,
-            profile: 1.0,
-            shape: 1.0,
-            sigma_mm: level,
+        let run = Run {
+            u: arcs_through(&mut pick.iter().map(|&k| &z[k])),
+            start: Smoothing {
+                amplitude: LOOSE_AMPLITUDE,
+                profile: 1.0,
+                shape: 1.0,
+                sigma_mm: level,
+            },
+            sigma_floor: level,
+            pace: Pace::Together,
         };
-        let chosen = sub.fit_hyper(&mut alternative, start, level, 50);
-        iterations += chosen.iterations;
-        if progress(2).is_break() {
-            return None;
-        }
-        let gain =
-            sub.log_evidence_at(&alternative, chosen.smoothing) - sub.log_evidence_at(&us, s);
-        if gain > DECISIVE_EVIDENCE {
+        if let Some((alternative, chosen)) = run.decisive(&sub, (&us, s), &mut iterations) {
             us = alternative;
             s = chosen.smoothing;
             map = chosen.map;
             from_own_tips = true;
+        }
+        if progress(2).is_break() {
+            return None;
         }
     }
     let smoother_sigma = if from_own_tips { level } else { tips.sigma_mm };
@@ -657,7 +747,7 @@ pub fn fit_track(
             // (frames 3 steps apart gave the 1,201-frame track an amplitude
             // weight that smoothed its jumps away): chosen again on the
             // whole track, a cost only such tracks pay.
-            let chosen = problem.fit_hyper(&mut u, s, level, 50);
+            let chosen = problem.fit_hyper(&mut u, s, level, 50, Pace::Together);
             iterations += chosen.iterations;
             s = chosen.smoothing;
             map = chosen.map;
@@ -900,6 +990,27 @@ mod tests {
         );
         assert_eq!(von_neumann_ratio(&white, &order[..1]), 0.0);
         assert_eq!(von_neumann_ratio(&[Point::zeros(); 5], &order[..5]), 0.0);
+    }
+
+    /// Two estimates of one noise level, each a root mean square of 162
+    /// Gaussian coordinates (81 frames), seldom differ enough to raise the
+    /// alarm; the σ a held profile ended at on the sweep's growing profile
+    /// does; a noise level the user gave has no spread of its own, so less
+    /// excess is enough.
+    #[test]
+    fn a_fit_sigma_beyond_the_noise_is_told_from_two_estimates_of_one() {
+        let mut seed = 11;
+        let mut rms = || ((0..162).map(|_| noise(&mut seed).powi(2)).sum::<f64>() / 162.0).sqrt();
+        let alarms = (0..400)
+            .filter(|_| misfit_beyond_noise(0.05 * rms(), 0.05 * rms(), 81, true))
+            .count();
+        // Three standard errors: about one draw in 700 one-sided.
+        assert!(alarms <= 3, "{alarms} of 400");
+        assert!(misfit_beyond_noise(0.077, 0.045, 81, true));
+        assert!(!misfit_beyond_noise(0.06, 0.05, 81, true));
+        assert!(misfit_beyond_noise(0.06, 0.05, 81, false));
+        // A fit below the noise is never beyond it.
+        assert!(!misfit_beyond_noise(0.03, 0.05, 81, false));
     }
 
     /// Frames whose amplitudes jump about from frame to frame (a drive too
