@@ -147,12 +147,13 @@ point (one Gauss-Newton step a round) had held the profile constant, at
 a fit sigma of 0.077 mm against the tips' 0.045; where a fit ends so, it
 is run again with the shapes at each round's MAP, and that mode kept on
 decisively higher evidence (36 nats there). Every other of the 212 runs
-(53 kinds x 4 draws) byte-identical. Seen in the same runs and left: on
-the fourth draw the smoother's noise_mm is 0.028-0.036 mm on rises at 2
-frames a second (`gap_16s`, `large_deflection`, `rise_0.4s_at_2fps`,
-`late_start_t1000`, `counter_clockwise`) where the draw's own RMS is
-0.049 and the fit's sigma 0.042-0.049; the at-rest tracks of the same
-draw read 0.0494.
+(53 kinds x 4 draws) byte-identical. Also fixed: on the fourth draw the
+smoother's noise_mm was 0.028-0.036 mm on rises at 2 frames a second
+(`gap_16s`, `large_deflection`, `rise_0.4s_at_2fps`, `late_start_t1000`,
+`counter_clockwise`; GCV undersmoothed) where the draw's own RMS is
+0.049-0.052; read off the joint fit's white misfit, robustly, where the
+two disagree: 0.040-0.052 on four of the five (`counter_clockwise`
+0.0364), every backbone unchanged.
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.

@@ -395,6 +395,16 @@ fn run(
     (outcome, report)
 }
 
+/// `tests/data/<name>/track_noisy.csv`: a noise draw of the unseen-track
+/// sweep (`bench/unseen_tracks.py`) kept where it once showed a fault.
+fn stored_noisy_track(name: &str) -> TipTrack {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(name)
+        .join("track_noisy.csv");
+    TipTrack::parse(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
 /// Per-frame AngleOPT's backbone RMS on the clean track of `truth`: what
 /// `track` must equal on clean tracks ("as exact as today").
 fn per_frame_clean_rms(times: &[f64], truth: &[Box<dyn Backbone>]) -> f64 {
@@ -857,9 +867,7 @@ fn a_noise_level_still_settling_is_not_extrapolated_into_a_constant_profile() {
     // round, and the misfit read as noise took the profile's drift weight
     // to its limit: a constant profile, backbone 0.106 mm. With σ left to
     // the fixed point the profile follows its sign change.
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/bothways_flip");
-    let track =
-        TipTrack::parse(&std::fs::read_to_string(dir.join("track_noisy.csv")).unwrap()).unwrap();
+    let track = stored_noisy_track("bothways_flip");
     let motion = actuated(profile_flips);
     let truth: Vec<Box<dyn Backbone>> = track.times().iter().map(|&t| motion(t)).collect();
     let solution = solve(&track, &SolveOptions::default());
@@ -900,9 +908,7 @@ fn a_profile_that_grows_is_followed_when_a_transient_would_hold_it() {
     // the tips' 0.045 mm noise: 0.169 mm from the truth, worse than
     // per-frame AngleOPT (0.107). Run again with the shapes at the MAP of
     // every round's weights, the profile follows its growth.
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/quadratic_grows");
-    let track =
-        TipTrack::parse(&std::fs::read_to_string(dir.join("track_noisy.csv")).unwrap()).unwrap();
+    let track = stored_noisy_track("quadratic_grows");
     let motion = actuated(|s, t| {
         let grown = t / 40.0;
         -0.04 * rise(t, 5.0) * ((1.0 - grown) + grown * 3.0 * (1.0 - s / L).powi(2))
@@ -943,4 +949,39 @@ fn a_profile_that_grows_is_followed_when_a_transient_would_hold_it() {
         solution.frames[k].fit.as_ref().unwrap().parameters[1]
     };
     assert!(b1(35.0) - b1(5.0) < -0.6, "b₁ {} → {}", b1(5.0), b1(35.0));
+}
+
+#[test]
+fn noise_the_smoother_undersmoothed_is_read_off_the_fit() {
+    // `tests/data/rise_undersmoothed/track_noisy.csv`: a tapered rise with
+    // a 0.4 s time constant, filmed at 2 frames a second for 30 s, with
+    // 0.05 mm Gaussian noise: the unseen-track sweep's `rise_0.4s_at_2fps`
+    // on its fourth noise draw (numpy, seed 4). The tip smoother's GCV
+    // followed the noise there (36 effective parameters of the 58 frames
+    // it kept) and its estimate, on the 22 degrees of freedom left, was
+    // 0.031 mm; the fit's misfit is white and says 0.050.
+    let track = stored_noisy_track("rise_undersmoothed");
+    let motion = actuated(|s, t| -0.045 * rise(t, 0.4) * (1.0 - 0.3 * s / L));
+    let truth: Vec<Box<dyn Backbone>> = track.times().iter().map(|&t| motion(t)).collect();
+    // The draw's own noise: the tips' root mean square distance per
+    // coordinate from the truth's.
+    let squares: f64 = truth
+        .iter()
+        .enumerate()
+        .map(|(k, b)| (track.point(k) - b.at(L)).norm_squared())
+        .sum();
+    let drawn = (squares / (2.0 * truth.len() as f64)).sqrt();
+    let solution = solve(&track, &SolveOptions::default());
+    let fit = solution.fit.as_ref().unwrap();
+    let rms = track_backbone_rms(&solution, &truth);
+    eprintln!(
+        "rise_undersmoothed: noise_mm {:.4} (drawn {drawn:.4}), backbone {rms:.4} mm",
+        fit.noise_mm
+    );
+    assert!(
+        (fit.noise_mm - drawn).abs() <= 0.15 * drawn,
+        "noise_mm {} against the draw's {drawn}",
+        fit.noise_mm
+    );
+    assert!(rms <= 0.03, "backbone {rms:.4} mm");
 }

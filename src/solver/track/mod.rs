@@ -516,6 +516,38 @@ fn misfit_like_noise(family: &ProfileFamily, u: &[f64], z: &[Point], outlier: &[
         .all(|order| von_neumann_ratio(&residual, order) >= WHITE_RATIO)
 }
 
+/// The fit's σ (`fit_mm`, its misfit's mean square over the residual
+/// degrees of freedom) made robust: the median absolute residual
+/// coordinate at the kept frames, scaled to a Gaussian's σ (× 1.4826) and
+/// by the same degrees of freedom (`fit_mm` over the residuals' root mean
+/// square). A few glitches the flags let through move it little, where
+/// the mean square takes in their squares whole (six 0.3-0.6 mm glitches
+/// on 81 frames: 0.080 mm against a 0.052 mm draw).
+fn robust_misfit_sigma(
+    family: &ProfileFamily,
+    u: &[f64],
+    z: &[Point],
+    outlier: &[bool],
+    fit_mm: f64,
+) -> f64 {
+    let m = family.parameters();
+    let mut components: Vec<f64> = (0..z.len())
+        .filter(|&k| !outlier[k])
+        .flat_map(|k| {
+            let r = z[k] - family.tip(&u[k * m..(k + 1) * m]);
+            [r.x.abs(), r.y.abs()]
+        })
+        .collect();
+    let rms =
+        (components.iter().map(|c| c * c).sum::<f64>() / components.len().max(1) as f64).sqrt();
+    if rms == 0.0 {
+        return fit_mm;
+    }
+    let middle = components.len() / 2;
+    let median = *components.select_nth_unstable_by(middle, f64::total_cmp).1;
+    1.4826 * median * fit_mm / rms
+}
+
 /// Half the mean squared difference of successive `values` in `order`
 /// over their mean square, each mean without its largest tenth (not
 /// centred: a constant offset is as smooth as model error gets). About 1
@@ -794,12 +826,33 @@ pub fn fit_track(
     // timing: the fit's σ is its misfit (0.041 mm there). That misfit is
     // noise, not the family's model error, when it is white; see
     // [`misfit_like_noise`].
-    let unseen_noise = noise_estimated
-        && smoother_sigma <= level
-        && s.sigma_mm > UNSEEN_NOISE_FACTOR * level
-        && misfit_like_noise(&family, &u, z, &outlier);
-    let noise_mm = if unseen_noise {
+    //
+    // The smoother's GCV can also undersmooth a noisy track where it does
+    // not interpolate it: on one noise draw (σ 0.049 mm) of rises filmed
+    // at 2 frames a second, λ followed the noise (on the large deflection
+    // 43.7 effective parameters of 61 frames) and the smoother's
+    // estimates, on the few degrees of freedom left, were 0.028-0.036 mm. Where the fit's misfit is white and its
+    // robust σ ([`robust_misfit_sigma`], which a glitch the flags let
+    // through does not inflate) lies beyond what two estimates of one
+    // noise differ by above the smoother's, that σ is the noise. (The
+    // shapes are unchanged: the fit's σ was already its misfit's.)
+    let kept_frames = outlier.iter().filter(|o| !**o).count();
+    let seen_by_the_fit = |fit_mm: f64| {
+        noise_estimated
+            && if smoother_sigma <= level {
+                fit_mm > UNSEEN_NOISE_FACTOR * level
+            } else {
+                misfit_beyond_noise(fit_mm, smoother_sigma, kept_frames, true)
+            }
+            && misfit_like_noise(&family, &u, z, &outlier)
+    };
+    let fit_noise = if smoother_sigma <= level {
         s.sigma_mm
+    } else {
+        robust_misfit_sigma(&family, &u, z, &outlier, s.sigma_mm)
+    };
+    let noise_mm = if seen_by_the_fit(fit_noise) {
+        fit_noise
     } else {
         smoother_sigma
     };
@@ -1011,6 +1064,50 @@ mod tests {
         assert!(misfit_beyond_noise(0.06, 0.05, 81, false));
         // A fit below the noise is never beyond it.
         assert!(!misfit_beyond_noise(0.03, 0.05, 81, false));
+    }
+
+    /// The robust σ of a misfit is the noise's, scaled by the degrees of
+    /// freedom the fit's own σ carries; glitches left in move it little,
+    /// where they take the mean square with them.
+    #[test]
+    fn the_robust_misfit_sigma_is_the_noise_despite_glitches_left_in() {
+        let chain = Chain::uniform(16, 20.0).unwrap();
+        let family = ProfileFamily::new(&chain, 2);
+        let m = family.parameters();
+        let frames = 200;
+        let u: Vec<f64> = (0..frames)
+            .flat_map(|k| [-0.6 * (k as f64 / 50.0).sin(), -0.3, 0.0])
+            .collect();
+        let mut seed = 17;
+        let mut z: Vec<Point> = (0..frames)
+            .map(|k| {
+                family.tip(&u[k * m..(k + 1) * m])
+                    + 0.05 * Point::new(noise(&mut seed), noise(&mut seed))
+            })
+            .collect();
+        let kept = vec![false; frames];
+        let rms = |z: &[Point]| {
+            let squares: f64 = (0..frames)
+                .map(|k| (z[k] - family.tip(&u[k * m..(k + 1) * m])).norm_squared())
+                .sum();
+            (squares / (2.0 * frames as f64)).sqrt()
+        };
+        let plain = robust_misfit_sigma(&family, &u, &z, &kept, rms(&z));
+        assert!((plain - 0.05).abs() < 0.005, "{plain}");
+        // Its degrees of freedom: a fit σ 10 % above the root mean square.
+        let scaled = robust_misfit_sigma(&family, &u, &z, &kept, 1.1 * rms(&z));
+        assert!((scaled / plain - 1.1).abs() < 1e-12);
+        for k in (5..frames).step_by(25) {
+            z[k] += Point::new(0.45, -0.45);
+        }
+        let glitched = robust_misfit_sigma(&family, &u, &z, &kept, rms(&z));
+        assert!(rms(&z) > 1.5 * 0.05, "{}", rms(&z));
+        // Eight of 200 frames shift the median by 2 % of the
+        // distribution: about 5 % up.
+        assert!(
+            (glitched / plain - 1.0).abs() < 0.1,
+            "{glitched} against {plain}"
+        );
     }
 
     /// Frames whose amplitudes jump about from frame to frame (a drive too
