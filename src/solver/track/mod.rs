@@ -522,7 +522,11 @@ fn misfit_like_noise(family: &ProfileFamily, u: &[f64], z: &[Point], outlier: &[
 /// by the same degrees of freedom (`fit_mm` over the residuals' root mean
 /// square). A few glitches the flags let through move it little, where
 /// the mean square takes in their squares whole (six 0.3-0.6 mm glitches
-/// on 81 frames: 0.080 mm against a 0.052 mm draw).
+/// on 81 frames: 0.080 mm against a 0.052 mm draw). On a long track
+/// `fit_mm` is the decimated copy's (where the weights were chosen), whose
+/// priors leave fewer residual degrees of freedom per datum than the whole
+/// track's: the scale then errs high, by the few per cent that copy's
+/// degrees-of-freedom correction amounts to.
 fn robust_misfit_sigma(
     family: &ProfileFamily,
     u: &[f64],
@@ -831,11 +835,12 @@ pub fn fit_track(
     // not interpolate it: on one noise draw (σ 0.049 mm) of rises filmed
     // at 2 frames a second, λ followed the noise (on the large deflection
     // 43.7 effective parameters of 61 frames) and the smoother's
-    // estimates, on the few degrees of freedom left, were 0.028-0.036 mm. Where the fit's misfit is white and its
-    // robust σ ([`robust_misfit_sigma`], which a glitch the flags let
-    // through does not inflate) lies beyond what two estimates of one
-    // noise differ by above the smoother's, that σ is the noise. (The
-    // shapes are unchanged: the fit's σ was already its misfit's.)
+    // estimates, on the few degrees of freedom left, were 0.028-0.036 mm.
+    // Where the fit's misfit is white and its robust σ
+    // ([`robust_misfit_sigma`], which a glitch the flags let through does
+    // not inflate) lies beyond what two estimates of one noise differ by
+    // above the smoother's, that σ is the noise. (The shapes are
+    // unchanged: the fit's σ was already its misfit's.)
     let kept_frames = outlier.iter().filter(|o| !**o).count();
     let seen_by_the_fit = |fit_mm: f64| {
         noise_estimated
@@ -1085,22 +1090,22 @@ mod tests {
                     + 0.05 * Point::new(noise(&mut seed), noise(&mut seed))
             })
             .collect();
-        let kept = vec![false; frames];
+        let no_outliers = vec![false; frames];
         let rms = |z: &[Point]| {
             let squares: f64 = (0..frames)
                 .map(|k| (z[k] - family.tip(&u[k * m..(k + 1) * m])).norm_squared())
                 .sum();
             (squares / (2.0 * frames as f64)).sqrt()
         };
-        let plain = robust_misfit_sigma(&family, &u, &z, &kept, rms(&z));
+        let plain = robust_misfit_sigma(&family, &u, &z, &no_outliers, rms(&z));
         assert!((plain - 0.05).abs() < 0.005, "{plain}");
         // Its degrees of freedom: a fit σ 10 % above the root mean square.
-        let scaled = robust_misfit_sigma(&family, &u, &z, &kept, 1.1 * rms(&z));
+        let scaled = robust_misfit_sigma(&family, &u, &z, &no_outliers, 1.1 * rms(&z));
         assert!((scaled / plain - 1.1).abs() < 1e-12);
         for k in (5..frames).step_by(25) {
             z[k] += Point::new(0.45, -0.45);
         }
-        let glitched = robust_misfit_sigma(&family, &u, &z, &kept, rms(&z));
+        let glitched = robust_misfit_sigma(&family, &u, &z, &no_outliers, rms(&z));
         assert!(rms(&z) > 1.5 * 0.05, "{}", rms(&z));
         // Eight of 200 frames shift the median by 2 % of the
         // distribution: about 5 % up.
