@@ -625,7 +625,8 @@ pub fn fit_track(
     // Initial hyperparameters: the tip smoother's λ carried over (x ≈ α L / 2
     // near neutral; both in units of the median step); the profile's
     // priors of unit scale.
-    let sigma0 = tips.sigma_mm.max(NOISE_FREE_PER_LENGTH * length);
+    let level = NOISE_FREE_PER_LENGTH * length;
+    let sigma0 = tips.sigma_mm.max(level);
     let mut s = Smoothing {
         amplitude: (tips.lambda * (0.5 * length).powi(2) / (sigma0 * sigma0)).max(1e-12),
         profile: 1.0,
@@ -687,7 +688,7 @@ pub fn fit_track(
     // evidence is decisively higher (there by 36 nats: 0.062 mm). A track
     // read as noise-free has no noise level to compare with.
     let kept = pick.iter().filter(|&&k| weights[k] > 0.0).count();
-    if tips.sigma_mm > NOISE_FREE_PER_LENGTH * length
+    if tips.sigma_mm > level
         && s.profile_held()
         && misfit_beyond_noise(s.sigma_mm, tips.sigma_mm, kept, noise_estimated)
     {
@@ -716,7 +717,6 @@ pub fn fit_track(
     // from the other end, each frame's arc through its own tip and σ at
     // the noise-free level, and that mode kept where its evidence is
     // decisively higher. Then the smoother's σ says nothing.
-    let level = NOISE_FREE_PER_LENGTH * length;
     let mut from_own_tips = false;
     if noise_estimated && sub.misfit_along_path(map.as_ref(), &us) {
         let run = Run {
