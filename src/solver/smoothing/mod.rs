@@ -46,10 +46,11 @@
 //! flagged). GCV itself is not robust: where its first λ interpolates a
 //! track whose second differences are noise's (a glitch at either end, or
 //! two in a row, are cheaper to interpolate than to smooth past), its
-//! score is taken again with each residual capped at the outlier radius. A flag stands only where no side of the frame
-//! continues to it, each side grown a frame at a time through a run of
-//! flags (`continuing_sides`: the frames beside a step continue their own
-//! side; each side predicts by the least-squares quadratic through the
+//! score is taken again with each residual capped at the outlier radius.
+//! A flag stands only where no side of the frame continues to it, each
+//! side grown a frame at a time through a run of flags
+//! (`continuing_sides`: the frames beside a step continue their own side;
+//! each side predicts by the least-squares quadratic through the
 //! longest of its windows, up to 16 frames, that agrees with every
 //! shorter one, Lepski's rule), and the frame also disagrees with the
 //! cubic through its neighbours on both sides (`far_from_neighbours`); the

@@ -851,7 +851,8 @@ pub fn fit_track(
             }
             && misfit_like_noise(&family, &u, z, &outlier)
     };
-    let fit_noise = if smoother_sigma <= level {
+    // (A σ the user gave stands: no robust σ is formed for it.)
+    let fit_noise = if smoother_sigma <= level || !noise_estimated {
         s.sigma_mm
     } else {
         robust_misfit_sigma(&family, &u, z, &outlier, s.sigma_mm)
