@@ -155,6 +155,17 @@ smoother's noise_mm was 0.028-0.036 mm on rises at 2 frames a second
 two disagree: 0.040-0.052 on four of the five (`counter_clockwise`
 0.0364), every backbone unchanged.
 
+Fixed (2026-12-24): `fast_sine_drifting_profile` on draws 3 and 4,
+0.085 -> 0.036 and 0.032 mm (noise_mm 0 -> 0.053 and 0.048). The
+smoother read the track as noise-free, and the fixed point, started at
+the noise-free level, held the profile at a fit sigma of 0.083 mm; a
+track read as noise-free now gets the second run too, started at the
+fit's sigma (26-32 nats higher there). And the second run starts only
+where the held profile's misfit is not white: 15 of the 212 runs instead
+of 20, none of the eight drives that jump every frame (their solve
+-16 to -30 % in instructions). Every other backbone and noise_mm
+unchanged.
+
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
 """

@@ -405,16 +405,48 @@ fn stored_noisy_track(name: &str) -> TipTrack {
     TipTrack::parse(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
-/// Per-frame AngleOPT's backbone RMS on the clean track of `truth`: what
-/// `track` must equal on clean tracks ("as exact as today").
-fn per_frame_clean_rms(times: &[f64], truth: &[Box<dyn Backbone>]) -> f64 {
-    let tips: Vec<Point> = truth.iter().map(|b| b.at(L)).collect();
+/// A noise draw's own noise level: the tips' root mean square distance
+/// per coordinate from the truth's, what an honest `noise_mm` is near.
+fn drawn_noise_mm(track: &TipTrack, truth: &[Box<dyn Backbone>]) -> f64 {
+    let squares: f64 = truth
+        .iter()
+        .enumerate()
+        .map(|(k, b)| (track.point(k) - b.at(L)).norm_squared())
+        .sum();
+    (squares / (2.0 * truth.len() as f64)).sqrt()
+}
+
+/// Per-frame AngleOPT's backbone RMS on `track`: the level the track
+/// method must beat on a noisy track, and equal on a clean one.
+fn per_frame_rms(track: &TipTrack, truth: &[Box<dyn Backbone>]) -> f64 {
     let options = SolveOptions {
         method: Method::AngleOpt,
         ..SolveOptions::default()
     };
-    let solution = solve(&track_of_tips(times.to_vec(), &tips), &options);
-    track_backbone_rms(&solution, truth)
+    track_backbone_rms(&solve(track, &options), truth)
+}
+
+/// The fitted profile term `b_j` (the fit's `j`-th Legendre term) of the
+/// frame of `track` at `t_s`.
+fn profile_term(
+    track: &TipTrack,
+    solution: &eapshape::solver::TrackSolution,
+    j: usize,
+    t_s: f64,
+) -> f64 {
+    let k = track
+        .times()
+        .iter()
+        .position(|&s| (s - t_s).abs() < 1e-9)
+        .unwrap();
+    solution.frames[k].fit.as_ref().unwrap().parameters[j]
+}
+
+/// Per-frame AngleOPT's backbone RMS on the clean track of `truth`: what
+/// `track` must equal on clean tracks ("as exact as today").
+fn per_frame_clean_rms(times: &[f64], truth: &[Box<dyn Backbone>]) -> f64 {
+    let tips: Vec<Point> = truth.iter().map(|b| b.at(L)).collect();
+    per_frame_rms(&track_of_tips(times.to_vec(), &tips), truth)
 }
 
 /// The largest tip residual of `solution`'s frames, mm.
@@ -917,13 +949,7 @@ fn a_profile_that_grows_is_followed_when_a_transient_would_hold_it() {
     let solution = solve(&track, &SolveOptions::default());
     let fit = solution.fit.as_ref().unwrap();
     let rms = track_backbone_rms(&solution, &truth);
-    let per_frame = {
-        let options = SolveOptions {
-            method: Method::AngleOpt,
-            ..SolveOptions::default()
-        };
-        track_backbone_rms(&solve(&track, &options), &truth)
-    };
+    let per_frame = per_frame_rms(&track, &truth);
     eprintln!(
         "quadratic_grows: backbone {rms:.4} mm (per-frame AngleOPT {per_frame:.4}), noise_mm \
          {:.4}, fit σ {:.4} mm, drift weight {:.3e}",
@@ -940,14 +966,7 @@ fn a_profile_that_grows_is_followed_when_a_transient_would_hold_it() {
     );
     // The linear profile term follows the truth's, b₁ = −1.5 t / 40 (at
     // 5 s −0.19, at 35 s −1.31): it falls by most of that.
-    let b1 = |t: f64| {
-        let k = track
-            .times()
-            .iter()
-            .position(|&s| (s - t).abs() < 1e-9)
-            .unwrap();
-        solution.frames[k].fit.as_ref().unwrap().parameters[1]
-    };
+    let b1 = |t: f64| profile_term(&track, &solution, 1, t);
     assert!(b1(35.0) - b1(5.0) < -0.6, "b₁ {} → {}", b1(5.0), b1(35.0));
 }
 
@@ -963,14 +982,7 @@ fn noise_the_smoother_undersmoothed_is_read_off_the_fit() {
     let track = stored_noisy_track("rise_undersmoothed");
     let motion = actuated(|s, t| -0.045 * rise(t, 0.4) * (1.0 - 0.3 * s / L));
     let truth: Vec<Box<dyn Backbone>> = track.times().iter().map(|&t| motion(t)).collect();
-    // The draw's own noise: the tips' root mean square distance per
-    // coordinate from the truth's.
-    let squares: f64 = truth
-        .iter()
-        .enumerate()
-        .map(|(k, b)| (track.point(k) - b.at(L)).norm_squared())
-        .sum();
-    let drawn = (squares / (2.0 * truth.len() as f64)).sqrt();
+    let drawn = drawn_noise_mm(&track, &truth);
     let solution = solve(&track, &SolveOptions::default());
     let fit = solution.fit.as_ref().unwrap();
     let rms = track_backbone_rms(&solution, &truth);
@@ -984,4 +996,49 @@ fn noise_the_smoother_undersmoothed_is_read_off_the_fit() {
         fit.noise_mm
     );
     assert!(rms <= 0.03, "backbone {rms:.4} mm");
+}
+
+#[test]
+fn a_drifting_profile_is_found_where_the_smoother_missed_the_noise() {
+    // `tests/data/fast_sine_drifting/track_noisy.csv`: a sine of period 4 s
+    // filmed at 2 frames a second for 40 s, its curvature's slope along
+    // the length drifting over 40 s, `0.04 sin(2πt/4) (1 + 0.4 sin(2πt/40)
+    // (2s/L − 1))`, with 0.05 mm Gaussian noise: the unseen-track sweep's
+    // `fast_sine_drifting_profile` on its third noise draw (numpy, seed 3).
+    // The motion is too fast for the tip smoother, which interpolates it
+    // and reads the track as noise-free; the evidence's fixed point,
+    // started at the noise-free level, held the profile at σ = 0.083 mm,
+    // its misfit not white in the amplitude, so the noise went unseen and
+    // every shape was conditioned on its noisy tip: 0.085 mm from the
+    // truth, per-frame AngleOPT's level. Started again at the fit's σ, it
+    // finds the drifting profile, 26 nats higher.
+    let track = stored_noisy_track("fast_sine_drifting");
+    let motion = actuated(|s, t| {
+        let slope = 0.4 * (2.0 * PI * t / 40.0).sin();
+        0.04 * (2.0 * PI * t / 4.0).sin() * (1.0 + slope * (2.0 * s / L - 1.0))
+    });
+    let truth: Vec<Box<dyn Backbone>> = track.times().iter().map(|&t| motion(t)).collect();
+    let drawn = drawn_noise_mm(&track, &truth);
+    let solution = solve(&track, &SolveOptions::default());
+    let fit = solution.fit.as_ref().unwrap();
+    let rms = track_backbone_rms(&solution, &truth);
+    let per_frame = per_frame_rms(&track, &truth);
+    // The linear profile term b₁ at two frames where the sine peaks: the
+    // truth's is +0.395 at 9 s and −0.395 at 31 s.
+    let b1 = |t: f64| profile_term(&track, &solution, 1, t);
+    eprintln!(
+        "fast_sine_drifting: backbone {rms:.4} mm (per-frame AngleOPT {per_frame:.4}), noise_mm \
+         {:.4} (drawn {drawn:.4}), b₁ {:.3} at 9 s, {:.3} at 31 s",
+        fit.noise_mm,
+        b1(9.0),
+        b1(31.0)
+    );
+    assert!(rms < 0.6 * per_frame, "backbone {rms:.4} mm");
+    assert!(rms <= 0.045, "backbone {rms:.4} mm");
+    assert!(
+        (fit.noise_mm - drawn).abs() <= 0.2 * drawn,
+        "noise_mm {} against the draw's {drawn}",
+        fit.noise_mm
+    );
+    assert!(b1(9.0) - b1(31.0) > 0.4, "b₁ {} → {}", b1(9.0), b1(31.0));
 }

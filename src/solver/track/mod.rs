@@ -627,12 +627,13 @@ pub fn fit_track(
     // priors of unit scale.
     let level = NOISE_FREE_PER_LENGTH * length;
     let sigma0 = tips.sigma_mm.max(level);
-    let mut s = Smoothing {
-        amplitude: (tips.lambda * (0.5 * length).powi(2) / (sigma0 * sigma0)).max(1e-12),
+    let start_at = |sigma_mm: f64| Smoothing {
+        amplitude: (tips.lambda * (0.5 * length).powi(2) / (sigma_mm * sigma_mm)).max(1e-12),
         profile: 1.0,
         shape: 1.0,
-        sigma_mm: sigma0,
+        sigma_mm,
     };
+    let mut s = start_at(sigma0);
 
     let total_passes = 4;
     let mut pass = 0;
@@ -646,10 +647,12 @@ pub fn fit_track(
     let stride = n.div_ceil(SELECTION_FRAMES).max(1);
     let pick: Vec<usize> = (0..n).step_by(stride).collect();
     let sub_times: Vec<f64> = pick.iter().map(|&k| times[k]).collect();
+    let sub_z: Vec<Point> = pick.iter().map(|&k| z[k]).collect();
+    let sub_outlier: Vec<bool> = pick.iter().map(|&k| outlier[k]).collect();
     let sub = Problem::new(
         &family,
         &sub_times,
-        pick.iter().map(|&k| z[k]).collect(),
+        sub_z.clone(),
         pick.iter().map(|&k| weights[k]).collect(),
     );
     let mut us: Vec<f64> = pick
@@ -657,7 +660,7 @@ pub fn fit_track(
         .flat_map(|&k| u[k * m..(k + 1) * m].to_vec())
         .collect();
     // Where the fixed point starts, for a run at the other pace (below).
-    let (start_u, start_s) = (us.clone(), s);
+    let start_u = us.clone();
     // A second run of the fixed point, from where the first stopped, when
     // that one did not settle within its rounds. The choice is passes 1
     // and 2 of the four either way.
@@ -676,25 +679,47 @@ pub fn fit_track(
     }
     // The fit's σ exceeds the tips' noise only by the family's model
     // error. Where it does by far more than two estimates of one noise
-    // level differ, and the profile is held constant, a transient of the
-    // fixed point may have taken the drift weight to its limit, where it
-    // stays (see `Pace`): on a profile growing from uniform to a
-    // distributed load's, the shapes one step after the quadratic term's
-    // weight jumped to its limit read as σ = 0.36 mm, and the fit ended
-    // with one profile for the whole track at σ = 0.077 mm, the tips'
-    // noise 0.045 (0.169 mm from the truth, per-frame AngleOPT 0.107). The
-    // fixed point is then run again from the same start with the shapes at
-    // the MAP of every round's weights, and that mode kept where its
-    // evidence is decisively higher (there by 36 nats: 0.062 mm). A track
-    // read as noise-free has no noise level to compare with.
+    // level differ, the profile is held constant and the misfit is not
+    // white (see `misfit_like_noise`: model error a drifting profile might
+    // take), a transient of the fixed point may have taken the drift
+    // weight to its limit, where it stays (see `Pace`). On a profile
+    // growing from uniform to a distributed load's, the shapes one step
+    // after the quadratic term's weight jumped to its limit read as
+    // σ = 0.36 mm, and the fit ended with one profile for the whole track
+    // at σ = 0.077 mm, the tips' noise 0.045 (0.169 mm from the truth,
+    // per-frame AngleOPT 0.107). The fixed point is then run again from the
+    // same start with the shapes at the MAP of every round's weights, and
+    // that mode kept where its evidence is decisively higher (there by 36
+    // nats: 0.062 mm). Where the held profile leaves a white misfit, only
+    // noise is left for a drift to explain, and no second run starts (a
+    // drive that jumps every frame, whose smoother takes its motion for
+    // noise, had paid for one that could not help).
+    //
+    // A track the smoother read as noise-free (a motion too fast for its
+    // frame rate, which it interpolates) has no noise level to compare
+    // with: there the misfit is unexplained beyond the level at which the
+    // fit itself sees noise, and the second run starts at the fit's σ,
+    // since the first one's start, the noise-free level, was no estimate
+    // of it. On a fast sine whose profile drifts (8 frames a period),
+    // the first run started there held the profile at σ = 0.083 mm on two
+    // noise draws of four, 0.085 mm from the truth; started at that σ, the
+    // fixed point finds the drifting profile, 26-32 nats higher.
     let kept = pick.iter().filter(|&&k| weights[k] > 0.0).count();
-    if tips.sigma_mm > level
-        && s.profile_held()
-        && misfit_beyond_noise(s.sigma_mm, tips.sigma_mm, kept, noise_estimated)
-    {
+    let smoother_saw_noise = tips.sigma_mm > level;
+    let unexplained = if smoother_saw_noise {
+        misfit_beyond_noise(s.sigma_mm, tips.sigma_mm, kept, noise_estimated)
+    } else {
+        noise_estimated && s.sigma_mm > UNSEEN_NOISE_FACTOR * level
+    };
+    if unexplained && s.profile_held() && !misfit_like_noise(&family, &us, &sub_z, &sub_outlier) {
+        let guess_mm = if smoother_saw_noise {
+            tips.sigma_mm
+        } else {
+            s.sigma_mm
+        };
         let run = Run {
             u: start_u,
-            start: start_s,
+            start: start_at(guess_mm),
             sigma_floor: sigma0,
             pace: Pace::ShapesFirst,
         };
