@@ -164,7 +164,11 @@ fit's sigma (26-32 nats higher there). And the second run starts only
 where the held profile's misfit is not white: 15 of the 212 runs instead
 of 20, none of the eight drives that jump every frame (their solve
 -16 to -30 % in instructions). Every other backbone and noise_mm
-unchanged.
+unchanged. With each draw's own noise given (`--noise-mm`), the 2.5 s
+fast sine and both drives that jump every frame had fallen to one shape
+for every frame (2.10, 1.56, 1.47 mm): the run from each frame's own tip
+was tried only for an estimated sigma. Now at the given sigma too
+(0.023-0.030 mm, the estimated figures).
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.

@@ -670,20 +670,31 @@ fn motion_too_fast_for_the_frame_rate_does_not_hide_the_noise() {
 /// Solves the track of `truth`'s tips at `times` with Gaussian noise
 /// `sigma` (seeded), and checks it as the truth tests do: noisy, the noise
 /// found within 25 %, the backbone within 0.03 mm and no frame
-/// `unreachable` (a noisy tip beyond reach is noise); clean, the track
-/// taken as noise-free, every tip met to 1e-6 mm and the backbone as close
-/// as per-frame AngleOPT's (or 0.01 mm).
+/// `unreachable` (a noisy tip beyond reach is noise), and the same
+/// backbone bound and no frame `unreachable` with `sigma` given as the
+/// noise (`track_options.noise_mm`), as a lab that knows its camera's
+/// noise gives it; clean, the track taken as noise-free, every tip met to
+/// 1e-6 mm and the backbone as close as per-frame AngleOPT's (or 0.01
+/// mm).
 fn recovered_with_its_noise(name: &str, times: &[f64], truth: &[Box<dyn Backbone>], sigma: f64) {
     let mut noise = Noise::new(5);
     let tips: Vec<Point> = truth
         .iter()
         .map(|b| b.at(L) + Point::new(noise.normal(sigma), noise.normal(sigma)))
         .collect();
-    let solution = solve(
-        &track_of_tips(times.to_vec(), &tips),
-        &SolveOptions::default(),
-    );
+    let track = track_of_tips(times.to_vec(), &tips);
+    let solution = solve(&track, &SolveOptions::default());
     assert_eq!(solution.method, Method::Track, "{name}");
+    if sigma > 0.0 {
+        let mut given = SolveOptions::default();
+        given.track.noise_mm = Some(sigma);
+        let solution = solve(&track, &given);
+        let rms = track_backbone_rms(&solution, truth);
+        let unreachable = frames_with(&solution, FrameStatus::Unreachable);
+        eprintln!("{name}, σ given: backbone {rms:.4} mm, {unreachable} unreachable");
+        assert!(rms <= 0.03, "{name}, σ given: backbone {rms:.4} mm");
+        assert_eq!(unreachable, 0, "{name}, σ given");
+    }
     let noise_mm = solution.fit.as_ref().unwrap().noise_mm;
     let rms = track_backbone_rms(&solution, truth);
     let worst_residual = worst_residual(&solution);

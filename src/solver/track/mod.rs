@@ -742,17 +742,27 @@ pub fn fit_track(
     // from the other end, each frame's arc through its own tip and σ at
     // the noise-free level, and that mode kept where its evidence is
     // decisively higher. Then the smoother's σ says nothing.
+    //
+    // A σ the user gave says what the smoother cannot, but its λ, which
+    // the first run starts from, is the same: where that took the motion
+    // for noise, or (a motion too fast for its frame rate) interpolated
+    // it, the first run at the given σ ended in the mode of one shape for
+    // every frame (fit σ 3.1 mm on a sine of period 2.5 s at 2 frames a
+    // second, 2.1 mm from the truth, against 0.023 with σ estimated; 1.5
+    // mm on a level every frame). The run from each frame's own tip is
+    // tried there too, at the given σ.
+    let own_floor = if noise_estimated { level } else { sigma0 };
     let mut from_own_tips = false;
-    if noise_estimated && sub.misfit_along_path(map.as_ref(), &us) {
+    if sub.misfit_along_path(map.as_ref(), &us) {
         let run = Run {
             u: arcs_through(&mut pick.iter().map(|&k| &z[k])),
             start: Smoothing {
                 amplitude: LOOSE_AMPLITUDE,
                 profile: 1.0,
                 shape: 1.0,
-                sigma_mm: level,
+                sigma_mm: own_floor,
             },
-            sigma_floor: level,
+            sigma_floor: own_floor,
             pace: Pace::Together,
         };
         if let Some((alternative, chosen)) = run.decisive(&sub, (&us, s), &mut iterations) {
@@ -765,7 +775,11 @@ pub fn fit_track(
             return None;
         }
     }
-    let smoother_sigma = if from_own_tips { level } else { tips.sigma_mm };
+    let smoother_sigma = if from_own_tips && noise_estimated {
+        level
+    } else {
+        tips.sigma_mm
+    };
     pass = 2;
     let problem;
     let problem = if stride == 1 {
@@ -808,7 +822,7 @@ pub fn fit_track(
             // (frames 3 steps apart gave the 1,201-frame track an amplitude
             // weight that smoothed its jumps away): chosen again on the
             // whole track, a cost only such tracks pay.
-            let chosen = problem.fit_hyper(&mut u, s, level, 50, Pace::Together);
+            let chosen = problem.fit_hyper(&mut u, s, own_floor, 50, Pace::Together);
             iterations += chosen.iterations;
             s = chosen.smoothing;
             map = chosen.map;
