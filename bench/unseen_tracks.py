@@ -168,7 +168,11 @@ unchanged. With each draw's own noise given (`--noise-mm`), the 2.5 s
 fast sine and both drives that jump every frame had fallen to one shape
 for every frame (2.10, 1.56, 1.47 mm): the run from each frame's own tip
 was tried only for an estimated sigma. Now at the given sigma too
-(0.023-0.030 mm, the estimated figures).
+(0.023-0.030 mm, the estimated figures). And a misfit the smoother did
+not see now counts as noise at a von Neumann ratio of 0.25, not 0.5: a
+2.5 s sine in the tests, on one noise draw at 0.48, had read as
+noise-free (0.129 mm); 0 of 24 draws here did, and every answer here is
+unchanged.
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.

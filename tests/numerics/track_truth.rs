@@ -644,7 +644,10 @@ fn tips_rounded_to_whole_pixels_count_the_rounding_as_noise() {
 /// all (noise_mm 1.4e-5 at σ = 0.05 mm), the track counted as noise-free
 /// and each shape was conditioned on its noisy tip: 0.085 mm from the
 /// truth, per-frame AngleOPT's level, 17 noisy tips beyond reach
-/// `unreachable`. The shape fit's misfit is white, so it is noise. Clean,
+/// `unreachable`. The shape fit's misfit is white, so it is noise. A sine
+/// of period 2.5 s (five phases, each filmed 13 times) had the same fault
+/// on this noise draw where the misfit was less white (its von Neumann
+/// ratio 0.48 in amplitude order): 0.129 mm, 14 frames `unreachable`. Clean,
 /// the same drive must still be met exactly, and so must a clean track
 /// whose shapes the family does not hold (a tip load swinging both ways
 /// at the same rate): that misfit is model error, smooth in the amplitude.
@@ -653,6 +656,8 @@ fn motion_too_fast_for_the_frame_rate_does_not_hide_the_noise() {
     let times = grid(2.0, 32.0);
     let fast = |s: f64, t: f64| 0.035 * (2.0 * PI * t / 4.0).sin() * (1.0 - 0.3 * s / L);
     let sine = actuated(fast);
+    let faster =
+        actuated(|s: f64, t: f64| 0.035 * (2.0 * PI * t / 2.5).sin() * (1.0 - 0.3 * s / L));
     let load: Motion = Box::new(|t| {
         let f = 0.006 * (2.0 * PI * t / 4.0).sin();
         Box::new(elastica(|_| 0.0, Point::new(f, 0.0), Point::zeros()))
@@ -660,6 +665,7 @@ fn motion_too_fast_for_the_frame_rate_does_not_hide_the_noise() {
     for (name, motion, sigma) in [
         ("fast sine, noisy", &sine, SIGMA),
         ("fast sine, clean", &sine, 0.0),
+        ("fast sine, period 2.5 s, noisy", &faster, SIGMA),
         ("fast tip load, clean", &load, 0.0),
     ] {
         let truth: Vec<Box<dyn Backbone>> = times.iter().map(|&t| motion(t)).collect();

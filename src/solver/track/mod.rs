@@ -48,8 +48,8 @@
 //! `λ_α`, `λ_b`, `λ_s` and the fit's `σ` (never below the tip smoother's
 //! noise estimate, [`super::smoothing`], or the user's, nor below the
 //! noise-free level [`NOISE_FREE_PER_LENGTH`]; on a track the smoother
-//! read as noise-free, this σ is the noise where the fit's residuals are
-//! white, see `misfit_like_noise`) maximise the
+//! read as noise-free, this σ is the noise where the fit's residuals hold
+//! noise, see `NOISE_SEEN_RATIO`) maximise the
 //! **marginal likelihood** of the tips, in its Laplace approximation at the
 //! MAP (the improper amplitude prior handled as in REML):
 //!
@@ -422,9 +422,19 @@ const UNSEEN_NOISE_FACTOR: f64 = 2.0;
 /// docs/accuracy-history.md). For white Gaussian residuals the ratio's
 /// spread is 0.25 on 12 frames (the fewest `track` fits) and 0.14 on 40,
 /// and it falls below 0.5 on 1.3 % of 12-frame tracks and under 0.1 % from
-/// 20 frames (simulated); such a track stays noise-free, as before the
-/// check.
+/// 20 frames (simulated). (Whether a track read as noise-free holds
+/// noise is asked at the lower [`NOISE_SEEN_RATIO`].)
 const WHITE_RATIO: f64 = 0.5;
+
+/// The von Neumann ratio above which a misfit the tip smoother did not
+/// see holds noise, for a track read as noise-free (see `fit_track`): half
+/// [`WHITE_RATIO`], as the two mistakes differ in cost. Taken for noise, a
+/// clean track's model error leaves its tips unmet by about that error;
+/// taken for model error, noise of 0.05 mm had every shape conditioned on
+/// its noisy tip, 0.13 mm from the truth (a 2.5 s sine at 2 frames a
+/// second whose misfit's ratio was 0.48). The family's misfit on every
+/// clean track of the tests and the unseen-track sweep is at most 0.15.
+const NOISE_SEEN_RATIO: f64 = 0.25;
 
 /// The amplitude weight the evidence starts from where it is run from each
 /// frame's own tip: loose enough that the first steps follow the tips
@@ -500,8 +510,15 @@ fn misfit_beyond_noise(fit_mm: f64, noise_mm: f64, kept: usize, noise_estimated:
 /// difference of successive residuals over their mean square (trimmed,
 /// [`von_neumann_ratio`]): about 1 for white residuals, near 0 for smooth
 /// ones. The misfit is noise when both orders give at least
-/// [`WHITE_RATIO`].
+/// [`WHITE_RATIO`] (their smaller ratio is [`misfit_whiteness`]).
 fn misfit_like_noise(family: &ProfileFamily, u: &[f64], z: &[Point], outlier: &[bool]) -> bool {
+    misfit_whiteness(family, u, z, outlier) >= WHITE_RATIO
+}
+
+/// The smaller of the fit's residuals' two von Neumann ratios, in time
+/// order and in amplitude order (see [`misfit_like_noise`]): about 1 for
+/// white residuals, near 0 where either order finds them smooth.
+fn misfit_whiteness(family: &ProfileFamily, u: &[f64], z: &[Point], outlier: &[bool]) -> f64 {
     let m = family.parameters();
     let kept: Vec<usize> = (0..z.len()).filter(|&k| !outlier[k]).collect();
     let residual: Vec<Point> = kept
@@ -511,9 +528,7 @@ fn misfit_like_noise(family: &ProfileFamily, u: &[f64], z: &[Point], outlier: &[
     let mut by_amplitude: Vec<usize> = (0..kept.len()).collect();
     by_amplitude.sort_by(|&a, &b| u[kept[a] * m].total_cmp(&u[kept[b] * m]));
     let by_time: Vec<usize> = (0..kept.len()).collect();
-    [by_time, by_amplitude]
-        .iter()
-        .all(|order| von_neumann_ratio(&residual, order) >= WHITE_RATIO)
+    von_neumann_ratio(&residual, &by_time).min(von_neumann_ratio(&residual, &by_amplitude))
 }
 
 /// The fit's σ (`fit_mm`, its misfit's mean square over the residual
@@ -885,10 +900,11 @@ pub fn fit_track(
         noise_estimated
             && if smoother_sigma <= level {
                 fit_mm > UNSEEN_NOISE_FACTOR * level
+                    && misfit_whiteness(&family, &u, z, &outlier) >= NOISE_SEEN_RATIO
             } else {
                 misfit_beyond_noise(fit_mm, smoother_sigma, kept_frames, true)
+                    && misfit_like_noise(&family, &u, z, &outlier)
             }
-            && misfit_like_noise(&family, &u, z, &outlier)
     };
     // (A σ the user gave stands: no robust σ is formed for it.)
     let fit_noise = if smoother_sigma <= level || !noise_estimated {
@@ -1185,6 +1201,12 @@ mod tests {
             .map(|k| tip(k) + 0.01 * Point::new((k as f64 / 20.0).cos(), 0.5))
             .collect();
         assert!(!misfit_like_noise(&family, &u, &in_time, &outlier));
+        // Model error is smooth by far more than the bar at which a track
+        // read as noise-free is taken to hold noise.
+        for smooth in [&in_amplitude, &in_time] {
+            let ratio = misfit_whiteness(&family, &u, smooth, &outlier);
+            assert!(ratio < 0.5 * NOISE_SEEN_RATIO, "{ratio}");
+        }
         // A glitch no one flagged does not make model error white (the
         // ratio is trimmed); glitches on more frames than the trim would,
         // and frames left out are not judged.
