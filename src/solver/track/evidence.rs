@@ -229,6 +229,11 @@ impl<'a> Problem<'a> {
         self.z.len()
     }
 
+    /// The measured tips it fits, frame by frame.
+    pub(super) fn tips(&self) -> &[Point] {
+        &self.z
+    }
+
     fn m(&self) -> usize {
         self.family.parameters()
     }

@@ -662,12 +662,11 @@ pub fn fit_track(
     let stride = n.div_ceil(SELECTION_FRAMES).max(1);
     let pick: Vec<usize> = (0..n).step_by(stride).collect();
     let sub_times: Vec<f64> = pick.iter().map(|&k| times[k]).collect();
-    let sub_z: Vec<Point> = pick.iter().map(|&k| z[k]).collect();
     let sub_outlier: Vec<bool> = pick.iter().map(|&k| outlier[k]).collect();
     let sub = Problem::new(
         &family,
         &sub_times,
-        sub_z.clone(),
+        pick.iter().map(|&k| z[k]).collect(),
         pick.iter().map(|&k| weights[k]).collect(),
     );
     let mut us: Vec<f64> = pick
@@ -726,7 +725,8 @@ pub fn fit_track(
     } else {
         noise_estimated && s.sigma_mm > UNSEEN_NOISE_FACTOR * level
     };
-    if unexplained && s.profile_held() && !misfit_like_noise(&family, &us, &sub_z, &sub_outlier) {
+    if unexplained && s.profile_held() && !misfit_like_noise(&family, &us, sub.tips(), &sub_outlier)
+    {
         let guess_mm = if smoother_saw_noise {
             tips.sigma_mm
         } else {
@@ -881,9 +881,9 @@ pub fn fit_track(
     // track read as noise-free had each shape conditioned on its noisy tip
     // (0.085 mm from the truth at σ = 0.05 mm, per-frame AngleOPT's
     // level; 0.024 fitted). The shape family sees the noise whatever the
-    // timing: the fit's σ is its misfit (0.041 mm there). That misfit is
-    // noise, not the family's model error, when it is white; see
-    // [`misfit_like_noise`].
+    // timing: the fit's σ is its misfit (0.041 mm there). That misfit
+    // holds noise, not the family's model error alone, when it is white
+    // enough; see [`NOISE_SEEN_RATIO`] and [`misfit_whiteness`].
     //
     // The smoother's GCV can also undersmooth a noisy track where it does
     // not interpolate it: on one noise draw (σ 0.049 mm) of rises filmed
