@@ -172,7 +172,10 @@ was tried only for an estimated sigma. Now at the given sigma too
 not see now counts as noise at a von Neumann ratio of 0.25, not 0.5: a
 2.5 s sine in the tests, on one noise draw at 0.48, had read as
 noise-free (0.129 mm); 0 of 24 draws here did, and every answer here is
-unchanged.
+unchanged. With twice the noise given, `random_level_1201_frames` had a
+fifth of its frames flagged by the smoother (2.8-3.3 mm); they now keep
+their tips where their profile reaches them (0.024). Still poor with a
+sigma given 2x off either way: see docs/accuracy-history.md.
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.

@@ -673,6 +673,16 @@ fn motion_too_fast_for_the_frame_rate_does_not_hide_the_noise() {
     }
 }
 
+/// `truth`'s tips with Gaussian noise `sigma` (mm per coordinate; one
+/// seeded draw, the same for every caller).
+fn noisy_tips(truth: &[Box<dyn Backbone>], sigma: f64) -> Vec<Point> {
+    let mut noise = Noise::new(5);
+    truth
+        .iter()
+        .map(|b| b.at(L) + Point::new(noise.normal(sigma), noise.normal(sigma)))
+        .collect()
+}
+
 /// Solves the track of `truth`'s tips at `times` with Gaussian noise
 /// `sigma` (seeded), and checks it as the truth tests do: noisy, the noise
 /// found within 25 %, the backbone within 0.03 mm and no frame
@@ -683,12 +693,7 @@ fn motion_too_fast_for_the_frame_rate_does_not_hide_the_noise() {
 /// 1e-6 mm and the backbone as close as per-frame AngleOPT's (or 0.01
 /// mm).
 fn recovered_with_its_noise(name: &str, times: &[f64], truth: &[Box<dyn Backbone>], sigma: f64) {
-    let mut noise = Noise::new(5);
-    let tips: Vec<Point> = truth
-        .iter()
-        .map(|b| b.at(L) + Point::new(noise.normal(sigma), noise.normal(sigma)))
-        .collect();
-    let track = track_of_tips(times.to_vec(), &tips);
+    let track = track_of_tips(times.to_vec(), &noisy_tips(truth, sigma));
     let solution = solve(&track, &SolveOptions::default());
     assert_eq!(solution.method, Method::Track, "{name}");
     if sigma > 0.0 {
@@ -762,6 +767,21 @@ fn a_drive_that_jumps_every_frame_is_motion_not_noise() {
             let case = format!("random level every frame, {name}, {noise}");
             recovered_with_its_noise(&case, &times, &truth, sigma);
         }
+        // Twice the noise given, as a lab's rough figure may be: the tip
+        // smoother, which cannot follow this motion, flags frames at the
+        // given σ (a fifth of the 1,201), and none of them is a glitch.
+        let mut options = SolveOptions::default();
+        options.track.noise_mm = Some(2.0 * SIGMA);
+        let track = track_of_tips(times.clone(), &noisy_tips(&truth, SIGMA));
+        let solution = solve(&track, &options);
+        let rms = track_backbone_rms(&solution, &truth);
+        let outliers = frames_with(&solution, FrameStatus::Outlier);
+        eprintln!("random level every frame, {name}, twice the noise given: backbone {rms:.4} mm, {outliers} outliers");
+        assert!(
+            rms <= 0.03,
+            "{name}, twice the noise given: backbone {rms:.4} mm"
+        );
+        assert_eq!(outliers, 0, "{name}, twice the noise given");
     }
 }
 

@@ -935,8 +935,16 @@ pub fn fit_track(
                 let amplitude = |j: usize| u[j * m];
                 // Between the neighbours; at an end of the track, where
                 // the motion may go either way from its one side, anywhere
-                // from that side along the path.
+                // from that side along the path; and anywhere on a track
+                // whose motion is white in time (its mode from each
+                // frame's own tip), whose neighbours say nothing of a
+                // frame's amplitude. (The tip smoother, which cannot follow
+                // such motion, flags frames by the σ it was given: with
+                // twice a level-every-frame track's noise given, 251 of its
+                // 1,201 frames, shaped from their neighbours, 3.3 mm from
+                // the truth.)
                 let way = match sides {
+                    (Some(a), Some(_)) if from_own_tips => Some((amplitude(a), None)),
                     (Some(a), Some(b)) => Some((amplitude(a), Some(amplitude(b)))),
                     (Some(a), None) | (None, Some(a)) => Some((amplitude(a), None)),
                     (None, None) => None,
