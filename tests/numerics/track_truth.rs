@@ -769,7 +769,7 @@ fn a_drive_that_jumps_every_frame_is_motion_not_noise() {
         }
         // Twice the noise given, as a lab's rough figure may be: the tip
         // smoother, which cannot follow this motion, flags frames at the
-        // given σ (a fifth of the 1,201), and none of them is a glitch.
+        // given σ (176 of the 1,201 on this draw), and none is a glitch.
         let mut options = SolveOptions::default();
         options.track.noise_mm = Some(2.0 * SIGMA);
         let track = track_of_tips(times.clone(), &noisy_tips(&truth, SIGMA));
