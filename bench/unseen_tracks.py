@@ -177,6 +177,15 @@ fifth of its frames flagged by the smoother (2.8-3.3 mm); they now keep
 their tips where their profile reaches them (0.024). Still poor with a
 sigma given 2x off either way: see docs/accuracy-history.md.
 
+Fixed (2026-12-24, later): a sigma given below the track's scatter had
+the smoother flag ordinary frames (`glitches_15pct` with half its sigma
+given: 71 of 81 flagged, 0.786 mm; `taper_sigma0.2` with 0.025 given:
+0.67-1.46 mm, 33-43 outliers); glitches are now judged at the larger of
+the given sigma and the track's own, which the report gives as
+`track_fit.tips_noise_mm`. Half each draw's sigma given, the 212 runs'
+mean 0.0345 -> 0.0259 mm (estimated 0.0257), worst 0.786 -> 0.117. Twice
+the sigma given still oversmooths (24 runs over 0.1 mm).
+
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
 """

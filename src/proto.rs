@@ -130,6 +130,7 @@ impl From<&TrackSummary> for TrackFit {
         TrackFit {
             noise_mm: f.noise_mm,
             noise_estimated: f.noise_source == NoiseSource::Estimated,
+            tips_noise_mm: f.tips_noise_mm,
             fit_sigma_mm: f.fit_sigma_mm,
             amplitude_smoothing: f.amplitude_smoothing,
             profile_smoothing: f.profile_smoothing,
@@ -151,6 +152,7 @@ impl From<&TrackFit> for TrackSummary {
             } else {
                 NoiseSource::Given
             },
+            tips_noise_mm: f.tips_noise_mm,
             fit_sigma_mm: f.fit_sigma_mm,
             amplitude_smoothing: f.amplitude_smoothing,
             profile_smoothing: f.profile_smoothing,

@@ -240,7 +240,7 @@ impl Service {
         let (summary, frames) = tokio::task::spawn_blocking(move || {
             Ok::<_, ServiceError>(match codec::open(&format, &bytes)? {
                 Opened::Chunked { summary, header } => {
-                    (summary, Frames::Chunked(Arc::from(header)))
+                    (*summary, Frames::Chunked(Arc::from(header)))
                 }
                 Opened::Whole(solved) => (
                     ResultSummary::of(&solved),

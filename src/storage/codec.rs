@@ -54,7 +54,7 @@ pub enum Opened {
     /// Frames in chunks; read a range with [`decode_window`].
     Chunked {
         /// Of the whole track.
-        summary: ResultSummary,
+        summary: Box<ResultSummary>,
         /// The header as stored, which each window's chunks extend.
         header: Box<proto::StoredSolution>,
     },
@@ -175,7 +175,7 @@ pub fn open(format: &str, bytes: &[u8]) -> Result<Opened, StoreError> {
                 frames: header.frames as usize,
             };
             Ok(Opened::Chunked {
-                summary,
+                summary: Box::new(summary),
                 header: Box::new(header),
             })
         }

@@ -92,6 +92,9 @@ async fn grpc_and_http_give_the_same_shapes() {
         .into_inner();
     let fit = given.track_fit.unwrap();
     assert_eq!((fit.noise_mm, fit.noise_estimated), (0.07, false));
+    // What the (noise-free) example's own tips say, beside it.
+    let own = fit.tips_noise_mm.unwrap();
+    assert!(own < 1e-4, "tips_noise_mm {own}");
     assert_eq!(given.noise_mm, Some(0.07));
     assert_eq!(given.frames[80].joints_sd_mm.len(), 17);
 }

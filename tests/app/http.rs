@@ -151,6 +151,9 @@ async fn jobs_run_from_json_and_csv_to_the_same_result_as_the_cli() {
     let given: Value = r.json().await.unwrap();
     assert_eq!(given["track_fit"]["noise_mm"], 0.07);
     assert_eq!(given["track_fit"]["noise_source"], "given");
+    // What the (noise-free) example's own tips say is reported beside it.
+    let own = given["track_fit"]["tips_noise_mm"].as_f64().unwrap();
+    assert!(own < 1e-4, "tips_noise_mm {own}");
     let r = post_body(
         &http,
         &server,

@@ -578,6 +578,66 @@ fn track_method_recovers_every_case_against_independent_truth() {
     assert!(failures.is_empty(), "{failures:#?}");
 }
 
+/// A σ given at half the tracks' noise (a camera figure taken from a
+/// sharper setup, say). It stands as the noise the fit weighs the tips by,
+/// but a glitch is a tip the track's own scatter does not explain: judged
+/// at the given σ, ordinary frames had been flagged, and each flag had let
+/// the spline, freed of that frame, bend to the next. In the unseen-track
+/// sweep, 68 of 81 frames on a track with glitches on 15 % of its frames
+/// (0.79 mm from the truth) and the frames just after a square wave's
+/// steps, shaped half-way between the levels (0.06-0.40 mm). Every case
+/// keeps its glitches and stays within a fifth of its answer with σ
+/// estimated (the fit still weighs the tips by the σ given), and
+/// `tips_noise_mm` reads the track's own noise, not the given σ.
+#[test]
+fn a_noise_level_given_too_small_does_not_make_ordinary_frames_glitches() {
+    let mut options = SolveOptions::default();
+    options.track.noise_mm = Some(0.5 * SIGMA);
+    let mut failures = Vec::new();
+    for case in cases() {
+        let truth: Vec<Box<dyn Backbone>> = case.times.iter().map(|&t| (case.motion)(t)).collect();
+        let (estimated, _) = run(&case, &truth, true, &SolveOptions::default());
+        let (noisy, report) = run(&case, &truth, true, &options);
+        let fit = report.track_fit.as_ref().unwrap();
+        let tips_noise_mm = fit.tips_noise_mm.unwrap();
+        eprintln!(
+            "{:<26} | σ given {:.3}: backbone {:.4} mm (σ estimated {:.4}), {} outliers, \
+             tips_noise_mm {tips_noise_mm:.4}",
+            case.name,
+            0.5 * SIGMA,
+            noisy.backbone_rms,
+            estimated.backbone_rms,
+            noisy.outliers.len(),
+        );
+        let glitched: Vec<usize> = case.glitches.iter().map(|(k, _)| *k).collect();
+        let mut check = |ok: bool, what: String| {
+            if !ok {
+                failures.push(format!("{}: {what}", case.name));
+            }
+        };
+        check(
+            noisy.backbone_rms <= 1.2 * estimated.backbone_rms,
+            format!(
+                "backbone {:.4} mm, σ estimated {:.4}",
+                noisy.backbone_rms, estimated.backbone_rms
+            ),
+        );
+        check(
+            noisy.outliers == glitched,
+            format!("outliers {:?}, glitches {glitched:?}", noisy.outliers),
+        );
+        check(
+            fit.noise_mm == 0.5 * SIGMA,
+            format!("noise_mm {}", fit.noise_mm),
+        );
+        check(
+            (tips_noise_mm - SIGMA).abs() <= 0.25 * SIGMA,
+            format!("tips_noise_mm {tips_noise_mm:.4} far from {SIGMA}"),
+        );
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
 /// Tips a tracker reports in whole pixels: the tapered actuator's track
 /// rounded to a grid of `pixel_mm` whose origin is not the clamp's, and
 /// nothing else. Where the tip rests or moves slowly the rounded tip holds
@@ -911,6 +971,12 @@ fn a_given_noise_level_is_used_and_reported() {
     assert_eq!(
         fit.noise_source,
         eapshape::solver::track::NoiseSource::Given
+    );
+    // Beside it, what the track's own tips say.
+    let tips_noise_mm = fit.tips_noise_mm.unwrap();
+    assert!(
+        (tips_noise_mm - SIGMA).abs() <= 0.25 * SIGMA,
+        "tips_noise_mm {tips_noise_mm}"
     );
     // Cancelling between passes stops the fit and returns no frames.
     let mut calls = 0;

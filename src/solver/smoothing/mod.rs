@@ -107,6 +107,9 @@ pub fn glitch_sigma(sigma_mm: f64, length_mm: f64) -> f64 {
 pub struct TipSmoothing {
     /// Estimated (or given) tip noise σ per coordinate, mm.
     pub sigma_mm: f64,
+    /// The noise σ the track's own tips show, mm: `sigma_mm` where none
+    /// was given; beside a given σ, what the track says of it.
+    pub own_sigma_mm: f64,
     /// The smoothing weight chosen by GCV (time in units of the median
     /// step, so it is dimensionless).
     pub lambda: f64,
@@ -122,11 +125,27 @@ pub struct TipSmoothing {
     pub outlier: Vec<bool>,
 }
 
+/// The noise scale (mm) a frame is judged a glitch at: the track's own
+/// (`own_mm`), or a given σ where that is larger. A given σ says how far
+/// each tip lies from the truth, but a glitch is a tip the track's own
+/// scatter does not explain: judged at half the noise, ordinary frames
+/// had been flagged, and each flag had let the spline, freed of that
+/// frame, bend to the next (on 81 frames with 12 glitches, 68 flagged, and
+/// the shapes of the track's second half extrapolated from its first: 0.79
+/// mm from the truth, against 0.023 mm with the noise estimated or given
+/// right).
+fn glitch_scale(given_mm: Option<f64>, own_mm: f64) -> f64 {
+    given_mm.map_or(own_mm, |given| given.max(own_mm))
+}
+
 /// Smooths a track (times `t`, tips `x`, `y`, mm) robustly and estimates
 /// its noise; `given_sigma_mm` replaces the estimate when the user knows
 /// it. `length_mm` sets the noise floor. Needs at least 4 frames; `None`
 /// where the smoothing system cannot be factored (time steps so uneven —
 /// microseconds beside minutes — that its band loses definiteness).
+///
+/// A given σ is the noise; glitches are still judged at the track's own
+/// scale where that is larger ([`glitch_scale`]).
 pub fn smooth_tips(
     t: &[f64],
     x: &[f64],
@@ -136,13 +155,10 @@ pub fn smooth_tips(
 ) -> Option<TipSmoothing> {
     let n = t.len();
     // An estimate is never below the noise floor, nor below what rounding
-    // the tips to their own grid adds; a given σ stands (and the floor
-    // serves only the estimate).
+    // the tips to their own grid adds; a given σ stands (and the rounding
+    // floor serves only the estimate).
     let noise_floor = NOISE_FLOOR_PER_LENGTH * length_mm;
-    let floor = match given_sigma_mm {
-        Some(_) => noise_floor,
-        None => noise_floor.max(rounding_sigma(x, y)),
-    };
+    let floor = noise_floor.max(rounding_sigma(x, y));
     let unit = median_step(t);
     let penalty = curvature_penalty(t, unit);
     let radius = outlier_radius();
@@ -178,7 +194,11 @@ pub fn smooth_tips(
         };
         let (mut best, mut made) = best_lambda(&penalty, &w, x, y, near, clip);
         if pass == 0 && differences.like_noise && made.as_ref().is_some_and(interpolated) {
-            clip = radius * glitch_sigma(given_sigma_mm.unwrap_or(differences.sigma_mm), length_mm);
+            clip = radius
+                * glitch_sigma(
+                    glitch_scale(given_sigma_mm, differences.sigma_mm),
+                    length_mm,
+                );
             // A long track's decimated copy is scored the same way.
             let near = decimated_lambda(t, x, y, unit, clip);
             (best, made) = best_lambda(&penalty, &w, x, y, near, clip);
@@ -201,7 +221,7 @@ pub fn smooth_tips(
             .collect();
         robust_sigma = (1.4826 * median(components)).max(floor);
         let sigma = glitch_sigma(
-            given_sigma_mm.unwrap_or(robust_sigma.max(0.5 * unflagged.sigma_mm)),
+            glitch_scale(given_sigma_mm, robust_sigma.max(0.5 * unflagged.sigma_mm)),
             length_mm,
         );
         let mut flags: Vec<bool> = (0..n)
@@ -256,10 +276,9 @@ pub fn smooth_tips(
     // windows, each with its own λ, which follows such a motion and which
     // a step spoils only in its own window (`noise::window_sigmas`).
     // (The windows' estimates are kept for the reported noise while the
-    // weights stay as they are; a given σ needs neither.)
+    // weights stay as they are.)
     let mut windows: Option<Vec<f64>> = None;
-    let judged_scale = if given_sigma_mm.is_none()
-        && outlier.contains(&true)
+    let judged_scale = if outlier.contains(&true)
         && unflagged.sigma_mm > robust_sigma * (1.0 + 3.0 * unflagged.spread())
     {
         let local = windows.insert(window_sigmas(t, x, y, &w));
@@ -272,7 +291,7 @@ pub fn smooth_tips(
     } else {
         robust_sigma.max(unflagged.sigma_mm)
     };
-    let sigma = glitch_sigma(given_sigma_mm.unwrap_or(judged_scale), length_mm);
+    let sigma = glitch_sigma(glitch_scale(given_sigma_mm, judged_scale), length_mm);
     let judge = |flagged: &[bool]| -> Vec<bool> {
         let continues = continuing_sides(t, x, y, flagged, sigma);
         // Frames that continue a side are motion, and neighbours like any.
@@ -332,14 +351,14 @@ pub fn smooth_tips(
     } else {
         robust_sigma
     };
-    // A given σ stands; only an estimate is checked (the check may run a
-    // GCV search on every window).
-    let sigma_mm = match given_sigma_mm {
-        Some(given) => given,
-        None => checked_against_differences(t, x, y, &w, global, unflagged, windows),
-    };
+    // The track's own noise is estimated beside a given σ too, which
+    // stands: what the track says of it is reported (and judges the
+    // glitches, see `glitch_scale`).
+    let own_sigma_mm =
+        checked_against_differences(t, x, y, &w, global, unflagged, windows).max(floor);
     Some(TipSmoothing {
-        sigma_mm: sigma_mm.max(floor),
+        sigma_mm: given_sigma_mm.map_or(own_sigma_mm, |given| given.max(noise_floor)),
+        own_sigma_mm,
         lambda,
         effective_dof: f.trace,
         smoothed: (0..n).map(|k| Point::new(f.fx[k], f.fy[k])).collect(),
@@ -533,6 +552,15 @@ pub(crate) mod tests {
         assert_eq!(s.outlier.iter().filter(|o| **o).count(), 1);
         let given = smooth_tips(&t, &x, &y, 20.0, Some(0.07)).unwrap();
         assert_eq!(given.sigma_mm, 0.07);
+        assert_eq!(s.own_sigma_mm, s.sigma_mm);
+        // A σ given at half the noise stands, but the glitch alone is
+        // flagged (at 0.025 mm, 5.26 σ is 2.6 of the track's own σ, which
+        // one frame in thirty exceeds), and the track's own σ is reported
+        // beside it.
+        let half = smooth_tips(&t, &x, &y, 20.0, Some(0.025)).unwrap();
+        assert_eq!(half.sigma_mm, 0.025);
+        assert_eq!(half.outlier, s.outlier);
+        assert_eq!(half.own_sigma_mm, s.own_sigma_mm);
     }
 
     /// A rise filmed at 2 frames a second for 40 s (81 frames), with

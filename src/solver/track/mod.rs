@@ -188,6 +188,13 @@ pub struct TrackSummary {
     pub noise_mm: f64,
     /// `estimated` or `given`.
     pub noise_source: NoiseSource,
+    /// Tip noise σ per coordinate the track's own tips show, mm (the tip
+    /// smoother's estimate), whether or not σ was given: beside a given
+    /// `noise_mm`, what the track says of it. (Where σ is estimated,
+    /// `noise_mm` is this or, where the joint fit saw noise the smoother
+    /// missed, the fit's reading.) `null` only on results stored before
+    /// the field was reported.
+    pub tips_noise_mm: Option<f64>,
     /// σ the shape fit used, mm: `noise_mm`, or the shape family's own
     /// misfit where that is larger (on a noise-free track, its model
     /// error).
@@ -347,6 +354,7 @@ pub(crate) fn solve(
         } else {
             NoiseSource::Given
         },
+        tips_noise_mm: Some(fit.tips_noise_mm),
         fit_sigma_mm: fit.smoothing.sigma_mm,
         amplitude_smoothing: fit.smoothing.amplitude,
         profile_smoothing: fit.smoothing.profile,
@@ -392,6 +400,8 @@ pub struct TrackFit {
     pub noise_mm: f64,
     /// Whether `noise_mm` was estimated from the track.
     pub noise_estimated: bool,
+    /// The tip smoother's estimate of the noise, given σ or not, mm.
+    pub tips_noise_mm: f64,
     /// The prior strengths chosen.
     pub smoothing: Smoothing,
     /// Gauss-Newton iterations over all passes.
@@ -921,8 +931,20 @@ pub fn fit_track(
     // A flagged frame whose tip the shapes reach on the way between its
     // neighbours' is caught mid-transition, not a glitch (see
     // `reached_between`): within the outlier radius of the track's noise,
-    // as the smoother's own check measures it.
-    let reach_mm = smoothing::outlier_radius() * smoothing::glitch_sigma(noise_mm, length);
+    // as the smoother's own check measures it. Beside a given σ, that is
+    // the track's own noise where it is larger, as the smoother judged
+    // the flags (`smoothing::glitch_scale`): with half a square wave's
+    // noise given, the frames just after its steps had stayed flagged,
+    // shaped half-way between the levels (up to 0.17 mm from the truth
+    // over the track, against 0.023 with σ estimated). (Not on a track
+    // fitted from each frame's own tips, whose smoother read its motion
+    // as noise.)
+    let judged_mm = if noise_estimated || from_own_tips {
+        noise_mm
+    } else {
+        noise_mm.max(tips.own_sigma_mm)
+    };
+    let reach_mm = smoothing::outlier_radius() * smoothing::glitch_sigma(judged_mm, length);
     let kept: Vec<usize> = (0..n).filter(|&k| !outlier[k]).collect();
     let frames = (0..n)
         .map(|k| {
@@ -969,6 +991,7 @@ pub fn fit_track(
         frames,
         noise_mm,
         noise_estimated,
+        tips_noise_mm: tips.own_sigma_mm,
         smoothing: s,
         iterations,
         profile_terms,
