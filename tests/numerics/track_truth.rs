@@ -583,7 +583,7 @@ fn track_method_recovers_every_case_against_independent_truth() {
 /// but a glitch is a tip the track's own scatter does not explain: judged
 /// at the given σ, ordinary frames had been flagged, and each flag had let
 /// the spline, freed of that frame, bend to the next. In the unseen-track
-/// sweep, 68 of 81 frames on a track with glitches on 15 % of its frames
+/// sweep, 71 of 81 frames on a track with glitches on 15 % of its frames
 /// (0.79 mm from the truth) and the frames just after a square wave's
 /// steps, shaped half-way between the levels (0.06-0.40 mm). Every case
 /// keeps its glitches and stays within a fifth of its answer with σ

@@ -130,10 +130,10 @@ pub struct TipSmoothing {
 /// each tip lies from the truth, but a glitch is a tip the track's own
 /// scatter does not explain: judged at half the noise, ordinary frames
 /// had been flagged, and each flag had let the spline, freed of that
-/// frame, bend to the next (on 81 frames with 12 glitches, 68 flagged, and
-/// the shapes of the track's second half extrapolated from its first: 0.79
-/// mm from the truth, against 0.023 mm with the noise estimated or given
-/// right).
+/// frame, bend to the next (on 81 frames with 12 glitches, 71 flagged,
+/// every frame from the 13th on, and the shapes of the track's second half
+/// extrapolated from its first: 0.79 mm from the truth, against 0.023 mm
+/// with the noise estimated or given right).
 fn glitch_scale(given_mm: Option<f64>, own_mm: f64) -> f64 {
     given_mm.map_or(own_mm, |given| given.max(own_mm))
 }

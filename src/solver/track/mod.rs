@@ -932,11 +932,11 @@ pub fn fit_track(
     // neighbours' is caught mid-transition, not a glitch (see
     // `reached_between`): within the outlier radius of the track's noise,
     // as the smoother's own check measures it. Beside a given σ, that is
-    // the track's own noise where it is larger, as the smoother judged
-    // the flags (`smoothing::glitch_scale`): with half a square wave's
-    // noise given, the frames just after its steps had stayed flagged,
-    // shaped half-way between the levels (up to 0.17 mm from the truth
-    // over the track, against 0.023 with σ estimated). (Not on a track
+    // the track's own noise where it is larger, as the smoother judges
+    // its flags (`smoothing::glitch_scale`): with half a square wave's
+    // noise given, a frame just after a step stayed flagged at the given
+    // σ, shaped half-way between the levels (0.20 mm from the truth over
+    // the track; 0.029 given back, as with σ estimated). (Not on a track
     // fitted from each frame's own tips, whose smoother read its motion
     // as noise.)
     let judged_mm = if noise_estimated || from_own_tips {
