@@ -184,7 +184,12 @@ given: 71 of 81 flagged, 0.786 mm; `taper_sigma0.2` with 0.025 given:
 the given sigma and the track's own, which the report gives as
 `track_fit.tips_noise_mm`. Half each draw's sigma given, the 212 runs'
 mean 0.0345 -> 0.0259 mm (estimated 0.0257), worst 0.786 -> 0.117. Twice
-the sigma given still oversmooths (24 runs over 0.1 mm).
+the sigma given still oversmooths (24 runs over 0.1 mm). And noise that
+differs between the axes is weighed by axis (the smoother reads
+sigma_y / sigma_x, `track_fit.noise_xy_mm` reports the split):
+`anisotropic_x0.08_y0.02` 0.026-0.040 -> 0.014-0.021 mm; three more
+anisotropic kinds (224 runs), the mild 0.06 / 0.04 within the gate and
+unchanged.
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
@@ -341,6 +346,11 @@ def cases():
     yield case("correlated_noise_rho0.8", grid(2, 40), taper, rho=0.8)
     yield case("correlated_noise_rho0.95", grid(2, 40), taper, rho=0.95)
     yield case("anisotropic_x0.08_y0.02", grid(2, 40), taper, sigma=(0.08, 0.02))
+    yield case("anisotropic_x0.02_y0.08", grid(2, 40), taper, sigma=(0.02, 0.08))
+    yield case("anisotropic_x0.06_y0.04", grid(2, 40), taper, sigma=(0.06, 0.04))
+    yield case("anisotropic_both_ways_glitches", grid(4, 40),
+               lambda s, t: 0.04 * np.sin(2 * np.pi * t / 10) * (1 + 0.4 * np.sin(2 * np.pi * t / 40) * u(s)),
+               sigma=(0.07, 0.025), glitches={30: np.array([2.0, -2.0]), 95: np.array([-2.4, 2.2])})
     fast = lambda s, t: 0.035 * np.sin(2 * np.pi * t / 4) * (1 - 0.3 * s / L)
     fast_quadratic = lambda s, t: -0.1 * np.sin(2 * np.pi * t / 4) ** 2 * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2)
     yield case("fast_sine_clean", grid(2, 32), fast, sigma=0.0)

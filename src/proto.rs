@@ -131,6 +131,7 @@ impl From<&TrackSummary> for TrackFit {
             noise_mm: f.noise_mm,
             noise_estimated: f.noise_source == NoiseSource::Estimated,
             tips_noise_mm: f.tips_noise_mm,
+            noise_xy_mm: f.noise_xy_mm.map(|[x, y]| Vec2 { x, y }),
             fit_sigma_mm: f.fit_sigma_mm,
             amplitude_smoothing: f.amplitude_smoothing,
             profile_smoothing: f.profile_smoothing,
@@ -153,6 +154,7 @@ impl From<&TrackFit> for TrackSummary {
                 NoiseSource::Given
             },
             tips_noise_mm: f.tips_noise_mm,
+            noise_xy_mm: f.noise_xy_mm.as_ref().map(|v| [v.x, v.y]),
             fit_sigma_mm: f.fit_sigma_mm,
             amplitude_smoothing: f.amplitude_smoothing,
             profile_smoothing: f.profile_smoothing,

@@ -638,6 +638,54 @@ fn a_noise_level_given_too_small_does_not_make_ordinary_frames_glitches() {
     assert!(failures.is_empty(), "{failures:#?}");
 }
 
+/// Noise that differs between the axes (anisotropic pixels, motion blur
+/// along the bend): 0.08 mm in x and 0.02 in y on the tapered rise, and
+/// the reverse. Weighed alike, the noisy x had counted as much as the
+/// sharp y: 0.026-0.040 mm from the truth over the unseen-track sweep's
+/// four draws of the first. The tip smoother reads σ_y / σ_x from its
+/// residuals, the fit weighs the axes by it, and the report splits the
+/// noise between them (`noise_xy_mm`). (Its level reads low here, 0.041
+/// mm where σ = (0.08, 0.02) has a root mean square of 0.058: one
+/// smoothing weight for both axes follows part of the noisier one's
+/// noise.)
+#[test]
+fn noise_that_differs_between_the_axes_is_weighed_by_axis() {
+    let times = grid(2.0, 40.0);
+    let motion = actuated(|s, t| -0.045 * rise(t, 8.0) * (1.0 - 0.5 * s / L));
+    let truth: Vec<Box<dyn Backbone>> = times.iter().map(|&t| motion(t)).collect();
+    // (Weighed alike, 0.0423 and 0.0356 mm on this draw. Noise along y, the
+    // actuator's length, moves the tip off the shapes' path more than
+    // along it, and the second gains less: 0.0343.)
+    for (sigma_x, sigma_y, bound) in [(0.08, 0.02, 0.03), (0.02, 0.08, 0.04)] {
+        let mut noise = Noise::new(11);
+        let tips: Vec<Point> = truth
+            .iter()
+            .map(|b| b.at(L) + Point::new(noise.normal(sigma_x), noise.normal(sigma_y)))
+            .collect();
+        let track = track_of_tips(times.clone(), &tips);
+        let solution = solve(&track, &SolveOptions::default());
+        let rms = track_backbone_rms(&solution, &truth);
+        let fit = solution.fit.as_ref().unwrap();
+        let [x, y] = fit.noise_xy_mm.unwrap();
+        eprintln!(
+            "σ {sigma_x}/{sigma_y}: backbone {rms:.4} mm, noise_xy_mm [{x:.4}, {y:.4}], \
+             noise_mm {:.4}",
+            fit.noise_mm
+        );
+        assert!(rms <= bound, "σ {sigma_x}/{sigma_y}: backbone {rms:.4} mm");
+        let ratio = (y / x) / (sigma_y / sigma_x);
+        assert!(
+            (0.7..=1.4).contains(&ratio),
+            "σ {sigma_x}/{sigma_y}: noise_xy_mm [{x}, {y}]"
+        );
+        assert!(((x * x + y * y) / 2.0).sqrt() - fit.noise_mm < 1e-12);
+    }
+    // Alike where the axes' noise is: one σ, split evenly.
+    let track = track_of_tips(times.clone(), &noisy_tips(&truth, SIGMA));
+    let fit = solve(&track, &SolveOptions::default()).fit.unwrap();
+    assert_eq!(fit.noise_xy_mm, Some([fit.noise_mm, fit.noise_mm]));
+}
+
 /// Tips a tracker reports in whole pixels: the tapered actuator's track
 /// rounded to a grid of `pixel_mm` whose origin is not the clamp's, and
 /// nothing else. Where the tip rests or moves slowly the rounded tip holds

@@ -110,6 +110,9 @@ pub struct TipSmoothing {
     /// The noise σ the track's own tips show, mm: `sigma_mm` where none
     /// was given; beside a given σ, what the track says of it.
     pub own_sigma_mm: f64,
+    /// The ratio σ_y / σ_x of the noise along the two axes, 1 where the
+    /// track cannot tell them apart ([`axis_ratio`]).
+    pub axis_ratio: f64,
     /// The smoothing weight chosen by GCV (time in units of the median
     /// step, so it is dimensionless).
     pub lambda: f64,
@@ -136,6 +139,36 @@ pub struct TipSmoothing {
 /// with the noise estimated or given right).
 fn glitch_scale(given_mm: Option<f64>, own_mm: f64) -> f64 {
     given_mm.map_or(own_mm, |given| given.max(own_mm))
+}
+
+/// How many standard errors the log ratio of the two axes' noise levels
+/// must lie from 0 for the axes to count as noisy differently: an
+/// isotropic track reads as anisotropic about once in a thousand.
+const AXIS_RATIO_Z: f64 = 3.29;
+
+/// The ratio σ_y / σ_x of the tips' noise along the two axes, from the
+/// median absolute standardised residual of each (robust to the odd frame
+/// of motion the spline missed); 1 where it lies within [`AXIS_RATIO_Z`]
+/// standard errors of 1 (each median's σ has a relative variance of 1.36
+/// / n over n frames, so their log ratio one of 2.72 / n). A camera's
+/// noise need not be the same along both axes: anisotropic pixels, or
+/// motion blur along the bend.
+fn axis_ratio(f: &Fit, x: &[f64], y: &[f64], w: &[f64], floor: f64) -> f64 {
+    let (mut ex, mut ey) = (Vec::new(), Vec::new());
+    for k in (0..x.len()).filter(|&k| w[k] > 0.0) {
+        let s = (1.0 - f.leverage[k]).max(1e-6).sqrt();
+        ex.push(((x[k] - f.fx[k]) / s).abs());
+        ey.push(((y[k] - f.fy[k]) / s).abs());
+    }
+    let frames = ex.len() as f64;
+    let sigma_x = (1.4826 * median(ex)).max(floor);
+    let sigma_y = (1.4826 * median(ey)).max(floor);
+    let ratio = sigma_y / sigma_x;
+    if ratio.ln().abs() > AXIS_RATIO_Z * (2.72 / frames.max(1.0)).sqrt() {
+        ratio
+    } else {
+        1.0
+    }
 }
 
 /// Smooths a track (times `t`, tips `x`, `y`, mm) robustly and estimates
@@ -359,6 +392,7 @@ pub fn smooth_tips(
     Some(TipSmoothing {
         sigma_mm: given_sigma_mm.map_or(own_sigma_mm, |given| given.max(noise_floor)),
         own_sigma_mm,
+        axis_ratio: axis_ratio(&f, x, y, &w, floor),
         lambda,
         effective_dof: f.trace,
         smoothed: (0..n).map(|k| Point::new(f.fx[k], f.fy[k])).collect(),
@@ -561,6 +595,32 @@ pub(crate) mod tests {
         assert_eq!(half.sigma_mm, 0.025);
         assert_eq!(half.outlier, s.outlier);
         assert_eq!(half.own_sigma_mm, s.own_sigma_mm);
+    }
+
+    #[test]
+    fn noise_that_differs_between_the_axes_reads_as_their_ratio() {
+        let t: Vec<f64> = (0..200).map(|k| 0.5 * k as f64).collect();
+        let track = |sigma_x: f64, sigma_y: f64, mut seed: u64| {
+            let x: Vec<f64> = t
+                .iter()
+                .map(|t| 5.0 * (t / 9.0).sin() + sigma_x * noise(&mut seed))
+                .collect();
+            let y: Vec<f64> = t
+                .iter()
+                .map(|t| 20.0 - 0.6 * (t / 9.0).sin().powi(2) + sigma_y * noise(&mut seed))
+                .collect();
+            smooth_tips(&t, &x, &y, 20.0, None).unwrap().axis_ratio
+        };
+        // Truth 0.25 and 4 (four draws: 0.18-0.26 and 2.8-4.0; a median's
+        // σ over 200 frames has a relative error of about 8 %).
+        for seed in 1..=4 {
+            let r = track(0.08, 0.02, seed);
+            assert!((0.15..=0.35).contains(&r), "σ_y / σ_x {r}");
+            let r = track(0.02, 0.08, seed);
+            assert!((2.5..=5.5).contains(&r), "σ_y / σ_x {r}");
+            // Alike: the ratio of two estimates of one σ is taken as 1.
+            assert_eq!(track(0.05, 0.05, seed), 1.0);
+        }
     }
 
     /// A rise filmed at 2 frames a second for 40 s (81 frames), with

@@ -115,6 +115,8 @@ pub(super) struct Problem<'a> {
     curvature: SymBanded,
     /// `Σ (Δ·)² / h` on the grid (the profile's prior).
     drift: SymBanded,
+    /// The weights of each tip's x and y residual ([`Problem::weigh_axes`]).
+    axes: (f64, f64),
 }
 
 /// The data term linearised at an iterate, for `σ = 1`.
@@ -222,7 +224,17 @@ impl<'a> Problem<'a> {
             w,
             curvature: smoothing::curvature_penalty(t, 1.0),
             drift: smoothing::drift_penalty(t, 1.0),
+            axes: (1.0, 1.0),
         }
+    }
+
+    /// Weighs the tips' x and y by noise whose σ_y / σ_x is `ratio`. The
+    /// weights `(1 + r²) / 2` and `(1 + r²) / (2 r²)` keep σ the noise's
+    /// root mean square per coordinate, as the tips' noise is reported,
+    /// so every level it is compared with keeps its meaning.
+    pub(super) fn weigh_axes(&mut self, ratio: f64) {
+        let r2 = ratio * ratio;
+        self.axes = (0.5 * (1.0 + r2), 0.5 * (1.0 + r2) / r2);
     }
 
     fn frames(&self) -> usize {
@@ -309,13 +321,14 @@ impl<'a> Problem<'a> {
             let q = &u[k * m..(k + 1) * m];
             let tip = self.family.tip_and_jacobian(q, &mut jac);
             let r = self.z[k] - tip;
-            *misfit += 0.5 * wk * r.norm_squared();
+            let (ax, ay) = self.axes;
+            *misfit += 0.5 * wk * (ax * r.x * r.x + ay * r.y * r.y);
             let mut block = blocks[k * per_frame..(k + 1) * per_frame].iter_mut();
             for a in 0..m {
-                grad[k * m + a] -= wk * (jac[a] * r.x + jac[m + a] * r.y);
+                grad[k * m + a] -= wk * (ax * jac[a] * r.x + ay * jac[m + a] * r.y);
                 for b in 0..=a {
                     if let Some(e) = block.next() {
-                        *e = wk * (jac[a] * jac[b] + jac[m + a] * jac[m + b]);
+                        *e = wk * (ax * jac[a] * jac[b] + ay * jac[m + a] * jac[m + b]);
                     }
                 }
             }

@@ -195,6 +195,12 @@ pub struct TrackSummary {
     /// missed, the fit's reading.) `null` only on results stored before
     /// the field was reported.
     pub tips_noise_mm: Option<f64>,
+    /// `noise_mm` split between the axes, `[σ_x, σ_y]` mm, as the fit
+    /// weighed them (their root mean square is `noise_mm`): equal where
+    /// the track cannot tell the axes' noise apart. `null` only on
+    /// results stored before the field was reported.
+    #[schema(value_type = Option<crate::json::Xy>)]
+    pub noise_xy_mm: Option<[f64; 2]>,
     /// σ the shape fit used, mm: `noise_mm`, or the shape family's own
     /// misfit where that is larger (on a noise-free track, its model
     /// error).
@@ -355,6 +361,7 @@ pub(crate) fn solve(
             NoiseSource::Given
         },
         tips_noise_mm: Some(fit.tips_noise_mm),
+        noise_xy_mm: Some(per_axis(fit.noise_mm, fit.axis_ratio)),
         fit_sigma_mm: fit.smoothing.sigma_mm,
         amplitude_smoothing: fit.smoothing.amplitude,
         profile_smoothing: fit.smoothing.profile,
@@ -369,6 +376,13 @@ pub(crate) fn solve(
         frames,
         fit: Some(summary),
     })
+}
+
+/// A root mean square noise per coordinate `sigma_mm` split into
+/// `[σ_x, σ_y]` with `σ_y / σ_x = ratio`.
+fn per_axis(sigma_mm: f64, ratio: f64) -> [f64; 2] {
+    let x = sigma_mm * (2.0 / (1.0 + ratio * ratio)).sqrt();
+    [x, ratio * x]
 }
 
 /// Largest number of frames the prior's strength is chosen on; longer
@@ -402,6 +416,8 @@ pub struct TrackFit {
     pub noise_estimated: bool,
     /// The tip smoother's estimate of the noise, given σ or not, mm.
     pub tips_noise_mm: f64,
+    /// The σ_y / σ_x the tips' axes were weighed by (1: alike).
+    pub axis_ratio: f64,
     /// The prior strengths chosen.
     pub smoothing: Smoothing,
     /// Gauss-Newton iterations over all passes.
@@ -673,7 +689,7 @@ pub fn fit_track(
     let pick: Vec<usize> = (0..n).step_by(stride).collect();
     let sub_times: Vec<f64> = pick.iter().map(|&k| times[k]).collect();
     let sub_outlier: Vec<bool> = pick.iter().map(|&k| outlier[k]).collect();
-    let sub = Problem::new(
+    let mut sub = Problem::new(
         &family,
         &sub_times,
         pick.iter().map(|&k| z[k]).collect(),
@@ -800,13 +816,33 @@ pub fn fit_track(
             return None;
         }
     }
+    // Noise that differs between the axes (anisotropic pixels, motion
+    // blur along the bend): once the mode is chosen (each mode's evidence
+    // is compared at one weighting), the tips' x and y are weighed by the
+    // ratio the tip smoother read ([`TipSmoothing::axis_ratio`]) and the
+    // priors chosen again from there. With 0.08 mm of noise in x and 0.02
+    // in y, the isotropic fit had leant on the noisy x as much as on y
+    // (0.026-0.040 mm from the truth over four noise draws). Not on a
+    // track fitted from each frame's own tips, whose smoother read its
+    // motion, along x, as noise.
+    let axis_ratio = if from_own_tips { 1.0 } else { tips.axis_ratio };
+    if axis_ratio != 1.0 {
+        sub.weigh_axes(axis_ratio);
+        let chosen = sub.fit_hyper(&mut us, s, sigma0, 50, Pace::Together);
+        iterations += chosen.iterations;
+        s = chosen.smoothing;
+        map = chosen.map;
+        if progress(2).is_break() {
+            return None;
+        }
+    }
     let smoother_sigma = if from_own_tips && noise_estimated {
         level
     } else {
         tips.sigma_mm
     };
     pass = 2;
-    let problem;
+    let mut problem;
     let problem = if stride == 1 {
         u = us;
         &sub
@@ -841,6 +877,7 @@ pub fn fit_track(
             }
         }
         problem = Problem::new(&family, &times, z.to_vec(), weights);
+        problem.weigh_axes(axis_ratio);
         if from_own_tips {
             // Motion white in time has no time scale for the priors'
             // strength per unit time to carry from the decimated copy
@@ -992,6 +1029,7 @@ pub fn fit_track(
         noise_mm,
         noise_estimated,
         tips_noise_mm: tips.own_sigma_mm,
+        axis_ratio,
         smoothing: s,
         iterations,
         profile_terms,
