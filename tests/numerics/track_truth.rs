@@ -644,10 +644,9 @@ fn a_noise_level_given_too_small_does_not_make_ordinary_frames_glitches() {
 /// sharp y: 0.026-0.040 mm from the truth over the unseen-track sweep's
 /// four draws of the first. The tip smoother reads σ_y / σ_x from its
 /// residuals, the fit weighs the axes by it, and the report splits the
-/// noise between them (`noise_xy_mm`). (Its level reads low here, 0.041
-/// mm where σ = (0.08, 0.02) has a root mean square of 0.058: one
-/// smoothing weight for both axes follows part of the noisier one's
-/// noise.)
+/// noise between them (`noise_xy_mm`), its level the root mean square
+/// per coordinate (the pooled robust estimates, a median or a trimmed
+/// mean of components of two sizes, had read it at 0.041 mm of 0.058).
 #[test]
 fn noise_that_differs_between_the_axes_is_weighed_by_axis() {
     let times = grid(2.0, 40.0);
@@ -678,7 +677,13 @@ fn noise_that_differs_between_the_axes_is_weighed_by_axis() {
             (0.7..=1.4).contains(&ratio),
             "σ {sigma_x}/{sigma_y}: noise_xy_mm [{x}, {y}]"
         );
-        assert!(((x * x + y * y) / 2.0).sqrt() - fit.noise_mm < 1e-12);
+        assert!((((x * x + y * y) / 2.0).sqrt() - fit.noise_mm).abs() < 1e-12);
+        let rms = (0.5 * (sigma_x * sigma_x + sigma_y * sigma_y)).sqrt();
+        assert!(
+            (fit.noise_mm - rms).abs() <= 0.25 * rms,
+            "σ {sigma_x}/{sigma_y}: noise_mm {}",
+            fit.noise_mm
+        );
     }
     // Alike where the axes' noise is: one σ, split evenly.
     let track = track_of_tips(times.clone(), &noisy_tips(&truth, SIGMA));

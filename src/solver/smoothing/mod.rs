@@ -72,7 +72,10 @@ use crate::kinematics::Point;
 
 use glitches::{continuing_sides, far_from_neighbours};
 pub use noise::rounding_sigma;
-use noise::{checked_against_differences, difference_sigma, median, window_sigmas, without};
+use noise::{
+    checked_against_differences, difference_sigma, difference_sigma_by_axis, median, window_sigmas,
+    without,
+};
 pub use spline::SCAN_FRAMES;
 use spline::{best_lambda, decimated_lambda, fit, Fit};
 pub(crate) use spline::{curvature_penalty, drift_penalty, median_step};
@@ -111,7 +114,7 @@ pub struct TipSmoothing {
     /// was given; beside a given σ, what the track says of it.
     pub own_sigma_mm: f64,
     /// The ratio σ_y / σ_x of the noise along the two axes, 1 where the
-    /// track cannot tell them apart ([`axis_ratio`]).
+    /// track cannot tell them apart ([`significant_ratio`]).
     pub axis_ratio: f64,
     /// The smoothing weight chosen by GCV (time in units of the median
     /// step, so it is dimensionless).
@@ -146,25 +149,31 @@ fn glitch_scale(given_mm: Option<f64>, own_mm: f64) -> f64 {
 /// isotropic track reads as anisotropic about once in a thousand.
 const AXIS_RATIO_Z: f64 = 3.29;
 
-/// The ratio σ_y / σ_x of the tips' noise along the two axes, from the
-/// median absolute standardised residual of each (robust to the odd frame
-/// of motion the spline missed); 1 where it lies within [`AXIS_RATIO_Z`]
-/// standard errors of 1 (each median's σ has a relative variance of 1.36
-/// / n over n frames, so their log ratio one of 2.72 / n). A camera's
-/// noise need not be the same along both axes: anisotropic pixels, or
-/// motion blur along the bend.
-fn axis_ratio(f: &Fit, x: &[f64], y: &[f64], w: &[f64], floor: f64) -> f64 {
+/// The tips' noise σ along x and along y, from the median absolute
+/// standardised residual of each (robust to the odd frame of motion the
+/// spline missed), never below `floor`.
+fn axis_sigmas(f: &Fit, x: &[f64], y: &[f64], w: &[f64], floor: f64) -> (f64, f64) {
     let (mut ex, mut ey) = (Vec::new(), Vec::new());
     for k in (0..x.len()).filter(|&k| w[k] > 0.0) {
         let s = (1.0 - f.leverage[k]).max(1e-6).sqrt();
         ex.push(((x[k] - f.fx[k]) / s).abs());
         ey.push(((y[k] - f.fy[k]) / s).abs());
     }
-    let frames = ex.len() as f64;
-    let sigma_x = (1.4826 * median(ex)).max(floor);
-    let sigma_y = (1.4826 * median(ey)).max(floor);
+    (
+        (1.4826 * median(ex)).max(floor),
+        (1.4826 * median(ey)).max(floor),
+    )
+}
+
+/// The ratio σ_y / σ_x of the noise along the two axes ([`axis_sigmas`]
+/// over `frames` frames); 1 where it lies within [`AXIS_RATIO_Z`]
+/// standard errors of 1 (each median's σ has a relative variance of 1.36
+/// / n over n frames, so their log ratio one of 2.72 / n). A camera's
+/// noise need not be the same along both axes: anisotropic pixels, or
+/// motion blur along the bend.
+fn significant_ratio(sigma_x: f64, sigma_y: f64, frames: usize) -> f64 {
     let ratio = sigma_y / sigma_x;
-    if ratio.ln().abs() > AXIS_RATIO_Z * (2.72 / frames.max(1.0)).sqrt() {
+    if ratio.ln().abs() > AXIS_RATIO_Z * (2.72 / frames.max(1) as f64).sqrt() {
         ratio
     } else {
         1.0
@@ -377,6 +386,22 @@ pub fn smooth_tips(
     };
     let free = (f.used - f.trace).max(1.0);
     let classical = (f.rss / (2.0 * free)).sqrt();
+    // Where the axes' noise differs, the robust estimates pooled over both
+    // axes err low (a median, or a trimmed mean, of components of two
+    // sizes falls among the smaller): each is then taken per axis, and
+    // the two pooled as the root mean square per coordinate, the
+    // classical estimate's measure. (σ = (0.08, 0.02) mm, a root mean
+    // square of 0.058, had read 0.037-0.047.)
+    let (sigma_x, sigma_y) = axis_sigmas(&f, x, y, &w, floor);
+    let axis_ratio = significant_ratio(sigma_x, sigma_y, w.iter().filter(|&&v| v > 0.0).count());
+    let (robust_sigma, unflagged) = if axis_ratio == 1.0 {
+        (robust_sigma, unflagged)
+    } else {
+        (
+            (0.5 * (sigma_x * sigma_x + sigma_y * sigma_y)).sqrt(),
+            difference_sigma_by_axis(t, x, y, &outlier),
+        )
+    };
     // The classical estimate is the efficient one; the robust one guards
     // against a tail of near-outliers the flags let through.
     let global = if classical.is_finite() {
@@ -392,7 +417,7 @@ pub fn smooth_tips(
     Some(TipSmoothing {
         sigma_mm: given_sigma_mm.map_or(own_sigma_mm, |given| given.max(noise_floor)),
         own_sigma_mm,
-        axis_ratio: axis_ratio(&f, x, y, &w, floor),
+        axis_ratio,
         lambda,
         effective_dof: f.trace,
         smoothed: (0..n).map(|k| Point::new(f.fx[k], f.fy[k])).collect(),

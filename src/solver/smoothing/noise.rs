@@ -141,6 +141,27 @@ pub(super) fn difference_sigma(t: &[f64], x: &[f64], y: &[f64], left_out: &[bool
     }
 }
 
+/// [`difference_sigma`] taken on each axis alone and pooled as the root
+/// mean square per coordinate, for noise that differs between the axes:
+/// pooled, the truncation discards mostly the noisier axis's values and
+/// the estimate errs low (0.038-0.049 mm where σ = (0.08, 0.02) has a
+/// root mean square of 0.058). Its count and correlation are the pooled
+/// estimate's. (An axis taken twice gives the trimmed mean of that axis
+/// alone.)
+pub(super) fn difference_sigma_by_axis(
+    t: &[f64],
+    x: &[f64],
+    y: &[f64],
+    left_out: &[bool],
+) -> Differences {
+    let sx = difference_sigma(t, x, x, left_out).sigma_mm;
+    let sy = difference_sigma(t, y, y, left_out).sigma_mm;
+    Differences {
+        sigma_mm: (0.5 * (sx * sx + sy * sy)).sqrt(),
+        ..difference_sigma(t, x, y, left_out)
+    }
+}
+
 /// The difference estimate without the frames `left_out` marks; `all`
 /// (the estimate with every frame) where none is.
 pub(super) fn without(

@@ -824,8 +824,13 @@ pub fn fit_track(
     // in y, the isotropic fit had leant on the noisy x as much as on y
     // (0.026-0.040 mm from the truth over four noise draws). Not on a
     // track fitted from each frame's own tips, whose smoother read its
-    // motion, along x, as noise.
-    let axis_ratio = if from_own_tips { 1.0 } else { tips.axis_ratio };
+    // motion, along x, as noise, nor where the smoother read no noise
+    // (its residuals are then the motion's, or rounding).
+    let axis_ratio = if from_own_tips || tips.own_sigma_mm <= level {
+        1.0
+    } else {
+        tips.axis_ratio
+    };
     if axis_ratio != 1.0 {
         sub.weigh_axes(axis_ratio);
         let chosen = sub.fit_hyper(&mut us, s, sigma0, 50, Pace::Together);
