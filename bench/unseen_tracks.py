@@ -189,7 +189,9 @@ differs between the axes is weighed by axis (the smoother reads
 sigma_y / sigma_x, `track_fit.noise_xy_mm` reports the split):
 `anisotropic_x0.08_y0.02` 0.026-0.040 -> 0.014-0.021 mm; three more
 anisotropic kinds (224 runs), the mild 0.06 / 0.04 within the gate and
-unchanged.
+unchanged. And a burst of noise is weighed by its own level
+(`track_fit.burst_frames`): `noise_burst_0.3_for_5s` 0.017-0.104 ->
+0.017-0.044 mm.
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.

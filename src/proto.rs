@@ -138,6 +138,7 @@ impl From<&TrackSummary> for TrackFit {
             shape_smoothing: f.shape_smoothing,
             profile_terms: f.profile_terms as u32,
             outliers: f.outliers as u64,
+            burst_frames: f.burst_frames as u64,
             projected: f.projected as u64,
             iterations: f.iterations,
         }
@@ -161,6 +162,7 @@ impl From<&TrackFit> for TrackSummary {
             shape_smoothing: f.shape_smoothing,
             profile_terms: f.profile_terms as usize,
             outliers: f.outliers as usize,
+            burst_frames: f.burst_frames as usize,
             projected: f.projected as usize,
             iterations: f.iterations,
         }

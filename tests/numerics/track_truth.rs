@@ -691,6 +691,58 @@ fn noise_that_differs_between_the_axes_is_weighed_by_axis() {
     assert_eq!(fit.noise_xy_mm, Some([fit.noise_mm, fit.noise_mm]));
 }
 
+/// Noise in a burst: 0.3 mm for 5 s (motion blur, a flicker of the
+/// light) in a 0.05 mm track, the tapered rise at 2 frames a second.
+/// Weighed as the rest, the burst's noise was bent into the shapes; its
+/// frames are now weighed by their local noise, read off the fit's
+/// residuals across the tip path.
+#[test]
+fn a_burst_of_noise_is_weighed_by_its_own_level() {
+    let times = grid(2.0, 40.0);
+    let motion = actuated(|s, t| -0.045 * rise(t, 8.0) * (1.0 - 0.5 * s / L));
+    let truth: Vec<Box<dyn Backbone>> = times.iter().map(|&t| motion(t)).collect();
+    let in_burst = |t: f64| (15.0..20.0).contains(&t);
+    let mut noise = Noise::new(23);
+    let tips: Vec<Point> = times
+        .iter()
+        .zip(&truth)
+        .map(|(&t, b)| {
+            let sigma = if in_burst(t) { 0.3 } else { SIGMA };
+            b.at(L) + Point::new(noise.normal(sigma), noise.normal(sigma))
+        })
+        .collect();
+    let track = track_of_tips(times.clone(), &tips);
+    let solution = solve(&track, &SolveOptions::default());
+    let rms = track_backbone_rms(&solution, &truth);
+    let fit = solution.fit.as_ref().unwrap();
+    let per_frame = per_frame_rms(&track, &truth);
+    eprintln!(
+        "burst: backbone {rms:.4} mm (per-frame AngleOPT {per_frame:.4}), {} burst frames, \
+         {} outliers, noise_mm {:.4}",
+        fit.burst_frames, fit.outliers, fit.noise_mm
+    );
+    assert!(fit.burst_frames >= 4, "{} burst frames", fit.burst_frames);
+    assert!(rms <= 0.03, "backbone {rms:.4} mm");
+    // The burst's shapes are the less certain for it: their tips' sd
+    // beyond every one's away from it.
+    let tip_sd = |k: usize| solution.frames[k].fit.as_ref().unwrap().joints_sd_mm[16].norm();
+    let (inside, outside): (Vec<usize>, Vec<usize>) =
+        (0..times.len()).partition(|&k| in_burst(times[k]));
+    let calm = outside
+        .iter()
+        .filter(|&&k| (times[k] - 17.5).abs() > 6.0)
+        .map(|&k| tip_sd(k))
+        .fold(0.0, f64::max);
+    let burst = inside
+        .iter()
+        .map(|&k| tip_sd(k))
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        burst > calm,
+        "tip sd in the burst {burst:.4}, away from it {calm:.4}"
+    );
+}
+
 /// Tips a tracker reports in whole pixels: the tapered actuator's track
 /// rounded to a grid of `pixel_mm` whose origin is not the clamp's, and
 /// nothing else. Where the tip rests or moves slowly the rounded tip holds

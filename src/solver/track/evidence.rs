@@ -250,8 +250,11 @@ impl<'a> Problem<'a> {
         self.family.parameters()
     }
 
+    /// Frames in use: every frame of nonzero weight (a frame weighed down
+    /// by its own noise still counts whole towards σ's degrees of
+    /// freedom, its weight being that noise's share of σ).
     fn used(&self) -> f64 {
-        self.w.iter().sum()
+        self.w.iter().filter(|&&w| w > 0.0).count() as f64
     }
 
     /// A zero data term of this problem's size.

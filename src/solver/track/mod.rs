@@ -215,6 +215,9 @@ pub struct TrackSummary {
     pub profile_terms: usize,
     /// Frames left out as outliers.
     pub outliers: usize,
+    /// Frames weighed by their own, higher, local noise: a burst of noise
+    /// (motion blur, a flicker of the light), see the README.
+    pub burst_frames: usize,
     /// Frames whose fitted shape broke a constraint and gave way to an
     /// admissible one (the smoothest through its tip).
     pub projected: usize,
@@ -368,6 +371,7 @@ pub(crate) fn solve(
         shape_smoothing: fit.smoothing.shape,
         profile_terms: fit.profile_terms,
         outliers,
+        burst_frames: fit.burst_frames,
         projected,
         iterations: fit.iterations,
     };
@@ -418,6 +422,8 @@ pub struct TrackFit {
     pub tips_noise_mm: f64,
     /// The σ_y / σ_x the tips' axes were weighed by (1: alike).
     pub axis_ratio: f64,
+    /// Frames weighed by a burst's local noise ([`burst_weights`]).
+    pub burst_frames: usize,
     /// The prior strengths chosen.
     pub smoothing: Smoothing,
     /// Gauss-Newton iterations over all passes.
@@ -591,6 +597,120 @@ fn robust_misfit_sigma(
     let middle = components.len() / 2;
     let median = *components.select_nth_unstable_by(middle, f64::total_cmp).1;
     1.4826 * median * fit_mm / rms
+}
+
+/// Frames on either side of a frame in the window its local noise is read
+/// over ([`burst_weights`]).
+const BURST_HALF_WINDOW: usize = 5;
+
+/// The standard normal deviate a window's mean square must lie beyond for
+/// its frames to count as a burst: p = 10⁻⁴ per window.
+const BURST_Z: f64 = 3.72;
+
+/// The upper `z` quantile of `χ²_w / w` (Wilson-Hilferty).
+fn chi2_mean_quantile(w: f64, z: f64) -> f64 {
+    let a = 2.0 / (9.0 * w);
+    (1.0 - a + z * a.sqrt()).powi(3)
+}
+
+/// Each frame's weight where the noise comes in bursts (motion blur over
+/// a few seconds, a flicker of the light): 1, or where the tips about a
+/// frame scatter far more than the track's do, the track's noise over
+/// theirs (`σ² / σ_k²`); `None` where no frame's do.
+///
+/// Read off the fitted shapes' residuals across the tip path: motion the
+/// fit did not follow (a step of the drive) lies along it, noise goes
+/// every way. A frame's local level is the mean square over
+/// [`BURST_HALF_WINDOW`] frames each side, and it counts where that lies
+/// beyond the `χ²` quantile [`BURST_Z`] of the track's mean square, and the
+/// run of such frames has white residuals (a von Neumann ratio of at
+/// least [`NOISE_SEEN_RATIO`]: slow noise, correlated from frame to
+/// frame, varies in level as much, and stays smooth). Its weight is the
+/// mean square of the other frames over its local one.
+fn burst_weights(
+    family: &ProfileFamily,
+    u: &[f64],
+    z: &[Point],
+    outlier: &[bool],
+) -> Option<Vec<f64>> {
+    let m = family.parameters();
+    let n = z.len();
+    let mut jac = vec![0.0; 2 * m];
+    let across: Vec<Option<f64>> = (0..n)
+        .map(|k| {
+            (!outlier[k]).then(|| {
+                let tip = family.tip_and_jacobian(&u[k * m..(k + 1) * m], &mut jac);
+                let along = Point::new(jac[0], jac[m]);
+                let r = z[k] - tip;
+                let norm = along.norm();
+                if norm > 0.0 {
+                    (r.y * along.x - r.x * along.y) / norm
+                } else {
+                    r.norm() / std::f64::consts::SQRT_2
+                }
+            })
+        })
+        .collect();
+    let mean_square = |values: &mut dyn Iterator<Item = f64>| {
+        let (sum, count) = values.fold((0.0, 0usize), |(s, c), v| (s + v * v, c + 1));
+        (sum / count.max(1) as f64, count)
+    };
+    let (track, used) = mean_square(&mut across.iter().flatten().copied());
+    if used < 4 * BURST_HALF_WINDOW || track.sqrt() <= NOISE_FREE_PER_LENGTH * family.length_mm() {
+        return None;
+    }
+    // Running sums of the squares and of the frames in use, for each
+    // window's mean square.
+    let mut sums = vec![(0.0, 0usize); n + 1];
+    for k in 0..n {
+        let (square, used) = across[k].map_or((0.0, 0), |a| (a * a, 1));
+        sums[k + 1] = (sums[k].0 + square, sums[k].1 + used);
+    }
+    let mut local: Vec<Option<f64>> = (0..n)
+        .map(|k| {
+            let (a, b) = (
+                k.saturating_sub(BURST_HALF_WINDOW),
+                (k + BURST_HALF_WINDOW + 1).min(n),
+            );
+            let count = sums[b].1 - sums[a].1;
+            let level = (sums[b].0 - sums[a].0) / count.max(1) as f64;
+            let beyond = !outlier[k]
+                && count > BURST_HALF_WINDOW
+                && level > track * chi2_mean_quantile(count as f64, BURST_Z);
+            beyond.then_some(level)
+        })
+        .collect();
+    let mut k = 0;
+    while k < n {
+        if local[k].is_none() {
+            k += 1;
+            continue;
+        }
+        let start = k;
+        while k < n && (local[k].is_some() || outlier[k]) {
+            k += 1;
+        }
+        let run: Vec<f64> = (start..k).filter_map(|j| across[j]).collect();
+        let (square, _) = mean_square(&mut run.iter().copied());
+        let (steps, _) = mean_square(&mut run.windows(2).map(|w| w[1] - w[0]));
+        if square == 0.0 || 0.5 * steps / square < NOISE_SEEN_RATIO {
+            local[start..k].fill(None);
+        }
+    }
+    if local.iter().all(Option::is_none) {
+        return None;
+    }
+    let (rest, _) = mean_square(
+        &mut (0..n)
+            .filter(|&k| local[k].is_none())
+            .filter_map(|k| across[k]),
+    );
+    Some(
+        local
+            .iter()
+            .map(|l| l.map_or(1.0, |level| (rest / level).min(1.0)))
+            .collect(),
+    )
 }
 
 /// Half the mean squared difference of successive `values` in `order`
@@ -909,6 +1029,37 @@ pub fn fit_track(
             .ok()?,
     };
     iterations += converged.iterations;
+    // Noise that comes in bursts (motion blur over a few seconds): where
+    // the tips about some frames scatter far more than the track's, those
+    // frames are weighed by their local noise and the priors chosen again
+    // ([`burst_weights`]). A burst of 0.3 mm for 5 s in a 0.05 mm track,
+    // weighed as the rest, had its noise bent into the shapes (up to 0.10
+    // mm from the truth over four noise draws; 0.015-0.029 with the true
+    // noise of every frame given).
+    let mut converged = converged;
+    let reweighted;
+    let mut problem = problem;
+    let mut burst_frames = 0;
+    if let Some(scale) = burst_weights(&family, &u, z, &outlier) {
+        burst_frames = scale.iter().filter(|&&w| w < 1.0).count();
+        let weights = (0..n)
+            .map(|k| if outlier[k] { 0.0 } else { scale[k] })
+            .collect();
+        let mut weighed = Problem::new(&family, &times, z.to_vec(), weights);
+        weighed.weigh_axes(axis_ratio);
+        reweighted = weighed;
+        let chosen = reweighted.fit_hyper(&mut u, s, sigma0, 50, Pace::Together);
+        iterations += chosen.iterations;
+        s = chosen.smoothing;
+        converged = match chosen.map {
+            Some(map) => map,
+            None => reweighted
+                .converge(&mut u, s, MAX_ITERATIONS, || progress(pass))
+                .ok()?,
+        };
+        iterations += converged.iterations;
+        problem = &reweighted;
+    }
     pass += 1;
     if progress(pass).is_break() {
         return None;
@@ -1035,6 +1186,7 @@ pub fn fit_track(
         noise_estimated,
         tips_noise_mm: tips.own_sigma_mm,
         axis_ratio,
+        burst_frames,
         smoothing: s,
         iterations,
         profile_terms,
