@@ -615,8 +615,8 @@ fn chi2_mean_quantile(w: f64, z: f64) -> f64 {
 
 /// Each frame's weight where the noise comes in bursts (motion blur over
 /// a few seconds, a flicker of the light): 1, or where the tips about a
-/// frame scatter far more than the track's do, the track's noise over
-/// theirs (`σ² / σ_k²`); `None` where no frame's do.
+/// frame scatter far more than the track's do, the other frames' mean
+/// square over theirs (`σ² / σ_k²`); `None` where no frame's do.
 ///
 /// Read off the fitted shapes' residuals across the tip path: motion the
 /// fit did not follow (a step of the drive) lies along it, noise goes
@@ -1048,7 +1048,10 @@ pub fn fit_track(
         let mut weighed = Problem::new(&family, &times, z.to_vec(), weights);
         weighed.weigh_axes(axis_ratio);
         reweighted = weighed;
-        let chosen = reweighted.fit_hyper(&mut u, s, sigma0, 50, Pace::Together);
+        // (At the mode's own floor: in the mode from each frame's own tip
+        // the smoother's σ is its motion.)
+        let floor = if from_own_tips { own_floor } else { sigma0 };
+        let chosen = reweighted.fit_hyper(&mut u, s, floor, 50, Pace::Together);
         iterations += chosen.iterations;
         s = chosen.smoothing;
         converged = match chosen.map {
