@@ -603,9 +603,18 @@ fn robust_misfit_sigma(
 /// over ([`burst_weights`]).
 const BURST_HALF_WINDOW: usize = 5;
 
-/// The standard normal deviate a window's mean square must lie beyond for
-/// its frames to count as a burst: p = 10⁻⁴ per window.
-const BURST_Z: f64 = 3.72;
+/// The chance that a track of steady white noise shows a burst anywhere
+/// ([`burst_weights`]): shared among its windows, so a long track is not
+/// the likelier to fire by chance.
+const BURST_FALSE_ALARM: f64 = 1e-3;
+
+/// The standard normal deviate beyond which a tail of probability `p`
+/// lies (Abramowitz & Stegun 26.2.23; within 4.5e-4 for p ≤ 0.5).
+fn normal_tail_deviate(p: f64) -> f64 {
+    let t = (-2.0 * p.ln()).sqrt();
+    t - (2.515517 + 0.802853 * t + 0.010328 * t * t)
+        / (1.0 + 1.432788 * t + 0.189269 * t * t + 0.001308 * t * t * t)
+}
 
 /// The upper `z` quantile of `χ²_w / w` (Wilson-Hilferty).
 fn chi2_mean_quantile(w: f64, z: f64) -> f64 {
@@ -622,7 +631,8 @@ fn chi2_mean_quantile(w: f64, z: f64) -> f64 {
 /// fit did not follow (a step of the drive) lies along it, noise goes
 /// every way. A frame's local level is the mean square over
 /// [`BURST_HALF_WINDOW`] frames each side, and it counts where that lies
-/// beyond the `χ²` quantile [`BURST_Z`] of the track's mean square, and the
+/// beyond the track's mean square at its `χ²` quantile for
+/// [`BURST_FALSE_ALARM`] shared among the track's windows, and the
 /// run of such frames has white residuals (a von Neumann ratio of at
 /// least [`NOISE_SEEN_RATIO`]: slow noise, correlated from frame to
 /// frame, varies in level as much, and stays smooth). Its weight is the
@@ -666,6 +676,8 @@ fn burst_weights(
         let (square, used) = across[k].map_or((0.0, 0), |a| (a * a, 1));
         sums[k + 1] = (sums[k].0 + square, sums[k].1 + used);
     }
+    let windows = (used as f64 / (2 * BURST_HALF_WINDOW + 1) as f64).max(1.0);
+    let deviate = normal_tail_deviate(BURST_FALSE_ALARM / windows);
     let mut local: Vec<Option<f64>> = (0..n)
         .map(|k| {
             let (a, b) = (
@@ -676,7 +688,7 @@ fn burst_weights(
             let level = (sums[b].0 - sums[a].0) / count.max(1) as f64;
             let beyond = !outlier[k]
                 && count > BURST_HALF_WINDOW
-                && level > track * chi2_mean_quantile(count as f64, BURST_Z);
+                && level > track * chi2_mean_quantile(count as f64, deviate);
             beyond.then_some(level)
         })
         .collect();
