@@ -1321,6 +1321,19 @@ mod tests {
     use crate::solver::smoothing::tests::noise;
 
     #[test]
+    fn the_burst_check_quantiles_match_the_normal_and_chi_square_tables() {
+        // Standard normal upper tails: 1.960 at 0.025, 3.090 at 1e-3,
+        // 3.719 at 1e-4, 4.753 at 1e-6.
+        for (p, z) in [(0.025, 1.960), (1e-3, 3.090), (1e-4, 3.719), (1e-6, 4.753)] {
+            assert!((normal_tail_deviate(p) - z).abs() < 1e-3, "{p}");
+        }
+        // χ² upper quantiles over their degrees of freedom: 11 at 1e-3,
+        // 31.26; 6 at 1e-4, 27.86.
+        assert!((11.0 * chi2_mean_quantile(11.0, 3.090) - 31.26).abs() < 0.3);
+        assert!((6.0 * chi2_mean_quantile(6.0, 3.719) - 27.86).abs() < 0.6);
+    }
+
+    #[test]
     fn the_von_neumann_ratio_is_one_for_white_residuals_and_near_zero_for_smooth_ones() {
         let mut seed = 3;
         let white: Vec<Point> = (0..400)
