@@ -678,9 +678,11 @@ fn noise_that_differs_between_the_axes_is_weighed_by_axis() {
             "σ {sigma_x}/{sigma_y}: noise_xy_mm [{x}, {y}]"
         );
         assert!((((x * x + y * y) / 2.0).sqrt() - fit.noise_mm).abs() < 1e-12);
-        let rms = (0.5 * (sigma_x * sigma_x + sigma_y * sigma_y)).sqrt();
+        // Within 25 % of the noise's root mean square per coordinate, as
+        // the truth table holds `noise_mm` to its σ.
+        let sigma_rms = (0.5 * (sigma_x * sigma_x + sigma_y * sigma_y)).sqrt();
         assert!(
-            (fit.noise_mm - rms).abs() <= 0.25 * rms,
+            (fit.noise_mm - sigma_rms).abs() <= 0.25 * sigma_rms,
             "σ {sigma_x}/{sigma_y}: noise_mm {}",
             fit.noise_mm
         );

@@ -149,15 +149,22 @@ fn glitch_scale(given_mm: Option<f64>, own_mm: f64) -> f64 {
 /// isotropic track reads as anisotropic about once in a thousand.
 const AXIS_RATIO_Z: f64 = 3.29;
 
+/// Frame `k`'s residual from the spline fit `f`, each coordinate over
+/// `√(1 − leverage)`: of one scale with every frame's under white noise.
+fn standardised(f: &Fit, x: &[f64], y: &[f64], k: usize) -> Point {
+    let s = (1.0 - f.leverage[k]).max(1e-6).sqrt();
+    Point::new((x[k] - f.fx[k]) / s, (y[k] - f.fy[k]) / s)
+}
+
 /// The tips' noise σ along x and along y, from the median absolute
 /// standardised residual of each (robust to the odd frame of motion the
 /// spline missed), never below `floor`.
 fn axis_sigmas(f: &Fit, x: &[f64], y: &[f64], w: &[f64], floor: f64) -> (f64, f64) {
     let (mut ex, mut ey) = (Vec::new(), Vec::new());
     for k in (0..x.len()).filter(|&k| w[k] > 0.0) {
-        let s = (1.0 - f.leverage[k]).max(1e-6).sqrt();
-        ex.push(((x[k] - f.fx[k]) / s).abs());
-        ey.push(((y[k] - f.fy[k]) / s).abs());
+        let e = standardised(f, x, y, k);
+        ex.push(e.x.abs());
+        ey.push(e.y.abs());
     }
     (
         (1.4826 * median(ex)).max(floor),
@@ -250,10 +257,7 @@ pub fn smooth_tips(
             break;
         };
         // Standardised residual components of the frames in use.
-        let standardised = |k: usize| {
-            let s = (1.0 - f.leverage[k]).max(1e-6).sqrt();
-            Point::new((x[k] - f.fx[k]) / s, (y[k] - f.fy[k]) / s)
-        };
+        let standardised = |k: usize| standardised(&f, x, y, k);
         let components: Vec<f64> = (0..n)
             .filter(|&k| w[k] > 0.0)
             .flat_map(|k| {
@@ -399,7 +403,7 @@ pub fn smooth_tips(
     } else {
         (
             (0.5 * (sigma_x * sigma_x + sigma_y * sigma_y)).sqrt(),
-            difference_sigma_by_axis(t, x, y, &outlier),
+            difference_sigma_by_axis(t, x, y, &outlier, unflagged),
         )
     };
     // The classical estimate is the efficient one; the robust one guards

@@ -145,20 +145,22 @@ pub(super) fn difference_sigma(t: &[f64], x: &[f64], y: &[f64], left_out: &[bool
 /// mean square per coordinate, for noise that differs between the axes:
 /// pooled, the truncation discards mostly the noisier axis's values and
 /// the estimate errs low (0.038-0.049 mm where σ = (0.08, 0.02) has a
-/// root mean square of 0.058). Its count and correlation are the pooled
-/// estimate's. (An axis taken twice gives the trimmed mean of that axis
-/// alone.)
+/// root mean square of 0.058). Its count and correlation are those of
+/// `pooled`, the pooled estimate with the same frames left out. (An axis
+/// taken twice gives the trimmed mean of that axis alone, to within one
+/// value at the trim.)
 pub(super) fn difference_sigma_by_axis(
     t: &[f64],
     x: &[f64],
     y: &[f64],
     left_out: &[bool],
+    pooled: Differences,
 ) -> Differences {
     let sx = difference_sigma(t, x, x, left_out).sigma_mm;
     let sy = difference_sigma(t, y, y, left_out).sigma_mm;
     Differences {
         sigma_mm: (0.5 * (sx * sx + sy * sy)).sqrt(),
-        ..difference_sigma(t, x, y, left_out)
+        ..pooled
     }
 }
 

@@ -963,9 +963,11 @@ pub fn fit_track(
     } else {
         tips.axis_ratio
     };
+    // The σ floor of the chosen mode, for the choices made again below.
+    let mode_floor = if from_own_tips { own_floor } else { sigma0 };
     if axis_ratio != 1.0 {
         sub.weigh_axes(axis_ratio);
-        let chosen = sub.fit_hyper(&mut us, s, sigma0, 50, Pace::Together);
+        let chosen = sub.fit_hyper(&mut us, s, mode_floor, 50, Pace::Together);
         iterations += chosen.iterations;
         s = chosen.smoothing;
         map = chosen.map;
@@ -1021,7 +1023,7 @@ pub fn fit_track(
             // (frames 3 steps apart gave the 1,201-frame track an amplitude
             // weight that smoothed its jumps away): chosen again on the
             // whole track, a cost only such tracks pay.
-            let chosen = problem.fit_hyper(&mut u, s, own_floor, 50, Pace::Together);
+            let chosen = problem.fit_hyper(&mut u, s, mode_floor, 50, Pace::Together);
             iterations += chosen.iterations;
             s = chosen.smoothing;
             map = chosen.map;
@@ -1062,8 +1064,7 @@ pub fn fit_track(
         reweighted = weighed;
         // (At the mode's own floor: in the mode from each frame's own tip
         // the smoother's σ is its motion.)
-        let floor = if from_own_tips { own_floor } else { sigma0 };
-        let chosen = reweighted.fit_hyper(&mut u, s, floor, 50, Pace::Together);
+        let chosen = reweighted.fit_hyper(&mut u, s, mode_floor, 50, Pace::Together);
         iterations += chosen.iterations;
         s = chosen.smoothing;
         converged = match chosen.map {
@@ -1144,10 +1145,11 @@ pub fn fit_track(
     // its flags (`smoothing::glitch_scale`): with half a square wave's
     // noise given, a frame just after a step stayed flagged at the given
     // σ, shaped half-way between the levels (0.20 mm from the truth over
-    // the track; 0.029 given back, as with σ estimated). (Not on a track
-    // fitted from each frame's own tips, whose smoother read its motion
-    // as noise.)
-    let judged_mm = if noise_estimated || from_own_tips {
+    // the track; 0.029 given back, as with σ estimated). (With σ
+    // estimated, `noise_mm` is never below the smoother's own; and not on
+    // a track fitted from each frame's own tips, whose smoother read its
+    // motion as noise.)
+    let judged_mm = if from_own_tips {
         noise_mm
     } else {
         noise_mm.max(tips.own_sigma_mm)
