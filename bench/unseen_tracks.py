@@ -193,6 +193,13 @@ unchanged. And a burst of noise is weighed by its own level
 (`track_fit.burst_frames`): `noise_burst_0.3_for_5s` 0.017-0.104 ->
 0.017-0.044 mm.
 
+Found (2026-12-25), over twelve noise draws of every kind (seeds 1-12,
+672 runs): `fast_sine_drifting_profile` on draw 6 at 0.108 mm (the rest
+0.028-0.043), the held profile's misfit read as white at a von Neumann
+ratio of 0.52, where white noise on 81 frames gives under 0.72 once in a
+thousand. Fixed (0.043; docs/accuracy-history.md), every other run the
+same.
+
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
 """

@@ -1214,41 +1214,55 @@ fn a_drifting_profile_is_found_where_the_smoother_missed_the_noise() {
     // filmed at 2 frames a second for 40 s, its curvature's slope along
     // the length drifting over 40 s, `0.04 sin(2πt/4) (1 + 0.4 sin(2πt/40)
     // (2s/L − 1))`, with 0.05 mm Gaussian noise: the unseen-track sweep's
-    // `fast_sine_drifting_profile` on its third noise draw (numpy, seed 3).
+    // `fast_sine_drifting_profile` on its third noise draw (numpy, seed 3);
+    // `fast_sine_drifting_seed6`, the same on its sixth (seed 6).
     // The motion is too fast for the tip smoother, which interpolates it
     // and reads the track as noise-free; the evidence's fixed point,
-    // started at the noise-free level, held the profile at σ = 0.083 mm,
-    // its misfit not white in the amplitude, so the noise went unseen and
-    // every shape was conditioned on its noisy tip: 0.085 mm from the
-    // truth, per-frame AngleOPT's level. Started again at the fit's σ, it
-    // finds the drifting profile, 26 nats higher.
-    let track = stored_noisy_track("fast_sine_drifting");
-    let motion = actuated(|s, t| {
-        let slope = 0.4 * (2.0 * PI * t / 40.0).sin();
-        0.04 * (2.0 * PI * t / 4.0).sin() * (1.0 + slope * (2.0 * s / L - 1.0))
-    });
-    let truth: Vec<Box<dyn Backbone>> = track.times().iter().map(|&t| motion(t)).collect();
-    let drawn = drawn_noise_mm(&track, &truth);
-    let solution = solve(&track, &SolveOptions::default());
-    let fit = solution.fit.as_ref().unwrap();
-    let rms = track_backbone_rms(&solution, &truth);
-    let per_frame = per_frame_rms(&track, &truth);
-    // The linear profile term b₁ at two frames where the sine peaks: the
-    // truth's is +0.395 at 9 s and −0.395 at 31 s.
-    let b1 = |t: f64| profile_term(&track, &solution, 1, t);
-    eprintln!(
-        "fast_sine_drifting: backbone {rms:.4} mm (per-frame AngleOPT {per_frame:.4}), noise_mm \
-         {:.4} (drawn {drawn:.4}), b₁ {:.3} at 9 s, {:.3} at 31 s",
-        fit.noise_mm,
-        b1(9.0),
-        b1(31.0)
-    );
-    assert!(rms < 0.6 * per_frame, "backbone {rms:.4} mm");
-    assert!(rms <= 0.045, "backbone {rms:.4} mm");
-    assert!(
-        (fit.noise_mm - drawn).abs() <= 0.2 * drawn,
-        "noise_mm {} against the draw's {drawn}",
-        fit.noise_mm
-    );
-    assert!(b1(9.0) - b1(31.0) > 0.4, "b₁ {} → {}", b1(9.0), b1(31.0));
+    // started at the noise-free level, held the profile at σ = 0.083 mm
+    // (seed 3) and 0.072 mm (seed 6). On seed 3 the held profile's misfit
+    // was not white in the amplitude (von Neumann ratio 0.42), so the
+    // noise went unseen and every shape was conditioned on its noisy tip:
+    // 0.085 mm from the truth, per-frame AngleOPT's level. Started again
+    // at the fit's σ, the fixed point finds the drifting profile, 26 nats
+    // higher. On seed 6 the ratio was 0.52, over the fixed 0.5 that had
+    // counted as white, and the fit kept the held profile at σ 0.072 mm,
+    // read as the noise: 0.108 mm from the truth. White noise on its 81
+    // frames gives under 0.72 once in a thousand draws
+    // (`white_misfit_floor`); there the second run finds the drift too.
+    for (name, seed) in [("fast_sine_drifting", 3), ("fast_sine_drifting_seed6", 6)] {
+        let track = stored_noisy_track(name);
+        let motion = actuated(|s, t| {
+            let slope = 0.4 * (2.0 * PI * t / 40.0).sin();
+            0.04 * (2.0 * PI * t / 4.0).sin() * (1.0 + slope * (2.0 * s / L - 1.0))
+        });
+        let truth: Vec<Box<dyn Backbone>> = track.times().iter().map(|&t| motion(t)).collect();
+        let drawn = drawn_noise_mm(&track, &truth);
+        let solution = solve(&track, &SolveOptions::default());
+        let fit = solution.fit.as_ref().unwrap();
+        let rms = track_backbone_rms(&solution, &truth);
+        let per_frame = per_frame_rms(&track, &truth);
+        // The linear profile term b₁ at two frames where the sine peaks:
+        // the truth's is +0.395 at 9 s and −0.395 at 31 s.
+        let b1 = |t: f64| profile_term(&track, &solution, 1, t);
+        eprintln!(
+            "{name} (seed {seed}): backbone {rms:.4} mm (per-frame AngleOPT {per_frame:.4}), \
+             noise_mm {:.4} (drawn {drawn:.4}), b₁ {:.3} at 9 s, {:.3} at 31 s",
+            fit.noise_mm,
+            b1(9.0),
+            b1(31.0)
+        );
+        assert!(rms < 0.6 * per_frame, "{name}: backbone {rms:.4} mm");
+        assert!(rms <= 0.045, "{name}: backbone {rms:.4} mm");
+        assert!(
+            (fit.noise_mm - drawn).abs() <= 0.2 * drawn,
+            "{name}: noise_mm {} against the draw's {drawn}",
+            fit.noise_mm
+        );
+        assert!(
+            b1(9.0) - b1(31.0) > 0.4,
+            "{name}: b₁ {} → {}",
+            b1(9.0),
+            b1(31.0)
+        );
+    }
 }

@@ -458,6 +458,30 @@ const UNSEEN_NOISE_FACTOR: f64 = 2.0;
 /// noise is asked at the lower [`NOISE_SEEN_RATIO`].)
 const WHITE_RATIO: f64 = 0.5;
 
+/// How far below 1, in units of `1 / √frames`, the von Neumann ratio of
+/// white noise ([`misfit_whiteness`], the smaller of two orders) falls
+/// once in a thousand draws: simulated (Gaussian residuals in two
+/// coordinates, trimmed as [`von_neumann_ratio`] trims), the 0.1 %
+/// quantile is 0.35 on 12 frames, 0.64 on 40, 0.71 on 81, 0.82 on 200,
+/// 0.89 on 600 and 0.945 on 2,000, within 0.07 of `1 − 2.5 / √frames`
+/// everywhere and within 0.01 from 40 frames.
+const WHITE_SPREAD: f64 = 2.5;
+
+/// The least von Neumann ratio at which a held profile's misfit on
+/// `frames` frames counts as white, so that no second run of the
+/// evidence's fixed point starts (`fit_track`): [`WHITE_RATIO`], or, where
+/// white noise spreads less, the ratio it falls below once in a thousand
+/// draws ([`WHITE_SPREAD`]). That gate errs towards the second run, since
+/// a false alarm costs a run and a miss the drift: with the fixed 0.5 a
+/// fast sine whose profile drifts, filmed at 2 frames a second, kept its
+/// profile held at a misfit of ratio 0.52 on 81 frames, where white noise
+/// gives under 0.72 once in a thousand, and read the held profile's
+/// misfit, 0.072 mm, as its noise (0.108 mm from the truth; 0.043 with
+/// the second run, on one of 12 noise draws).
+fn white_misfit_floor(frames: usize) -> f64 {
+    WHITE_RATIO.max(1.0 - WHITE_SPREAD / (frames.max(1) as f64).sqrt())
+}
+
 /// The von Neumann ratio above which a misfit the tip smoother did not
 /// see holds noise, for a track read as noise-free (see `fit_track`): half
 /// [`WHITE_RATIO`], as the two mistakes differ in cost. Taken for noise, a
@@ -865,7 +889,10 @@ pub fn fit_track(
     // nats: 0.062 mm). Where the held profile leaves a white misfit, only
     // noise is left for a drift to explain, and no second run starts (a
     // drive that jumps every frame, whose smoother takes its motion for
-    // noise, had paid for one that could not help).
+    // noise, had paid for one that could not help). White here is what
+    // white noise on that many frames gives but once in a thousand draws
+    // ([`white_misfit_floor`]), not the fixed [`WHITE_RATIO`]: a false
+    // alarm costs a run, a miss the drift.
     //
     // A track the smoother read as noise-free (a motion too fast for its
     // frame rate, which it interpolates) has no noise level to compare
@@ -883,7 +910,9 @@ pub fn fit_track(
     } else {
         noise_estimated && s.sigma_mm > UNSEEN_NOISE_FACTOR * level
     };
-    if unexplained && s.profile_held() && !misfit_like_noise(&family, &us, sub.tips(), &sub_outlier)
+    if unexplained
+        && s.profile_held()
+        && misfit_whiteness(&family, &us, sub.tips(), &sub_outlier) < white_misfit_floor(kept)
     {
         let guess_mm = if smoother_saw_noise {
             tips.sigma_mm
@@ -1360,6 +1389,41 @@ mod tests {
         );
         assert_eq!(von_neumann_ratio(&white, &order[..1]), 0.0);
         assert_eq!(von_neumann_ratio(&[Point::zeros(); 5], &order[..5]), 0.0);
+    }
+
+    /// White residuals fall below the floor about once in a thousand draws
+    /// (the smaller ratio of two orders, as `misfit_whiteness` takes it),
+    /// the held profile's misfit on the sweep's drifting sine does not,
+    /// and on few frames the floor is the fixed ratio.
+    #[test]
+    fn white_noise_seldom_falls_below_the_white_misfit_floor() {
+        let mut seed = 11;
+        for frames in [40, 81, 300] {
+            let floor = white_misfit_floor(frames);
+            let by_time: Vec<usize> = (0..frames).collect();
+            // An order unrelated to time, as the amplitude's is to noise.
+            let shuffled: Vec<usize> = (0..frames).map(|k| (k * 17 + 5) % frames).collect();
+            let draws = 2000;
+            let below = (0..draws)
+                .filter(|_| {
+                    let white: Vec<Point> = (0..frames)
+                        .map(|_| Point::new(noise(&mut seed), noise(&mut seed)))
+                        .collect();
+                    let ratio = von_neumann_ratio(&white, &by_time)
+                        .min(von_neumann_ratio(&white, &shuffled));
+                    ratio < floor
+                })
+                .count();
+            // Expected 2 of 2,000; 10 would be a 0.5 % false alarm.
+            assert!(
+                below <= 10,
+                "{frames} frames: {below} of {draws} below {floor}"
+            );
+        }
+        assert!(white_misfit_floor(81) > 0.7);
+        assert!(white_misfit_floor(81) < 0.75);
+        assert_eq!(white_misfit_floor(12), WHITE_RATIO);
+        assert_eq!(white_misfit_floor(0), WHITE_RATIO);
     }
 
     /// Two estimates of one noise level, each a root mean square of 162
