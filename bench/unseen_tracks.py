@@ -198,7 +198,11 @@ Found (2026-12-25), over twelve noise draws of every kind (seeds 1-12,
 0.028-0.043), the held profile's misfit read as white at a von Neumann
 ratio of 0.52, where white noise on 81 frames gives under 0.72 once in a
 thousand. Fixed (0.043; docs/accuracy-history.md), every other run the
-same.
+same. And `four_glitches_in_a_row` on draws 27 and 35 of 40 (0.070,
+0.083 mm, one of the four flagged): the first pass flagged the run's
+edges and the next interpolated its middle two. Fixed (0.019, 0.010)
+with a gap of up to two frames between flags left out with them;
+`noise_burst_0.3_for_5s` draw 1 0.039 -> 0.025 by the same change.
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.

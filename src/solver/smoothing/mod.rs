@@ -37,8 +37,9 @@
 //! `‖r_k‖ / √(1 − H_kk)` exceeds `T σ̂` with `T = √(−2 ln p)`: the radius a
 //! 2-D Gaussian error exceeds with probability `p = 10⁻⁶` (T ≈ 5.26), so a
 //! 100,000-frame track of pure noise flags about one frame in ten. Outlier
-//! frames (and any frame between two of them, which the spline, its
-//! neighbours left out, is free to follow) get weight 0 and the fit is
+//! frames (and the frames of any gap of one or two between them, which
+//! the spline, their neighbours left out, is free to follow) get weight 0
+//! and the fit is
 //! repeated until the set is stable; a tracking glitch thus stops pulling
 //! on its neighbours, and during the robust passes `σ̂` comes from the
 //! median absolute residual, which the glitches themselves cannot inflate
@@ -187,6 +188,33 @@ fn significant_ratio(sigma_x: f64, sigma_y: f64, frames: usize) -> f64 {
     }
 }
 
+/// The most frames between two flagged ones that a pass leaves out with
+/// them ([`fill_gaps`]).
+const MAX_GAP: usize = 2;
+
+/// Flags the frames of every gap of at most [`MAX_GAP`] frames between two
+/// flagged ones. A run of glitches shows to a pass by its edges: the
+/// spline follows the run's middle part way, and the frames beside the
+/// run and its first and last glitch stand out. Left out, those frames
+/// leave the middle an island the spline is free to bend to, and the next
+/// λ interpolates it, its glitches and the track's noise with it. Of
+/// three 2.5-3.1 mm glitches in a row the middle one had been followed so
+/// (on a quarter of the noise draws none of the three was found); of four
+/// in a row, the middle two on 2 of 40 draws (0.07-0.08 mm from the
+/// truth, one of the four found). The flags are provisional: the judgement
+/// after the passes gives back the frames that are motion.
+fn fill_gaps(flags: &mut [bool]) {
+    let mut last: Option<usize> = None;
+    for k in 0..flags.len() {
+        if flags[k] {
+            if let Some(p) = last.filter(|&p| k - p - 1 <= MAX_GAP) {
+                flags[p + 1..k].iter_mut().for_each(|o| *o = true);
+            }
+            last = Some(k);
+        }
+    }
+}
+
 /// Smooths a track (times `t`, tips `x`, `y`, mm) robustly and estimates
 /// its noise; `given_sigma_mm` replaces the estimate when the user knows
 /// it. `length_mm` sets the noise floor. Needs at least 4 frames; `None`
@@ -273,18 +301,10 @@ pub fn smooth_tips(
         let mut flags: Vec<bool> = (0..n)
             .map(|k| standardised(k).norm() > radius * sigma)
             .collect();
-        // A frame between two flagged ones is left out with them: its
-        // neighbours left out, the spline is free to bend to it, so its
-        // own small residual says nothing. Of three 2.5-3.1 mm glitches in
-        // a row the spline had followed the middle one, flagged the frames
-        // beside the burst instead, and (the middle glitch alone among
-        // frames left out) GCV's next λ interpolated it: on a quarter of
-        // the noise draws none of the three was found.
-        for k in 1..n.saturating_sub(1) {
-            if flags[k - 1] && flags[k + 1] {
-                flags[k] = true;
-            }
-        }
+        // Frames between flagged ones are left out with them
+        // (`fill_gaps`): their neighbours left out, the spline is free to
+        // bend to them, so their own small residuals say nothing.
+        fill_gaps(&mut flags);
         // Never drop so many frames that the rest cannot be smoothed.
         if flags.iter().filter(|o| !**o).count() < 4 || flags == outlier {
             current = Some(f);
@@ -761,26 +781,46 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn three_glitches_in_a_row_are_found_on_any_noise_draw() {
-        // 2.5-3.1 mm glitches at frames 30-32 of noisy rises, 40 noise
-        // draws. On 10 of them none of the three had been found: the first
-        // pass's spline followed the middle glitch and flagged the frames
-        // beside the burst, and the next pass interpolated the middle one
-        // (see the passes' rule for a frame between two flagged ones).
+    fn runs_of_three_and_four_glitches_are_found_on_any_noise_draw() {
+        // 1.8-3.1 mm glitches at frames 30-32, or 30-33, of noisy rises, 40
+        // noise draws each. Of three, on 10 draws none had been found: the
+        // first pass's spline followed the middle glitch and flagged the
+        // frames beside the run, and the next pass interpolated the middle
+        // one. Of four, the first pass flagged the run's edges (frames
+        // 29, 30, 33, 34) and the next, the middle two an island among
+        // frames left out, interpolated them (see `fill_gaps`).
         let mut missed = Vec::new();
-        for seed in 0..40u64 {
-            let (t, mut x, mut y) = noisy_rise(2000 + seed);
-            let glitches = [30, 31, 32];
-            for (i, &k) in glitches.iter().enumerate() {
-                let size = [1.0, 1.1, 0.9][i];
-                x[k] += 2.0 * size;
-                y[k] -= 2.0 * size;
-            }
-            if let Some(flagged) = other_flags(&t, &x, &y, &glitches) {
-                missed.push((seed, flagged));
+        for glitches in [vec![30, 31, 32], vec![30, 31, 32, 33]] {
+            for seed in 0..40u64 {
+                let (t, mut x, mut y) = noisy_rise(2000 + seed);
+                for (i, &k) in glitches.iter().enumerate() {
+                    let size = [1.0, 1.1, 0.9, 1.05][i];
+                    x[k] += 2.0 * size;
+                    y[k] -= 2.0 * size;
+                }
+                if let Some(flagged) = other_flags(&t, &x, &y, &glitches) {
+                    missed.push((glitches.len(), seed, flagged));
+                }
             }
         }
         assert!(missed.is_empty(), "{missed:?}");
+    }
+
+    #[test]
+    fn gaps_of_up_to_two_frames_between_flags_are_filled() {
+        let flags = |set: &[usize]| -> Vec<bool> { (0..12).map(|k| set.contains(&k)).collect() };
+        for (given, filled) in [
+            (vec![2, 4], vec![2, 3, 4]),
+            (vec![2, 5], vec![2, 3, 4, 5]),
+            (vec![2, 6], vec![2, 6]),
+            (vec![0, 3, 5, 9], vec![0, 1, 2, 3, 4, 5, 9]),
+            (vec![11], vec![11]),
+            (vec![], vec![]),
+        ] {
+            let mut f = flags(&given);
+            fill_gaps(&mut f);
+            assert_eq!(f, flags(&filled), "{given:?}");
+        }
     }
 
     #[test]
