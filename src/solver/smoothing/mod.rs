@@ -39,12 +39,11 @@
 //! 100,000-frame track of pure noise flags about one frame in ten. Outlier
 //! frames (and the frames of any gap of one or two between them, which
 //! the spline, their neighbours left out, is free to follow) get weight 0
-//! and the fit is
-//! repeated until the set is stable; a tracking glitch thus stops pulling
-//! on its neighbours, and during the robust passes `σ̂` comes from the
-//! median absolute residual, which the glitches themselves cannot inflate
-//! (and the difference estimate is taken again without the frames
-//! flagged). GCV itself is not robust: where its first λ interpolates a
+//! and the fit is repeated until the set is stable; a tracking glitch thus
+//! stops pulling on its neighbours, and during the robust passes `σ̂`
+//! comes from the median absolute residual, which the glitches themselves
+//! cannot inflate (and the difference estimate is taken again without the
+//! frames flagged). GCV itself is not robust: where its first λ interpolates a
 //! track whose second differences are noise's (a glitch at either end, or
 //! two in a row, are cheaper to interpolate than to smooth past), its
 //! score is taken again with each residual capped at the outlier radius.
@@ -782,7 +781,7 @@ pub(crate) mod tests {
 
     #[test]
     fn runs_of_three_and_four_glitches_are_found_on_any_noise_draw() {
-        // 1.8-3.1 mm glitches at frames 30-32, or 30-33, of noisy rises, 40
+        // 2.5-3.1 mm glitches at frames 30-32, or 30-33, of noisy rises, 40
         // noise draws each. Of three, on 10 draws none had been found: the
         // first pass's spline followed the middle glitch and flagged the
         // frames beside the run, and the next pass interpolated the middle

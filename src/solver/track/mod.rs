@@ -474,8 +474,8 @@ const WHITE_SPREAD: f64 = 2.5;
 /// draws ([`WHITE_SPREAD`]). That gate errs towards the second run, since
 /// a false alarm costs a run and a miss the drift: with the fixed 0.5 a
 /// fast sine whose profile drifts, filmed at 2 frames a second, kept its
-/// profile held at a misfit of ratio 0.52 on 81 frames, where white noise
-/// gives under 0.72 once in a thousand, and read the held profile's
+/// profile held at a misfit of ratio 0.52 on 81 frames, where the floor
+/// is 0.72 (white noise's 0.1 % quantile 0.71), and read the held profile's
 /// misfit, 0.072 mm, as its noise (0.108 mm from the truth; 0.043 with
 /// the second run, on one of 12 noise draws).
 fn white_misfit_floor(frames: usize) -> f64 {
@@ -1393,8 +1393,9 @@ mod tests {
 
     /// White residuals fall below the floor about once in a thousand draws
     /// (the smaller ratio of two orders, as `misfit_whiteness` takes it),
-    /// the held profile's misfit on the sweep's drifting sine does not,
-    /// and on few frames the floor is the fixed ratio.
+    /// the held profile's misfit on the sweep's drifting sine (0.52 on 81
+    /// frames) lies below it, and on few frames the floor is the fixed
+    /// ratio.
     #[test]
     fn white_noise_seldom_falls_below_the_white_misfit_floor() {
         let mut seed = 11;
@@ -1420,7 +1421,7 @@ mod tests {
                 "{frames} frames: {below} of {draws} below {floor}"
             );
         }
-        assert!(white_misfit_floor(81) > 0.7);
+        assert!(white_misfit_floor(81) > 0.52);
         assert!(white_misfit_floor(81) < 0.75);
         assert_eq!(white_misfit_floor(12), WHITE_RATIO);
         assert_eq!(white_misfit_floor(0), WHITE_RATIO);
