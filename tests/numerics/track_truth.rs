@@ -1226,15 +1226,16 @@ fn a_drifting_profile_is_found_where_the_smoother_missed_the_noise() {
     // at the fit's σ, the fixed point finds the drifting profile, 26 nats
     // higher. On seed 6 the ratio was 0.52, over the fixed 0.5 that had
     // counted as white, and the fit kept the held profile at σ 0.072 mm,
-    // read as the noise: 0.108 mm from the truth. White noise on its 81
-    // frames gives under 0.72 once in a thousand draws
-    // (`white_misfit_floor`); there the second run finds the drift too.
+    // read as the noise: 0.108 mm from the truth. On its 81 frames a
+    // misfit now counts as white from 0.72 (`white_misfit_floor`, white
+    // noise's 0.1 % quantile 0.71); there the second run finds the drift
+    // too.
+    let motion = actuated(|s, t| {
+        let slope = 0.4 * (2.0 * PI * t / 40.0).sin();
+        0.04 * (2.0 * PI * t / 4.0).sin() * (1.0 + slope * (2.0 * s / L - 1.0))
+    });
     for (name, seed) in [("fast_sine_drifting", 3), ("fast_sine_drifting_seed6", 6)] {
         let track = stored_noisy_track(name);
-        let motion = actuated(|s, t| {
-            let slope = 0.4 * (2.0 * PI * t / 40.0).sin();
-            0.04 * (2.0 * PI * t / 4.0).sin() * (1.0 + slope * (2.0 * s / L - 1.0))
-        });
         let truth: Vec<Box<dyn Backbone>> = track.times().iter().map(|&t| motion(t)).collect();
         let drawn = drawn_noise_mm(&track, &truth);
         let solution = solve(&track, &SolveOptions::default());
