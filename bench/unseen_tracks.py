@@ -204,6 +204,18 @@ edges and the next interpolated its middle two. Fixed (0.019, 0.010)
 with a gap of up to two frames between flags left out with them;
 `noise_burst_0.3_for_5s` draw 1 0.039 -> 0.025 by the same change.
 
+Found (2026-12-25, second session): an actuator curling past half a turn.
+With the tip-deflection bound at its default, half a turn, such frames
+are met exactly by another shape and come back `ok` (a 4.5 rad curl 1.7
+mm from the truth); raised to a full turn (`--max-tip-deflection`, the
+`curl_*_full_turn` kinds), clockwise curls were followed (0.021 mm at 4.5
+rad) but counter-clockwise ones not at all (10.5 mm at 4.5 rad, 8.3 at
+6): `atan2` read the chord of a tip below the clamp's line on the -x side
+a full turn off, and the fit started on the other side; at the default
+bound the same tracks gave angles of hundreds of radians, status `ok`.
+Fixed (0.020 and 0.025 mm; `kinematics::heading_rad`), every other run
+the same.
+
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
 """
@@ -239,12 +251,13 @@ def joints(kappa, t):
     return np.stack([x[at], y[at]], axis=1)
 
 
-def case(name, times, kappa, sigma=0.05, glitches=None, seed=1, rho=0.0, pixel_mm=None):
+def case(name, times, kappa, sigma=0.05, glitches=None, seed=1, rho=0.0, pixel_mm=None, args=()):
     """`sigma`: the tip noise (mm), a pair (x, y), or a function of the
     times giving it frame by frame; `rho`: the noise's correlation from one
     frame to the next (AR(1)); `pixel_mm`: the tips then rounded to whole
     pixels of that size about an origin off the clamp, as a tracker that
-    reports pixels writes them."""
+    reports pixels writes them; `args`: options of `eapshape solve` the
+    case is run with, before any other."""
     rng = np.random.default_rng(seed)
     times = np.asarray(times, dtype=float)
     truth = np.array([joints(kappa, t) for t in times])
@@ -261,7 +274,8 @@ def case(name, times, kappa, sigma=0.05, glitches=None, seed=1, rho=0.0, pixel_m
     if pixel_mm:
         origin = np.array([-3.137, 0.071])
         tips = np.round((tips - origin) / pixel_mm) * pixel_mm + origin
-    return dict(name=name, times=times, truth=truth, tips=tips, glitches=sorted(glitches or {}))
+    return dict(name=name, times=times, truth=truth, tips=tips, glitches=sorted(glitches or {}),
+                args=list(args))
 
 
 def run(c, *extra):
@@ -270,7 +284,8 @@ def run(c, *extra):
     path.write_text(json.dumps({"t": c["times"].tolist(), "x": c["tips"][:, 0].tolist(),
                                 "y": c["tips"][:, 1].tolist()}))
     start = time.perf_counter()
-    p = subprocess.run([str(BIN), "solve", str(path), *extra], capture_output=True, text=True)
+    p = subprocess.run([str(BIN), "solve", str(path), *c.get("args", []), *extra],
+                       capture_output=True, text=True)
     wall = time.perf_counter() - start
     if p.returncode != 0:
         return dict(error=p.stderr.strip()[:200])
@@ -396,6 +411,12 @@ def cases():
                glitches={21: np.array([1.5, -1.5])})
     yield case("clean_quadratic_large", grid(2, 30),
                lambda s, t: -0.13 * rise(t, 6) * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2), sigma=0.0)
+    full_turn = ["--max-tip-deflection", str(2 * math.pi)]
+    yield case("curl_cw_4.5rad_full_turn", grid(2, 30),
+               lambda s, t: -4.5 / (0.85 * L) * rise(t, 6) * (1 - 0.3 * s / L), args=full_turn)
+    yield case("curl_ccw_4.5rad_full_turn", grid(2, 30),
+               lambda s, t: 4.5 / (0.85 * L) * rise(t, 6) * (1 - 0.3 * s / L), args=full_turn)
+    yield case("curl_ccw_6rad_full_turn", grid(2, 30), lambda s, t: 6.0 / L * rise(t, 6) + 0 * s, args=full_turn)
 
 
 def main():

@@ -10,7 +10,7 @@
 //! [`Chain::tip_and_jacobian_into`]) so that solvers can call them millions
 //! of times.
 
-use std::f64::consts::FRAC_PI_2;
+use std::f64::consts::{FRAC_PI_2, TAU};
 
 use nalgebra::{DMatrix, Vector2};
 
@@ -38,6 +38,26 @@ pub type Point = Vector2<f64>;
 
 /// The neutral (straight) angle of every link: along +y.
 pub const NEUTRAL_ANGLE: f64 = FRAC_PI_2;
+
+/// The absolute angle of the direction `v`, measured as θ is (from +x),
+/// in `[−π/2, 3π/2)`: the neutral direction +y in the middle and the cut
+/// straight down.
+///
+/// Why not `atan2(y, x)` alone: its cut runs along −x, half a turn from
+/// neutral on one side only, so the chord or link of a shape bent
+/// counter-clockwise past that line (a tip below the clamp's line on the
+/// −x side) read a full turn off, sending a fit's start or a straight
+/// chain to the other side, while a clockwise one never did. Cut straight
+/// down, both directions read true until a chord has turned half a turn
+/// (its arc's tip a whole one). Elsewhere it is `atan2` to the bit.
+pub fn heading_rad(v: Point) -> f64 {
+    let angle = v.y.atan2(v.x);
+    if angle < -FRAC_PI_2 {
+        angle + TAU
+    } else {
+        angle
+    }
+}
 
 /// The direction of each link in turn along a chain: `(sin θ, cos θ)`
 /// of one angle after another.
@@ -426,6 +446,30 @@ mod tests {
         assert!((chain.tip(&theta) - by_libm).norm() < 1e-12);
         // Every walk turns the same way: the last joint is the tip exactly.
         assert_eq!(*chain.joints(&theta).last().unwrap(), chain.tip(&theta));
+    }
+
+    /// Headings either side of neutral mirror each other, through ±x (a
+    /// quarter turn) and on to just short of straight down (half a turn),
+    /// on both sides.
+    #[test]
+    fn headings_mirror_each_other_either_side_of_neutral() {
+        use std::f64::consts::PI;
+        for k in 0..=40 {
+            let turn = k as f64 * 0.0249 * PI;
+            let cw = Point::new(turn.sin(), turn.cos());
+            let ccw = Point::new(-cw.x, cw.y);
+            assert!(
+                (heading_rad(cw) - (NEUTRAL_ANGLE - turn)).abs() < 1e-12,
+                "{turn}"
+            );
+            assert!(
+                (heading_rad(ccw) - (NEUTRAL_ANGLE + turn)).abs() < 1e-12,
+                "{turn}"
+            );
+        }
+        // Where atan2 reads true, it is atan2.
+        let v = Point::new(-0.3, 0.7);
+        assert_eq!(heading_rad(v), v.y.atan2(v.x));
     }
 
     #[test]

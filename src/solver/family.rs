@@ -4,11 +4,9 @@
 //! constant-curvature arc (`b = 0`), so both AngleOPT's fast path and the
 //! constant-curvature baseline are root finds in its two parameters.
 
-use std::f64::consts::FRAC_PI_2;
-
 use nalgebra::{Matrix2, Vector2};
 
-use crate::kinematics::{Chain, Heading, Point, NEUTRAL_ANGLE};
+use crate::kinematics::{heading_rad, Chain, Heading, Point, NEUTRAL_ANGLE};
 use crate::solver::halved_until_closer;
 
 /// The linear-curvature family `κ(s) = a + b s / L`, written as
@@ -97,7 +95,7 @@ impl CurvatureFamily {
     /// The constant-curvature member whose chord points at the target: a
     /// good, non-singular start.
     pub(crate) fn arc_start(chain: &Chain, target: Point) -> Vector2<f64> {
-        let turn = 2.0 * (target.y.atan2(target.x) - FRAC_PI_2);
+        let turn = 2.0 * (heading_rad(target) - NEUTRAL_ANGLE);
         Vector2::new(turn / chain.length_mm(), 0.0)
     }
 }

@@ -262,3 +262,28 @@ pub fn step_response(voltage: f64, times: &[f64], length: f64) -> TipTrack {
     }
     TipTrack::new(times.to_vec(), x, y).unwrap()
 }
+
+/// The physical constraints checked apart from the solver's own
+/// `FrameConstraints`: every deflection of one sign, its size growing (weakly)
+/// from base to tip.
+pub fn assert_physical(theta: &[f64], what: &str) {
+    let d: Vec<f64> = theta.iter().map(|t| t - FRAC_PI_2).collect();
+    let sign = d
+        .iter()
+        .copied()
+        .find(|x| x.abs() > 1e-9)
+        .map_or(1.0, f64::signum);
+    for i in 0..d.len() {
+        assert!(
+            sign * d[i] >= -1e-9,
+            "{what}: d[{i}] = {} has the wrong sign",
+            d[i]
+        );
+        if i > 0 {
+            assert!(
+                d[i - 1].abs() <= d[i].abs() + 1e-9,
+                "{what}: |d| decreases at {i}: {d:?}"
+            );
+        }
+    }
+}

@@ -4,9 +4,9 @@
 
 use crate::common;
 
-use std::f64::consts::FRAC_PI_2;
+use std::f64::consts::{FRAC_PI_2, TAU};
 
-use common::Noise;
+use common::{assert_physical, Noise};
 use eapshape::kinematics::NEUTRAL_ANGLE;
 use eapshape::solver::constraints::FrameConstraints;
 use eapshape::solver::{AngleOpt, AngleOptOptions, LinearConstraints};
@@ -27,29 +27,6 @@ fn random_monotone_shape(rng: &mut Noise, n: usize) -> Vec<f64> {
         theta.push(acc);
     }
     theta
-}
-
-/// The independent checks of the physical constraints.
-fn assert_physical(theta: &[f64], what: &str) {
-    let d: Vec<f64> = theta.iter().map(|t| t - FRAC_PI_2).collect();
-    let sign = d
-        .iter()
-        .copied()
-        .find(|x| x.abs() > 1e-9)
-        .map_or(1.0, f64::signum);
-    for i in 0..d.len() {
-        assert!(
-            sign * d[i] >= -1e-9,
-            "{what}: d[{i}] = {} has the wrong sign",
-            d[i]
-        );
-        if i > 0 {
-            assert!(
-                d[i - 1].abs() <= d[i].abs() + 1e-9,
-                "{what}: |d| decreases at {i}: {d:?}"
-            );
-        }
-    }
 }
 
 fn solve_single(
@@ -655,4 +632,64 @@ fn at_30_fps_the_quick_sqp_is_as_accurate_as_the_trust_region_sqp() {
         quick <= 1.02 * reference,
         "quick SQP {quick} mm against trust-region SQP {reference} mm"
     );
+}
+
+/// An actuator curled past half a turn (its tip pointing back past the
+/// clamp's line) is still one bend, shaped as such once the tip-deflection
+/// bound allows it (`max_tip_deflection_rad`, π by default; here a full
+/// turn). Two truths, both in closed form: the 16-link discrete arc (each
+/// link along the arc's tangent at its midpoint), whose tip AngleOPT must
+/// meet with exactly that chain, as the smoothest shape through it; and
+/// the analytic arc, whose tip it must meet with a chain as close to the
+/// arc as the discrete arc is (the 16 chords' own floor, 0.033 mm at 6
+/// rad). Turns of 2-6 rad either way, on both paths, every constraint
+/// held. Counter-clockwise past 3.2 rad (the arc's chord past −x) every
+/// turn had failed: `atan2` read the chord a full turn off
+/// (`kinematics::heading_rad`).
+#[test]
+fn arcs_curled_past_half_a_turn_are_shaped_as_arcs() {
+    let chain = Chain::uniform(16, L).unwrap();
+    let l = L / 16.0;
+    for turn_rad in [2.0, 3.5, 4.5, 6.0] {
+        for sign in [-1.0, 1.0] {
+            let kappa = sign * turn_rad / L;
+            let arc = common::Arc { kappa };
+            let discrete: Vec<f64> = (0..16)
+                .map(|i| FRAC_PI_2 + kappa * l * (i as f64 + 0.5))
+                .collect();
+            let floor = common::backbone_rms(&chain, &discrete, &arc, 41);
+            for fast_path in [true, false] {
+                let mut options = AngleOptOptions {
+                    fast_path,
+                    ..AngleOptOptions::default()
+                };
+                options.constraints.max_tip_deflection_rad = TAU;
+                let what = format!("{turn_rad} rad, sign {sign}, fast path {fast_path}");
+                let (sol, set) = solve_single(&chain, &options, chain.tip(&discrete));
+                assert_eq!(sol.status, FrameStatus::Ok, "{what}, discrete arc");
+                let apart = sol
+                    .angles
+                    .iter()
+                    .zip(&discrete)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max);
+                assert!(
+                    apart <= 1e-9,
+                    "{what}: {apart:.2e} rad from the discrete arc"
+                );
+                assert!(set.violation(&sol.angles) <= 1e-9, "{what}");
+                let (sol, set) = solve_single(&chain, &options, common::Backbone::at(&arc, L));
+                assert_eq!(sol.status, FrameStatus::Ok, "{what}, arc");
+                assert!(sol.residual_mm <= 1e-9, "{what}: {}", sol.residual_mm);
+                assert!(set.violation(&sol.angles) <= 1e-9, "{what}");
+                assert_physical(&sol.angles, &what);
+                let rms = common::backbone_rms(&chain, &sol.angles, &arc, 41);
+                eprintln!("{what}: backbone {rms:.4} mm, the discrete arc's {floor:.4}");
+                assert!(
+                    rms <= floor + 1e-3,
+                    "{what}: backbone {rms:.4} mm, the discrete arc's {floor:.4}"
+                );
+            }
+        }
+    }
 }

@@ -419,9 +419,18 @@ fn drawn_noise_mm(track: &TipTrack, truth: &[Box<dyn Backbone>]) -> f64 {
 /// Per-frame AngleOPT's backbone RMS on `track`: the level the track
 /// method must beat on a noisy track, and equal on a clean one.
 fn per_frame_rms(track: &TipTrack, truth: &[Box<dyn Backbone>]) -> f64 {
+    per_frame_rms_under(track, truth, &SolveOptions::default())
+}
+
+/// [`per_frame_rms`] under `options`' constraints.
+fn per_frame_rms_under(
+    track: &TipTrack,
+    truth: &[Box<dyn Backbone>],
+    options: &SolveOptions,
+) -> f64 {
     let options = SolveOptions {
         method: Method::AngleOpt,
-        ..SolveOptions::default()
+        ..options.clone()
     };
     track_backbone_rms(&solve(track, &options), truth)
 }
@@ -860,11 +869,23 @@ fn noisy_tips(truth: &[Box<dyn Backbone>], sigma: f64) -> Vec<Point> {
 /// 1e-6 mm and the backbone as close as per-frame AngleOPT's (or 0.01
 /// mm).
 fn recovered_with_its_noise(name: &str, times: &[f64], truth: &[Box<dyn Backbone>], sigma: f64) {
+    recovered_with_its_noise_under(name, times, truth, sigma, &SolveOptions::default());
+}
+
+/// [`recovered_with_its_noise`] under `options` (per-frame AngleOPT's
+/// comparison too).
+fn recovered_with_its_noise_under(
+    name: &str,
+    times: &[f64],
+    truth: &[Box<dyn Backbone>],
+    sigma: f64,
+    options: &SolveOptions,
+) {
     let track = track_of_tips(times.to_vec(), &noisy_tips(truth, sigma));
-    let solution = solve(&track, &SolveOptions::default());
+    let solution = solve(&track, options);
     assert_eq!(solution.method, Method::Track, "{name}");
     if sigma > 0.0 {
-        let mut given = SolveOptions::default();
+        let mut given = options.clone();
         given.track.noise_mm = Some(sigma);
         let solution = solve(&track, &given);
         let rms = track_backbone_rms(&solution, truth);
@@ -894,7 +915,8 @@ fn recovered_with_its_noise(name: &str, times: &[f64], truth: &[Box<dyn Backbone
             worst_residual <= 1e-6,
             "{name}: tips met to {worst_residual}"
         );
-        let per_frame = per_frame_clean_rms(times, truth);
+        let tips: Vec<Point> = truth.iter().map(|b| b.at(L)).collect();
+        let per_frame = per_frame_rms_under(&track_of_tips(times.to_vec(), &tips), truth, options);
         assert!(
             rms <= per_frame.max(0.01) + 1e-4,
             "{name}: backbone {rms:.4} mm, per-frame AngleOPT {per_frame:.4}"
@@ -1265,5 +1287,67 @@ fn a_drifting_profile_is_found_where_the_smoother_missed_the_noise() {
             b1(9.0),
             b1(31.0)
         );
+    }
+}
+
+/// An actuator curling past half a turn as the voltage rises: clockwise to
+/// 4.5 rad at the tip (tapered actuation) and counter-clockwise to 4 rad
+/// (uniform). With the tip-deflection bound at a full turn, the track
+/// method is held as the truth tests hold it (`recovered_with_its_noise`),
+/// clean and noisy. (Curled further, the 16 links' chords alone are 0.033
+/// mm from a 6 rad arc, over the noisy target:
+/// `angleopt::arcs_curled_past_half_a_turn_are_shaped_as_arcs`.) At the
+/// default bound of half a turn every output frame holds it and the two
+/// directions' shapes mirror each other. Counter-clockwise, `atan2` had read
+/// the chord past −x a full turn off and sent the fit's start to the other
+/// side: 4.9-10.4 mm from the truth, and with the default bound angles of
+/// hundreds of radians, status `ok`, that broke the monotone deflection.
+#[test]
+fn an_actuator_curling_past_half_a_turn_is_followed() {
+    let times = grid(2.0, 30.0);
+    let mut full_turn = SolveOptions::default();
+    full_turn.angleopt.constraints.max_tip_deflection_rad = 2.0 * PI;
+    let tapered: fn(f64, f64) -> f64 =
+        |s, t| -4.5 / (0.85 * L) * rise(t, 6.0) * (1.0 - 0.3 * s / L);
+    let uniform: fn(f64, f64) -> f64 = |_, t| 4.0 / L * rise(t, 6.0);
+    for (name, kappa0) in [
+        ("curling clockwise to 4.5 rad, tapered", tapered),
+        ("curling counter-clockwise to 4 rad", uniform),
+    ] {
+        let motion = actuated(kappa0);
+        let truth: Vec<Box<dyn Backbone>> = times.iter().map(|&t| motion(t)).collect();
+        for sigma in [SIGMA, 0.0] {
+            let name = format!("{name}, σ = {sigma}");
+            recovered_with_its_noise_under(&name, &times, &truth, sigma, &full_turn);
+        }
+        // At the default bound: each frame and its mirror image.
+        let tips = noisy_tips(&truth, SIGMA);
+        let mirrored: Vec<Point> = tips.iter().map(|p| Point::new(-p.x, p.y)).collect();
+        let solution = solve(
+            &track_of_tips(times.clone(), &tips),
+            &SolveOptions::default(),
+        );
+        let mirror = solve(
+            &track_of_tips(times.clone(), &mirrored),
+            &SolveOptions::default(),
+        );
+        for (k, (f, g)) in solution.frames.iter().zip(&mirror.frames).enumerate() {
+            for (angles, what) in [(&f.angles, "frame"), (&g.angles, "mirrored frame")] {
+                let what = format!("{name}, {what} {k}");
+                common::assert_physical(angles, &what);
+                let tip = angles.last().unwrap() - FRAC_PI_2;
+                assert!(tip.abs() <= PI + 1e-9, "{what}: tip deflection {tip}");
+            }
+            let apart = f
+                .angles
+                .iter()
+                .zip(&g.angles)
+                .map(|(a, b)| (a + b - PI).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                apart <= 1e-6,
+                "{name}, frame {k}: {apart:.2e} rad from its mirror image"
+            );
+        }
     }
 }

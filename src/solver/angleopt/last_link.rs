@@ -31,7 +31,7 @@
 use nalgebra::DMatrix;
 
 use super::{along_link, AngleOpt, FAST_PATH_SLACK};
-use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
+use crate::kinematics::{heading_rad, Chain, Point, NEUTRAL_ANGLE};
 use crate::solver::cholesky::Cholesky;
 use crate::solver::constraints::FrameConstraints;
 use crate::solver::REACHED_MM;
@@ -70,7 +70,7 @@ impl AngleOpt {
             return None;
         }
         let mut theta = vec![NEUTRAL_ANGLE; n];
-        theta[n - 1] = arm.y.atan2(arm.x);
+        theta[n - 1] = heading_rad(arm);
         if set.violation(&theta) > FAST_PATH_SLACK {
             return None;
         }

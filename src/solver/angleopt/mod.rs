@@ -133,7 +133,7 @@ use super::constraints::{self, BendDirection, ConstraintOptions, FrameConstraint
 use super::family::CurvatureFamily;
 use super::{axpy, FrameSolution, FrameStatus, REACHED_MM};
 use crate::error::InputError;
-use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
+use crate::kinematics::{heading_rad, Chain, Point, NEUTRAL_ANGLE};
 
 /// Largest violation the fast path accepts before handing over (rad).
 const FAST_PATH_SLACK: f64 = 1e-12;
@@ -578,7 +578,7 @@ impl AngleOpt {
         if gap < 0.0 || (tolerance > 0.0 && gap <= tolerance + REACHED_MM) {
             return None;
         }
-        let theta = vec![target.y.atan2(target.x); self.chain.links()];
+        let theta = vec![heading_rad(target); self.chain.links()];
         if set.violation(&theta) > FAST_PATH_SLACK {
             return None;
         }

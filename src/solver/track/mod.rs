@@ -109,7 +109,7 @@ use super::{
     FrameStatus, Method, SolveOptions, TrackSolution, REACHED_MM,
 };
 use crate::error::InputError;
-use crate::kinematics::{Chain, Point, NEUTRAL_ANGLE};
+use crate::kinematics::{heading_rad, Chain, Point, NEUTRAL_ANGLE};
 use crate::track::TipTrack;
 
 mod evidence;
@@ -809,7 +809,7 @@ pub fn fit_track(
     let arcs_through = |points: &mut dyn Iterator<Item = &Point>| -> Vec<f64> {
         let mut u = Vec::with_capacity(n * m);
         for p in points {
-            u.push(2.0 * (p.y.atan2(p.x) - NEUTRAL_ANGLE));
+            u.push(2.0 * (heading_rad(*p) - NEUTRAL_ANGLE));
             u.extend(std::iter::repeat_n(0.0, m - 1));
         }
         u
@@ -1300,7 +1300,7 @@ fn condition_on_tip(family: &ProfileFamily, q: &mut [f64], cov: &DMatrix<f64>, t
     // Last, from the straight profile: where the amplitude vanishes the
     // profile is only the prior's, and can leave the tip insensitive.
     let mut uniform = vec![0.0; m];
-    uniform[0] = 2.0 * (target.y.atan2(target.x) - NEUTRAL_ANGLE);
+    uniform[0] = 2.0 * (heading_rad(target) - NEUTRAL_ANGLE);
     let identity = DMatrix::identity(m, m);
     let tries = [
         (q.to_vec(), cov),
