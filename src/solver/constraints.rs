@@ -20,7 +20,10 @@
 //!   is the largest angular speed allowed at the clamp and `β` how much
 //!   faster the free end may turn: links nearer the free end move more, as
 //!   the paper asks. The first frame of a track has no previous frame and so
-//!   no adaptive bounds;
+//!   no adaptive bounds; nor has a frame where they leave no shape bent the
+//!   frame's way (a bend that changed sides faster than they let a link
+//!   turn): no answer could hold them, and one that broke the physical
+//!   constraints instead would be no actuator's shape;
 //! - **user rows** `A θ ≤ b`.
 //!
 //! The bend sign `σ` is fixed by [`BendDirection`]: `auto` takes, frame by
@@ -322,20 +325,54 @@ impl FrameConstraints {
             lower[i] = lower[i].max(NEUTRAL_ANGLE - dmax);
             upper[i] = upper[i].min(NEUTRAL_ANGLE + dmax);
         }
-        if let (Some(adaptive), Some((prev, dt))) = (options.adaptive, previous) {
-            let reach = Self::adaptive_reach(chain, &adaptive, dt);
-            for i in 0..n {
-                lower[i] = lower[i].max(prev[i] - reach[i]);
-                upper[i] = upper[i].min(prev[i] + reach[i]);
-            }
-        }
-        Self {
+        let mut set = Self {
             lower,
             upper,
             sign,
             monotone,
             rows: user_rows.cloned(),
+        };
+        if let (Some(adaptive), Some((prev, dt))) = (options.adaptive, previous) {
+            let reach = Self::adaptive_reach(chain, &adaptive, dt);
+            let (lower, upper) = (set.lower.clone(), set.upper.clone());
+            for i in 0..n {
+                set.lower[i] = set.lower[i].max(prev[i] - reach[i]);
+                set.upper[i] = set.upper[i].min(prev[i] + reach[i]);
+            }
+            // Where they leave no bend the frame's way, they give way (see
+            // the module's comment); user rows aside, which the static set
+            // was checked against once.
+            if !set.box_admits_a_bend() {
+                set.lower = lower;
+                set.upper = upper;
+            }
         }
+        set
+    }
+
+    /// Whether some shape satisfies the boxes with the monotone rows (the
+    /// user rows aside): [`Self::is_feasible`]'s greedy pass.
+    fn box_admits_a_bend(&self) -> bool {
+        if (0..self.lower.len()).any(|i| self.lower[i] > self.upper[i]) {
+            return false;
+        }
+        if !self.monotone {
+            return true;
+        }
+        // σ (θ_i − θ_{i−1}) ≥ 0: move as little as possible from θ_{i−1}.
+        let mut prev = NEUTRAL_ANGLE;
+        for i in 0..self.lower.len() {
+            let theta = if self.sign > 0.0 {
+                prev.max(self.lower[i])
+            } else {
+                prev.min(self.upper[i])
+            };
+            if theta < self.lower[i] || theta > self.upper[i] {
+                return false;
+            }
+            prev = theta;
+        }
+        true
     }
 
     /// The adaptive half-widths `Δ_i` for a time step, exposed so tests and
@@ -442,30 +479,14 @@ impl FrameConstraints {
     /// are decided exactly by a greedy pass (each angle as close to its
     /// predecessor as its box allows); user rows need a feasibility LP.
     pub fn is_feasible(&self) -> bool {
-        if (0..self.lower.len()).any(|i| self.lower[i] > self.upper[i]) {
-            return false;
-        }
         if self.rows.is_some() {
+            if (0..self.lower.len()).any(|i| self.lower[i] > self.upper[i]) {
+                return false;
+            }
             let (rows, rhs) = self.as_rows();
             return super::qp::feasible(self.lower.len(), &rows, &rhs);
         }
-        if !self.monotone {
-            return true;
-        }
-        // σ (θ_i − θ_{i−1}) ≥ 0: move as little as possible from θ_{i−1}.
-        let mut prev = NEUTRAL_ANGLE;
-        for i in 0..self.lower.len() {
-            let theta = if self.sign > 0.0 {
-                prev.max(self.lower[i])
-            } else {
-                prev.min(self.upper[i])
-            };
-            if theta < self.lower[i] || theta > self.upper[i] {
-                return false;
-            }
-            prev = theta;
-        }
-        true
+        self.box_admits_a_bend()
     }
 
     /// Every constraint as dense rows `C θ ≤ d` (boxes included, infinite
@@ -640,6 +661,34 @@ mod tests {
         assert!(set(1.0, 2.0, 1.0).is_feasible());
         // An empty box is infeasible whatever the rows.
         assert!(!set(2.0, 1.0, 1.0).is_feasible());
+    }
+
+    #[test]
+    fn adaptive_bounds_give_way_only_where_they_leave_no_bend() {
+        let chain = Chain::uniform(4, 20.0).unwrap();
+        let options = ConstraintOptions::default();
+        let fixed = FrameConstraints::for_frame(&chain, &options, -1.0, None, None);
+        // Bent clockwise 0.1 rad a link: a clockwise frame 0.5 s later is
+        // bounded about it.
+        let bent = [1.47, 1.37, 1.27, 1.17];
+        let near = FrameConstraints::for_frame(&chain, &options, -1.0, Some((&bent, 0.5)), None);
+        assert!(near.is_feasible());
+        assert!(near.lower[0] > fixed.lower[0] && near.lower[3] > fixed.lower[3]);
+        // Bent counter-clockwise 0.7 rad a link, the second link further
+        // past neutral than it may turn in 0.5 s (1 rad; 0.75-1.5 rad from
+        // clamp to tip): no clockwise shape is within reach, so the frame
+        // has the fixed constraints alone.
+        let other_side = [2.27, 2.97, 3.67, 4.37];
+        let far =
+            FrameConstraints::for_frame(&chain, &options, -1.0, Some((&other_side, 0.5)), None);
+        assert_eq!(
+            (far.lower, far.upper),
+            (fixed.lower.clone(), fixed.upper.clone())
+        );
+        // Bent counter-clockwise just within reach: the bounds hold.
+        let within = [1.9, 2.1, 2.3, 2.5];
+        let held = FrameConstraints::for_frame(&chain, &options, -1.0, Some((&within, 0.5)), None);
+        assert!(held.is_feasible() && held.lower[3] > fixed.lower[3]);
     }
 
     #[test]

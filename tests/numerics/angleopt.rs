@@ -649,14 +649,11 @@ fn at_30_fps_the_quick_sqp_is_as_accurate_as_the_trust_region_sqp() {
 #[test]
 fn arcs_curled_past_half_a_turn_are_shaped_as_arcs() {
     let chain = Chain::uniform(16, L).unwrap();
-    let l = L / 16.0;
     for turn_rad in [2.0, 3.5, 4.5, 6.0] {
         for sign in [-1.0, 1.0] {
             let kappa = sign * turn_rad / L;
             let arc = common::Arc { kappa };
-            let discrete: Vec<f64> = (0..16)
-                .map(|i| FRAC_PI_2 + kappa * l * (i as f64 + 0.5))
-                .collect();
+            let discrete = discrete_arc(&chain, kappa);
             let floor = common::backbone_rms(&chain, &discrete, &arc, 41);
             for fast_path in [true, false] {
                 let mut options = AngleOptOptions {
@@ -667,12 +664,7 @@ fn arcs_curled_past_half_a_turn_are_shaped_as_arcs() {
                 let what = format!("{turn_rad} rad, sign {sign}, fast path {fast_path}");
                 let (sol, set) = solve_single(&chain, &options, chain.tip(&discrete));
                 assert_eq!(sol.status, FrameStatus::Ok, "{what}, discrete arc");
-                let apart = sol
-                    .angles
-                    .iter()
-                    .zip(&discrete)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0, f64::max);
+                let apart = max_apart(&sol.angles, &discrete);
                 assert!(
                     apart <= 1e-9,
                     "{what}: {apart:.2e} rad from the discrete arc"
@@ -692,4 +684,66 @@ fn arcs_curled_past_half_a_turn_are_shaped_as_arcs() {
             }
         }
     }
+}
+
+/// A bend that changes sides between two frames faster than the adaptive
+/// bounds let a link turn (arcs of ±2 rad alternating every 0.5 s; the
+/// tip link may turn 1.5 rad in that time): no shape bent the frame's way
+/// is within their reach, so they give way and the frame is solved under
+/// the rest, met with exactly the discrete arc. They had left such a
+/// frame's set empty, and its SQP's answer was `unreachable` and broke
+/// the monotone deflection (by 0.38 rad on a square wave of both signs in
+/// `bench/unseen_tracks.py`'s machinery; one frame of 3,001 on a noisy 30
+/// fps track near neutral).
+#[test]
+fn a_bend_that_changes_sides_faster_than_the_adaptive_bounds_is_still_one_bend() {
+    let chain = Chain::uniform(16, L).unwrap();
+    for fast_path in [true, false] {
+        let options = AngleOptOptions {
+            fast_path,
+            ..AngleOptOptions::default()
+        };
+        let mut solver = AngleOpt::new(&chain, &options).unwrap();
+        for k in 0..12 {
+            let t_s = 0.5 * k as f64;
+            let kappa = if k % 2 == 0 { 0.1 } else { -0.1 };
+            let discrete = discrete_arc(&chain, kappa);
+            let target = chain.tip(&discrete);
+            let what = format!("frame {k}, fast path {fast_path}");
+            let set = solver.constraints_for(t_s, target);
+            assert!(set.is_feasible(), "{what}");
+            let sol = solver.solve_frame(t_s, target);
+            assert_eq!(sol.status, FrameStatus::Ok, "{what}");
+            assert_physical(&sol.angles, &what);
+            assert!(set.violation(&sol.angles) <= 1e-9, "{what}");
+            let apart = max_apart(&sol.angles, &discrete);
+            assert!(
+                apart <= 1e-9,
+                "{what}: {apart:.2e} rad from the discrete arc"
+            );
+        }
+    }
+}
+
+/// The discrete arc of curvature `kappa` (1/mm): each link along the
+/// arc's tangent at its midpoint, the chain whose tip AngleOPT must meet
+/// with that very chain (its linear-curvature family holds it).
+fn discrete_arc(chain: &Chain, kappa: f64) -> Vec<f64> {
+    let mut s = 0.0;
+    chain
+        .lengths_mm()
+        .iter()
+        .map(|l| {
+            s += l;
+            FRAC_PI_2 + kappa * (s - 0.5 * l)
+        })
+        .collect()
+}
+
+/// The largest difference between two shapes' angles, rad.
+fn max_apart(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
 }
