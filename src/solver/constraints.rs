@@ -325,54 +325,26 @@ impl FrameConstraints {
             lower[i] = lower[i].max(NEUTRAL_ANGLE - dmax);
             upper[i] = upper[i].min(NEUTRAL_ANGLE + dmax);
         }
-        let mut set = Self {
+        if let (Some(adaptive), Some((prev, dt))) = (options.adaptive, previous) {
+            let reach = Self::adaptive_reach(chain, &adaptive, dt);
+            for i in 0..n {
+                lower[i] = lower[i].max(prev[i] - reach[i]);
+                upper[i] = upper[i].min(prev[i] + reach[i]);
+            }
+            // Where they leave no bend the frame's way, they give way (see
+            // the module's comment); user rows aside, which the static set
+            // was checked against once.
+            if !admits_a_bend(&lower, &upper, sign, monotone) {
+                return Self::for_frame(chain, options, sign, None, user_rows);
+            }
+        }
+        Self {
             lower,
             upper,
             sign,
             monotone,
             rows: user_rows.cloned(),
-        };
-        if let (Some(adaptive), Some((prev, dt))) = (options.adaptive, previous) {
-            let reach = Self::adaptive_reach(chain, &adaptive, dt);
-            let (lower, upper) = (set.lower.clone(), set.upper.clone());
-            for i in 0..n {
-                set.lower[i] = set.lower[i].max(prev[i] - reach[i]);
-                set.upper[i] = set.upper[i].min(prev[i] + reach[i]);
-            }
-            // Where they leave no bend the frame's way, they give way (see
-            // the module's comment); user rows aside, which the static set
-            // was checked against once.
-            if !set.box_admits_a_bend() {
-                set.lower = lower;
-                set.upper = upper;
-            }
         }
-        set
-    }
-
-    /// Whether some shape satisfies the boxes with the monotone rows (the
-    /// user rows aside): [`Self::is_feasible`]'s greedy pass.
-    fn box_admits_a_bend(&self) -> bool {
-        if (0..self.lower.len()).any(|i| self.lower[i] > self.upper[i]) {
-            return false;
-        }
-        if !self.monotone {
-            return true;
-        }
-        // σ (θ_i − θ_{i−1}) ≥ 0: move as little as possible from θ_{i−1}.
-        let mut prev = NEUTRAL_ANGLE;
-        for i in 0..self.lower.len() {
-            let theta = if self.sign > 0.0 {
-                prev.max(self.lower[i])
-            } else {
-                prev.min(self.upper[i])
-            };
-            if theta < self.lower[i] || theta > self.upper[i] {
-                return false;
-            }
-            prev = theta;
-        }
-        true
     }
 
     /// The adaptive half-widths `Δ_i` for a time step, exposed so tests and
@@ -486,7 +458,7 @@ impl FrameConstraints {
             let (rows, rhs) = self.as_rows();
             return super::qp::feasible(self.lower.len(), &rows, &rhs);
         }
-        self.box_admits_a_bend()
+        admits_a_bend(&self.lower, &self.upper, self.sign, self.monotone)
     }
 
     /// Every constraint as dense rows `C θ ≤ d` (boxes included, infinite
@@ -634,6 +606,31 @@ pub fn user_rows(options: &ConstraintOptions) -> Option<(DMatrix<f64>, Vec<f64>)
     let n = lin.a[0].len();
     let c = DMatrix::from_fn(lin.a.len(), n, |r, j| lin.a[r][j]);
     Some((c, lin.b.clone()))
+}
+
+/// Whether some shape satisfies the boxes `lower ≤ θ ≤ upper` with the
+/// monotone rows for bend sign `sign` (when `monotone`): exactly, by a
+/// greedy pass that keeps each angle as close to its predecessor as its
+/// box allows.
+fn admits_a_bend(lower: &[f64], upper: &[f64], sign: f64, monotone: bool) -> bool {
+    let bounds = lower.iter().zip(upper);
+    if !monotone {
+        return bounds.into_iter().all(|(l, u)| l <= u);
+    }
+    // σ (θ_i − θ_{i−1}) ≥ 0: move as little as possible from θ_{i−1}
+    // (which also finds an empty box).
+    let mut theta = NEUTRAL_ANGLE;
+    if sign > 0.0 {
+        bounds.into_iter().all(|(&l, &u)| {
+            theta = theta.max(l);
+            theta <= u
+        })
+    } else {
+        bounds.into_iter().all(|(&l, &u)| {
+            theta = theta.min(u);
+            theta >= l
+        })
+    }
 }
 
 #[cfg(test)]
