@@ -613,20 +613,20 @@ pub fn user_rows(options: &ConstraintOptions) -> Option<(DMatrix<f64>, Vec<f64>)
 /// greedy pass that keeps each angle as close to its predecessor as its
 /// box allows.
 fn admits_a_bend(lower: &[f64], upper: &[f64], sign: f64, monotone: bool) -> bool {
-    let bounds = lower.iter().zip(upper);
+    let mut bounds = lower.iter().zip(upper);
     if !monotone {
-        return bounds.into_iter().all(|(l, u)| l <= u);
+        return bounds.all(|(l, u)| l <= u);
     }
     // σ (θ_i − θ_{i−1}) ≥ 0: move as little as possible from θ_{i−1}
     // (which also finds an empty box).
     let mut theta = NEUTRAL_ANGLE;
     if sign > 0.0 {
-        bounds.into_iter().all(|(&l, &u)| {
+        bounds.all(|(&l, &u)| {
             theta = theta.max(l);
             theta <= u
         })
     } else {
-        bounds.into_iter().all(|(&l, &u)| {
+        bounds.all(|(&l, &u)| {
             theta = theta.min(u);
             theta >= l
         })
