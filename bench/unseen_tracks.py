@@ -284,7 +284,7 @@ def run(c, *extra):
     path.write_text(json.dumps({"t": c["times"].tolist(), "x": c["tips"][:, 0].tolist(),
                                 "y": c["tips"][:, 1].tolist()}))
     start = time.perf_counter()
-    p = subprocess.run([str(BIN), "solve", str(path), *c.get("args", []), *extra],
+    p = subprocess.run([str(BIN), "solve", str(path), *c["args"], *extra],
                        capture_output=True, text=True)
     wall = time.perf_counter() - start
     if p.returncode != 0:

@@ -287,3 +287,11 @@ pub fn assert_physical(theta: &[f64], what: &str) {
         }
     }
 }
+
+/// The largest difference between two shapes' angles, rad.
+pub fn max_apart(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}

@@ -6,7 +6,7 @@ use crate::common;
 
 use std::f64::consts::{FRAC_PI_2, TAU};
 
-use common::{assert_physical, Noise};
+use common::{assert_physical, max_apart, Noise};
 use eapshape::kinematics::NEUTRAL_ANGLE;
 use eapshape::solver::constraints::FrameConstraints;
 use eapshape::solver::{AngleOpt, AngleOptOptions, LinearConstraints};
@@ -128,23 +128,13 @@ fn fast_path_and_general_path_agree() {
         let (slow, _) = solve_single(&chain, &general, target);
         assert_eq!(fast.status, FrameStatus::Ok);
         assert_eq!(slow.status, FrameStatus::Ok);
-        let worst = fast
-            .angles
-            .iter()
-            .zip(&slow.angles)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f64::max);
+        let worst = max_apart(&fast.angles, &slow.angles);
         assert!(
             worst < 1e-6,
             "paths differ by {worst} rad for target {target:?}"
         );
         // And both found the generating shape itself.
-        let to_truth = fast
-            .angles
-            .iter()
-            .zip(&theta)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f64::max);
+        let to_truth = max_apart(&fast.angles, &theta);
         assert!(
             to_truth < 1e-9,
             "fast path missed the generating shape by {to_truth}"
@@ -522,12 +512,7 @@ fn on_noisy_tracks_the_quick_sqp_and_the_trust_region_sqp_agree() {
             if at_bound || q_rel.iter().any(|v| v.abs() < 1e-10) {
                 constrained += 1;
             }
-            let worst = q
-                .angles
-                .iter()
-                .zip(&r.angles)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f64::max);
+            let worst = max_apart(&q.angles, &r.angles);
             if q.status == FrameStatus::Ok {
                 assert!(
                     q.residual_mm <= tau + 1e-9,
@@ -738,12 +723,4 @@ fn discrete_arc(chain: &Chain, kappa: f64) -> Vec<f64> {
             FRAC_PI_2 + kappa * (s - 0.5 * l)
         })
         .collect()
-}
-
-/// The largest difference between two shapes' angles, rad.
-fn max_apart(a: &[f64], b: &[f64]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
 }

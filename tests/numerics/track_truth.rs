@@ -451,11 +451,12 @@ fn profile_term(
     solution.frames[k].fit.as_ref().unwrap().parameters[j]
 }
 
-/// Per-frame AngleOPT's backbone RMS on the clean track of `truth`: what
-/// `track` must equal on clean tracks ("as exact as today").
-fn per_frame_clean_rms(times: &[f64], truth: &[Box<dyn Backbone>]) -> f64 {
+/// Per-frame AngleOPT's backbone RMS on the clean track of `truth`, under
+/// `options`' constraints: what `track` must equal on clean tracks ("as
+/// exact as today").
+fn per_frame_clean_rms(times: &[f64], truth: &[Box<dyn Backbone>], options: &SolveOptions) -> f64 {
     let tips: Vec<Point> = truth.iter().map(|b| b.at(L)).collect();
-    per_frame_rms(&track_of_tips(times.to_vec(), &tips), truth)
+    per_frame_rms_under(&track_of_tips(times.to_vec(), &tips), truth, options)
 }
 
 /// The largest tip residual of `solution`'s frames, mm.
@@ -504,7 +505,7 @@ fn track_method_recovers_every_case_against_independent_truth() {
         let truth: Vec<Box<dyn Backbone>> = case.times.iter().map(|&t| (case.motion)(t)).collect();
         let (clean, _) = run(&case, &truth, false, &options);
         let (noisy, report) = run(&case, &truth, true, &options);
-        let per_frame = per_frame_clean_rms(&case.times, &truth);
+        let per_frame = per_frame_clean_rms(&case.times, &truth, &SolveOptions::default());
         eprintln!(
             "{:<26} | {:.4} {:.4} | {:>5.1} % | {:.4} | {:.4}",
             case.name,
@@ -915,8 +916,7 @@ fn recovered_with_its_noise_under(
             worst_residual <= 1e-6,
             "{name}: tips met to {worst_residual}"
         );
-        let tips: Vec<Point> = truth.iter().map(|b| b.at(L)).collect();
-        let per_frame = per_frame_rms_under(&track_of_tips(times.to_vec(), &tips), truth, options);
+        let per_frame = per_frame_clean_rms(times, truth, options);
         assert!(
             rms <= per_frame.max(0.01) + 1e-4,
             "{name}: backbone {rms:.4} mm, per-frame AngleOPT {per_frame:.4}"
@@ -1338,12 +1338,8 @@ fn an_actuator_curling_past_half_a_turn_is_followed() {
                 let tip = angles.last().unwrap() - FRAC_PI_2;
                 assert!(tip.abs() <= PI + 1e-9, "{what}: tip deflection {tip}");
             }
-            let apart = f
-                .angles
-                .iter()
-                .zip(&g.angles)
-                .map(|(a, b)| (a + b - PI).abs())
-                .fold(0.0, f64::max);
+            let mirrored: Vec<f64> = g.angles.iter().map(|b| PI - b).collect();
+            let apart = common::max_apart(&f.angles, &mirrored);
             assert!(
                 apart <= 1e-6,
                 "{name}, frame {k}: {apart:.2e} rad from its mirror image"
