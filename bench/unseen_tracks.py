@@ -214,7 +214,9 @@ rad) but counter-clockwise ones not at all (10.5 mm at 4.5 rad, 8.3 at
 a full turn off, and the fit started on the other side; at the default
 bound the same tracks gave angles of hundreds of radians, status `ok`.
 Fixed (0.020 and 0.025 mm; `kinematics::heading_rad`), every other run
-the same.
+the same. Such frames at the default bound (`curl_cw_4.5rad`,
+`curl_ccw_4.5rad`) now come back `at_max_deflection`, printed as "at
+bound" (2026-12-25, third session).
 
 `BIN=path/to/eapshape` runs another build (to compare two versions on the
 same tracks). Not part of the test suite: it needs numpy.
@@ -295,7 +297,8 @@ def run(c, *extra):
     per_frame = np.sqrt(((got[keep] - c["truth"][keep]) ** 2).sum(-1).mean(-1))
     return dict(rms=float(np.sqrt((per_frame ** 2).mean())), worst=float(per_frame.max()),
                 noise=report.get("noise_mm"), method=report["method"], wall_ms=1e3 * wall,
-                outliers=[k for k, f in enumerate(report["frames"]) if f["status"] == "outlier"])
+                outliers=[k for k, f in enumerate(report["frames"]) if f["status"] == "outlier"],
+                at_bound=report["status_counts"].get("at_max_deflection", 0))
 
 
 def grid(rate_hz, duration_s, t0=0.0):
@@ -412,16 +415,18 @@ def cases():
     yield case("clean_quadratic_large", grid(2, 30),
                lambda s, t: -0.13 * rise(t, 6) * (1 - 0.2 * s / L) * (1 + 0.3 * u(s) ** 2), sigma=0.0)
     full_turn = ["--max-tip-deflection", str(2 * math.pi)]
-    yield case("curl_cw_4.5rad_full_turn", grid(2, 30),
-               lambda s, t: -4.5 / (0.85 * L) * rise(t, 6) * (1 - 0.3 * s / L), args=full_turn)
-    yield case("curl_ccw_4.5rad_full_turn", grid(2, 30),
-               lambda s, t: 4.5 / (0.85 * L) * rise(t, 6) * (1 - 0.3 * s / L), args=full_turn)
+    for bound, args in (("", ()), ("_full_turn", full_turn)):
+        yield case(f"curl_cw_4.5rad{bound}", grid(2, 30),
+                   lambda s, t: -4.5 / (0.85 * L) * rise(t, 6) * (1 - 0.3 * s / L), args=args)
+        yield case(f"curl_ccw_4.5rad{bound}", grid(2, 30),
+                   lambda s, t: 4.5 / (0.85 * L) * rise(t, 6) * (1 - 0.3 * s / L), args=args)
     yield case("curl_ccw_6rad_full_turn", grid(2, 30), lambda s, t: 6.0 / L * rise(t, 6) + 0 * s, args=full_turn)
 
 
 def main():
     wanted = sys.argv[1:]
-    print(f"{'case':<28} {'frames':>6}  track: rms  worst  noise_mm  outliers  ms | angleopt rms")
+    print(f"{'case':<28} {'frames':>6}  track: rms  worst  noise_mm  outliers  ms | angleopt rms"
+          "   (at bound: frames at_max_deflection, track / angleopt)")
     for c in cases():
         if wanted and not any(w in c["name"] for w in wanted):
             continue
@@ -429,8 +434,9 @@ def main():
         if "error" in t:
             print(f"{c['name']:<28} error: {t['error']}")
             continue
+        bound = f"   at bound: {t['at_bound']} / {a.get('at_bound')}" if t["at_bound"] or a.get("at_bound") else ""
         print(f"{c['name']:<28} {len(c['times']):>6}  {t['rms']:.4f} {t['worst']:.3f} {t['noise']:.3g} "
-              f"{t['outliers']} {t['wall_ms']:.0f} | {a.get('rms', float('nan')):.4f}")
+              f"{t['outliers']} {t['wall_ms']:.0f} | {a.get('rms', float('nan')):.4f}{bound}")
 
 
 if __name__ == "__main__":

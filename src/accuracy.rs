@@ -31,6 +31,11 @@ pub struct StatusCounts {
     /// (`track`) Frames left out of the fit as tracking glitches.
     #[serde(default)]
     pub outlier: usize,
+    /// Frames whose tip was reached only with the tip's deflection at its
+    /// bound (`max_tip_deflection_rad`): an actuator curling further than
+    /// the bound was met by a less bent shape.
+    #[serde(default)]
+    pub at_max_deflection: usize,
 }
 
 /// The tip-accuracy summary of a track.
@@ -60,6 +65,7 @@ impl TipMetrics {
                 FrameStatus::Unreachable => status_counts.unreachable += 1,
                 FrameStatus::NotConverged => status_counts.not_converged += 1,
                 FrameStatus::Outlier => status_counts.outlier += 1,
+                FrameStatus::AtMaxDeflection => status_counts.at_max_deflection += 1,
             }
         }
         Self {

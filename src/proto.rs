@@ -25,6 +25,7 @@ impl From<Status> for FrameStatus {
             Status::Unreachable => FrameStatus::Unreachable,
             Status::NotConverged => FrameStatus::NotConverged,
             Status::Outlier => FrameStatus::Outlier,
+            Status::AtMaxDeflection => FrameStatus::AtMaxDeflection,
         }
     }
 }
@@ -37,6 +38,7 @@ impl FrameStatus {
             FrameStatus::Unreachable => Some(Status::Unreachable),
             FrameStatus::NotConverged => Some(Status::NotConverged),
             FrameStatus::Outlier => Some(Status::Outlier),
+            FrameStatus::AtMaxDeflection => Some(Status::AtMaxDeflection),
             FrameStatus::Unspecified => None,
         }
     }
@@ -112,6 +114,7 @@ impl ShapeReport {
                 unreachable: r.status_counts.unreachable as u64,
                 not_converged: r.status_counts.not_converged as u64,
                 outlier: r.status_counts.outlier as u64,
+                at_max_deflection: r.status_counts.at_max_deflection as u64,
             }),
             noise_mm: r.noise_mm,
             track_fit: r.track_fit.as_ref().map(TrackFit::from),

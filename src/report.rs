@@ -62,7 +62,8 @@ pub struct FrameShape {
     /// the measurement's noise, not an error of the shape.
     #[schema(minimum = 0)]
     pub residual: f64,
-    /// `ok`, `unreachable`, `not_converged` or (`track`) `outlier`.
+    /// `ok`, `unreachable`, `not_converged`, `at_max_deflection` or
+    /// (`track`) `outlier`.
     pub status: FrameStatus,
     /// Iterations the method used (for `track`: the whole fit's
     /// Gauss-Newton iterations).

@@ -17,6 +17,7 @@ const MEASURED: RGBColor = RGBColor(120, 120, 120);
 const MODEL: RGBColor = RGBColor(200, 30, 30);
 const UNREACHABLE: RGBColor = RGBColor(230, 120, 0);
 const OUTLIER: RGBColor = RGBColor(220, 0, 120);
+const AT_BOUND: RGBColor = RGBColor(110, 40, 170);
 const BAND: RGBColor = RGBColor(60, 120, 220);
 
 fn nothing(plot: &JobPlot) -> PlotError {
@@ -164,8 +165,8 @@ pub fn shapes(plot: &JobPlot) -> Result<String, PlotError> {
     })
 }
 
-/// Outlier, unreachable and unconverged frames, marked at their measured
-/// tips.
+/// Outlier, unreachable, unconverged and deflection-bound frames, marked at
+/// their measured tips.
 fn mark_flagged<'a>(
     plot: &JobPlot,
     chart: &mut ChartContext<
@@ -182,6 +183,11 @@ fn mark_flagged<'a>(
         ),
         (FrameStatus::Unreachable, UNREACHABLE, "unreachable"),
         (FrameStatus::NotConverged, MODEL, "not converged"),
+        (
+            FrameStatus::AtMaxDeflection,
+            AT_BOUND,
+            "at the tip-deflection bound",
+        ),
     ] {
         let at: Vec<(f64, f64)> = plot
             .flagged()

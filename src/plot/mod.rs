@@ -32,7 +32,8 @@ pub const MAX_SHAPES: usize = 25;
 /// of a picture's width.
 pub const MAX_POINTS: usize = 1500;
 
-/// Flagged frames (outlier, unreachable, not converged) marked at most.
+/// Flagged frames (outlier, unreachable, not converged, at the
+/// tip-deflection bound) marked at most.
 pub const MAX_MARKED: usize = 500;
 
 /// What to draw.

@@ -257,7 +257,23 @@ impl ConstraintOptions {
     pub fn has_linear_rows(&self) -> bool {
         self.linear.as_ref().is_some_and(|l| !l.a.is_empty())
     }
+
+    /// Whether shape `theta` bends its tip as far as the bound lets it,
+    /// `|d_n| ≥ d_max` to [`AT_BOUND_RAD`]: then the bound, not the tip
+    /// alone, chose the shape, and an actuator that curls further was met
+    /// by a shape that does not (status `at_max_deflection`).
+    pub fn at_max_deflection(&self, theta: &[f64]) -> bool {
+        theta.last().is_some_and(|&t| {
+            (t - NEUTRAL_ANGLE).abs() >= self.max_tip_deflection_rad - AT_BOUND_RAD
+        })
+    }
 }
+
+/// How close (rad) a shape's tip deflection comes to its bound to count as
+/// held there: the solvers satisfy the bound to 1e-10 rad, and a shape
+/// held on it sits on it to rounding, where one the tip alone shaped lies
+/// off it by the frame's own bend, far more than this.
+pub const AT_BOUND_RAD: f64 = 1e-8;
 
 /// One row `cᵀ θ ≤ d` of a [`FrameConstraints`], named by what it bounds
 /// (link `i`'s angle, the deflection at joint `i`, the user's row `r`).
@@ -686,6 +702,31 @@ mod tests {
         let within = [1.9, 2.1, 2.3, 2.5];
         let held = FrameConstraints::for_frame(&chain, &options, -1.0, Some((&within, 0.5)), None);
         assert!(held.is_feasible() && held.lower[3] > fixed.lower[3]);
+    }
+
+    #[test]
+    fn only_a_tip_link_on_its_bound_is_at_max_deflection() {
+        let options = ConstraintOptions {
+            max_tip_deflection_rad: 1.0,
+            ..ConstraintOptions::default()
+        };
+        let bent = |d: f64| {
+            [
+                NEUTRAL_ANGLE,
+                NEUTRAL_ANGLE,
+                NEUTRAL_ANGLE + d / 2.0,
+                NEUTRAL_ANGLE + d,
+            ]
+        };
+        // Either way, on the bound to rounding; not short of it by a
+        // frame's own bend, nor where only an inner link is bent that far.
+        for sign in [1.0, -1.0] {
+            assert!(options.at_max_deflection(&bent(sign * 1.0)));
+            assert!(options.at_max_deflection(&bent(sign * (1.0 - 1e-12))));
+            assert!(!options.at_max_deflection(&bent(sign * 0.999)));
+        }
+        assert!(!options.at_max_deflection(&[NEUTRAL_ANGLE + 1.0, NEUTRAL_ANGLE + 0.5]));
+        assert!(!options.at_max_deflection(&[]));
     }
 
     #[test]

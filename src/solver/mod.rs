@@ -179,6 +179,13 @@ pub enum FrameStatus {
     /// the track's noise (a tracking glitch): the frame was left out of the
     /// fit and its shape comes from its neighbours through the model.
     Outlier,
+    /// The tip was reached (for `track`: fitted) only with the tip's
+    /// deflection at its bound, `max_tip_deflection_rad`: the bound shaped
+    /// this frame. An actuator that curls further than the bound is met by
+    /// another, less bent shape, so a lab whose actuator can curl that far
+    /// raises the bound. `unreachable`, `not_converged` and `outlier` say
+    /// more and take precedence.
+    AtMaxDeflection,
 }
 
 impl FrameStatus {
@@ -189,6 +196,7 @@ impl FrameStatus {
             FrameStatus::Unreachable => "unreachable",
             FrameStatus::NotConverged => "not_converged",
             FrameStatus::Outlier => "outlier",
+            FrameStatus::AtMaxDeflection => "at_max_deflection",
         }
     }
 }

@@ -93,6 +93,7 @@ pub fn encode_chunked(solved: &SolvedJob, chunk_frames: usize) -> EncodedResult 
         unreachable: m.status_counts.unreachable as u64,
         not_converged: m.status_counts.not_converged as u64,
         outlier: m.status_counts.outlier as u64,
+        at_max_deflection: m.status_counts.at_max_deflection as u64,
     });
     let chunks = (0..frames)
         .step_by(chunk_frames)
@@ -170,6 +171,7 @@ pub fn open(format: &str, bytes: &[u8]) -> Result<Opened, StoreError> {
                         unreachable: counts.unreachable as usize,
                         not_converged: counts.not_converged as usize,
                         outlier: counts.outlier as usize,
+                        at_max_deflection: counts.at_max_deflection as usize,
                     },
                 },
                 frames: header.frames as usize,

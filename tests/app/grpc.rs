@@ -45,6 +45,17 @@ async fn submit_slow(grpc: &mut ShapeServiceClient<Channel>, frames: usize) -> p
     .into_inner()
 }
 
+/// The whole stored result of job `id`, which must be ready.
+async fn whole_result(grpc: &mut ShapeServiceClient<Channel>, id: &str) -> proto::ShapeReport {
+    grpc.get_result(proto::GetResultRequest {
+        id: id.to_string(),
+        ..Default::default()
+    })
+    .await
+    .unwrap()
+    .into_inner()
+}
+
 fn spec(track: proto::TipTrack) -> Option<proto::JobSpec> {
     Some(proto::JobSpec {
         input: Some(Input::Track(track)),
@@ -144,14 +155,7 @@ async fn jobs_can_be_submitted_watched_streamed_and_fetched() {
         .map(|f| f.unwrap())
         .collect()
         .await;
-    let result = grpc
-        .get_result(proto::GetResultRequest {
-            id: job.id.clone(),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let result = whole_result(&mut grpc, &job.id).await;
     assert_eq!(frames, result.frames);
     let listed = grpc
         .list_jobs(proto::ListJobsRequest {
@@ -194,14 +198,7 @@ async fn a_running_job_streams_its_frames_as_they_are_solved() {
     assert_eq!(frames.len(), 400);
     assert!(live_frames > 0, "no frame was streamed while the job ran");
     // Live frames carry the same shapes as the final result.
-    let result = grpc
-        .get_result(proto::GetResultRequest {
-            id: job.id,
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let result = whole_result(&mut grpc, &job.id).await;
     for (a, b) in frames.iter().zip(&result.frames) {
         assert_eq!(a.angles, b.angles);
         assert_eq!(a.joints, b.joints);
@@ -541,4 +538,97 @@ async fn shutdown_ends_open_watches_instead_of_waiting_on_them() {
         last = Some(j.unwrap());
     }
     assert_eq!(last.unwrap().status, "succeeded");
+}
+
+/// An arc curling clockwise to 4.5 rad (20 mm, 2 fps, noise-free): its
+/// tips, and each frame's true last-chord deflection on 16 links.
+fn curling_arc() -> (proto::TipTrack, Vec<f64>) {
+    let (mut track, mut deflection) = (proto::TipTrack::default(), Vec::new());
+    for k in 0..=60 {
+        let t = k as f64 / 2.0;
+        let kappa = -4.5 / 20.0 * (1.0 - (-t / 6.0).exp());
+        let (s, c) = (std::f64::consts::FRAC_PI_2 + kappa * 20.0).sin_cos();
+        let (x, y) = if k == 0 {
+            (0.0, 20.0)
+        } else {
+            ((s - 1.0) / kappa, -c / kappa)
+        };
+        track.t.push(t);
+        track.x.push(x);
+        track.y.push(y);
+        // The last link's chord turns as the arc does halfway along it.
+        deflection.push(-kappa * 20.0 * (15.5 / 16.0));
+    }
+    (track, deflection)
+}
+
+/// A frame held at the tip-deflection bound says so the same way through
+/// gRPC and HTTP, and through storage: status `at_max_deflection` on
+/// exactly the frames curled past the bound (π by default), counted in
+/// `status_counts`; none with the bound raised to 2π.
+#[tokio::test]
+async fn frames_held_at_the_deflection_bound_say_so_on_both_front_ends() {
+    let scratch = Scratch::new("grpc-bound");
+    let server = Server::start(&scratch, &[]);
+    let mut grpc = connect(&server).await;
+    let (track, deflection) = curling_arc();
+    let job = grpc
+        .submit_job(proto::SubmitJobRequest {
+            spec: spec(track.clone()),
+            idempotency_key: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let http = client();
+    let done = support::wait_final(&http, &server, &job.id).await;
+    assert_eq!(done["status"], "succeeded");
+    let result = whole_result(&mut grpc, &job.id).await;
+    let json = support::get_json(&http, &server, &format!("/v1/jobs/{}/result", job.id)).await;
+    assert_eq!(result.frames.len(), 61);
+    let mut held = 0;
+    for (k, (f, j)) in result
+        .frames
+        .iter()
+        .zip(json["frames"].as_array().unwrap())
+        .enumerate()
+    {
+        let at_bound = f.status == proto::FrameStatus::AtMaxDeflection as i32;
+        assert_eq!(j["status"] == "at_max_deflection", at_bound, "frame {k}");
+        let d = deflection[k];
+        if d > std::f64::consts::PI + 0.05 {
+            assert!(at_bound, "frame {k}, curled {d:.3} rad: {}", j["status"]);
+        } else if d < std::f64::consts::PI - 0.05 {
+            assert_eq!(j["status"], "ok", "frame {k}, curled {d:.3} rad");
+        }
+        held += usize::from(at_bound);
+    }
+    assert!(held >= 40, "{held} frames at the bound");
+    let counts = result.status_counts.unwrap();
+    assert_eq!(counts.at_max_deflection, held as u64);
+    assert_eq!(json["status_counts"]["at_max_deflection"], held);
+    // The shapes picture marks them, with their own legend entry.
+    let picture = support::get_text(
+        &http,
+        &server,
+        &format!("/v1/jobs/{}/plots/shapes.svg", job.id),
+    )
+    .await;
+    assert!(picture.contains("at the tip-deflection bound"));
+
+    // Raised to a full turn, every frame is shaped by its tip alone.
+    let raised = grpc
+        .solve(proto::SolveRequest {
+            spec: Some(proto::JobSpec {
+                input: Some(Input::Track(track)),
+                options_json: r#"{"angleopt": {"max_tip_deflection_rad": 6.283185307179586}}"#
+                    .into(),
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let counts = raised.status_counts.unwrap();
+    assert_eq!((counts.ok, counts.at_max_deflection), (61, 0));
 }

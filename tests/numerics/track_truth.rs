@@ -23,6 +23,8 @@ const SIGMA: f64 = 0.05;
 
 /// A motion known at any time: the truth's backbone at `t`.
 type Motion = Box<dyn Fn(f64) -> Box<dyn Backbone>>;
+/// A track's true backbones, frame by frame.
+type Truth = Vec<Box<dyn Backbone>>;
 
 struct Case {
     name: &'static str,
@@ -313,6 +315,7 @@ fn cases() -> Vec<Case> {
 /// chord it spans.
 fn chord_angles(chain: &Chain, b: &dyn Backbone) -> Vec<f64> {
     let mut prev = Point::zeros();
+    let mut angle = FRAC_PI_2;
     chain
         .cumulative_mm()
         .iter()
@@ -320,13 +323,12 @@ fn chord_angles(chain: &Chain, b: &dyn Backbone) -> Vec<f64> {
             let p = b.at(*s);
             let d = p - prev;
             prev = p;
-            let a = d.y.atan2(d.x);
-            // Continuous around π/2 (never wraps for these shapes).
-            if a < -FRAC_PI_2 {
-                a + 2.0 * PI
-            } else {
-                a
-            }
+            // Continuous from π/2 at the clamp: each chord within half a
+            // turn of the one before, so a shape curled past half a turn
+            // either way keeps its angles.
+            let turn = d.y.atan2(d.x) - angle;
+            angle += turn - 2.0 * PI * ((turn + PI) / (2.0 * PI)).floor();
+            angle
         })
         .collect()
 }
@@ -1290,6 +1292,27 @@ fn a_drifting_profile_is_found_where_the_smoother_missed_the_noise() {
     }
 }
 
+/// Actuators curling past half a turn over 30 s at 2 fps, load-free: one
+/// clockwise to 4.5 rad, tapered, one counter-clockwise to 4 rad, uniform;
+/// each with its frames' times and true backbones.
+fn curling_past_half_a_turn() -> Vec<(&'static str, Vec<f64>, Truth)> {
+    let tapered: fn(f64, f64) -> f64 =
+        |s, t| -4.5 / (0.85 * L) * rise(t, 6.0) * (1.0 - 0.3 * s / L);
+    let uniform: fn(f64, f64) -> f64 = |_, t| 4.0 / L * rise(t, 6.0);
+    let times = grid(2.0, 30.0);
+    [
+        ("curling clockwise to 4.5 rad, tapered", tapered),
+        ("curling counter-clockwise to 4 rad", uniform),
+    ]
+    .into_iter()
+    .map(|(name, kappa0)| {
+        let motion = actuated(kappa0);
+        let truth = times.iter().map(|&t| motion(t)).collect();
+        (name, times.clone(), truth)
+    })
+    .collect()
+}
+
 /// An actuator curling past half a turn as the voltage rises: clockwise to
 /// 4.5 rad at the tip (tapered actuation) and counter-clockwise to 4 rad
 /// (uniform). With the tip-deflection bound at a full turn, the track
@@ -1304,18 +1327,9 @@ fn a_drifting_profile_is_found_where_the_smoother_missed_the_noise() {
 /// hundreds of radians, status `ok`, that broke the monotone deflection.
 #[test]
 fn an_actuator_curling_past_half_a_turn_is_followed() {
-    let times = grid(2.0, 30.0);
     let mut full_turn = SolveOptions::default();
     full_turn.angleopt.constraints.max_tip_deflection_rad = 2.0 * PI;
-    let tapered: fn(f64, f64) -> f64 =
-        |s, t| -4.5 / (0.85 * L) * rise(t, 6.0) * (1.0 - 0.3 * s / L);
-    let uniform: fn(f64, f64) -> f64 = |_, t| 4.0 / L * rise(t, 6.0);
-    for (name, kappa0) in [
-        ("curling clockwise to 4.5 rad, tapered", tapered),
-        ("curling counter-clockwise to 4 rad", uniform),
-    ] {
-        let motion = actuated(kappa0);
-        let truth: Vec<Box<dyn Backbone>> = times.iter().map(|&t| motion(t)).collect();
+    for (name, times, truth) in curling_past_half_a_turn() {
         for sigma in [SIGMA, 0.0] {
             let name = format!("{name}, σ = {sigma}");
             recovered_with_its_noise_under(&name, &times, &truth, sigma, &full_turn);
@@ -1344,6 +1358,64 @@ fn an_actuator_curling_past_half_a_turn_is_followed() {
                 apart <= 1e-6,
                 "{name}, frame {k}: {apart:.2e} rad from its mirror image"
             );
+        }
+    }
+}
+
+/// A frame curled past the tip-deflection bound says so. The actuators of
+/// [`curling_past_half_a_turn`], solved at the default bound π by both
+/// methods, clean and noisy: every frame whose true 16-link shape (the
+/// elastica's chords) bends its last link more than 0.1 rad past π is
+/// `at_max_deflection`, held at the bound, and counted so in the report;
+/// none bent 0.1 rad short of it is. With the bound raised to 2π no frame
+/// is: each is shaped by its tip alone. Before, every one of them was `ok`.
+#[test]
+fn frames_curled_past_the_tip_deflection_bound_say_so() {
+    let chain = Chain::uniform(16, L).unwrap();
+    for (name, times, truth) in curling_past_half_a_turn() {
+        let true_tip: Vec<f64> = truth
+            .iter()
+            .map(|b| (chord_angles(&chain, b.as_ref()).last().unwrap() - FRAC_PI_2).abs())
+            .collect();
+        let past = true_tip.iter().filter(|&&d| d > PI + 0.1).count();
+        assert!(past >= 30, "{name}: {past} frames past the bound");
+        for sigma in [0.0, SIGMA] {
+            let tips = noisy_tips(&truth, sigma);
+            let targets = tips.clone();
+            let track = track_of_tips(times.clone(), &tips);
+            for method in [Method::Track, Method::AngleOpt] {
+                let options = SolveOptions {
+                    method,
+                    ..SolveOptions::default()
+                };
+                let solution = solve(&track, &options);
+                assert_eq!(solution.method, method);
+                for (k, f) in solution.frames.iter().enumerate() {
+                    let what = format!("{name}, σ = {sigma}, {method:?}, frame {k}");
+                    let d = true_tip[k];
+                    if d > PI + 0.1 {
+                        assert_eq!(f.status, FrameStatus::AtMaxDeflection, "{what}: {d:.3} rad");
+                        let held = (f.angles.last().unwrap() - FRAC_PI_2).abs();
+                        assert!((held - PI).abs() <= 1e-8, "{what}: held at {held}");
+                    } else if d < PI - 0.1 {
+                        assert_ne!(f.status, FrameStatus::AtMaxDeflection, "{what}: {d:.3} rad");
+                    }
+                }
+                let report = ShapeReport::build(&chain, track.times(), &targets, &solution, None);
+                assert_eq!(
+                    report.status_counts.at_max_deflection,
+                    frames_with(&solution, FrameStatus::AtMaxDeflection),
+                );
+                assert!(report.status_counts.at_max_deflection >= past, "{name}");
+                let mut full_turn = options.clone();
+                full_turn.angleopt.constraints.max_tip_deflection_rad = 2.0 * PI;
+                let raised = solve(&track, &full_turn);
+                assert_eq!(
+                    frames_with(&raised, FrameStatus::AtMaxDeflection),
+                    0,
+                    "{name}, σ = {sigma}, {method:?}, bound 2π"
+                );
+            }
         }
     }
 }

@@ -136,7 +136,8 @@ function showFigures(report, job) {
     figure(mm(report.rms.x), "tip RMS x"),
     figure(mm(report.rms.y), "tip RMS y"),
     figure(mm(report.max_residual_mm), "largest residual"),
-    figure(counts.ok + " ok", counts.unreachable + " unreachable, " + counts.outlier + " outliers"),
+    figure(counts.ok + " ok", counts.unreachable + " unreachable, " + counts.outlier + " outliers" +
+      (counts.at_max_deflection ? ", " + counts.at_max_deflection + " at the tip-deflection bound" : "")),
   ];
   if (report.noise_mm !== undefined) items.push(figure(mm(report.noise_mm), "tip noise σ (estimated or given)"));
   $("#figures").replaceChildren(...items);
@@ -166,7 +167,8 @@ function animate(report) {
   dot.setAttribute("r", pad / 4);
   const svgNS = "http://www.w3.org/2000/svg";
   const flip = $("#flip");
-  // Flagged frames (outliers, unreachable) marked at their measured tips.
+  // Flagged frames (outliers, unreachable, at the deflection bound) marked
+  // at their measured tips.
   for (const f of frames.filter((f) => f.status !== "ok")) {
     const mark = document.createElementNS(svgNS, "circle");
     mark.setAttribute("class", "flag flag-" + f.status);

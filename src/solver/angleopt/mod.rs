@@ -609,6 +609,12 @@ impl AngleOpt {
             family,
             family_rate,
         });
+        let status = match status {
+            FrameStatus::Ok if self.options.constraints.at_max_deflection(&theta) => {
+                FrameStatus::AtMaxDeflection
+            }
+            s => s,
+        };
         FrameSolution::new(&self.chain, theta, target, iterations, status)
     }
 

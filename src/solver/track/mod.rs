@@ -341,6 +341,8 @@ pub(crate) fn solve(
             solution.status = FrameStatus::Outlier;
         } else if fit.noise_free && solution.residual_mm > REACHED_MM {
             solution.status = FrameStatus::Unreachable;
+        } else if c.at_max_deflection(&solution.angles) {
+            solution.status = FrameStatus::AtMaxDeflection;
         }
         solution.fit = Some(FrameFit {
             parameters: f.parameters,
