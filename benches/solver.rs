@@ -8,10 +8,12 @@
 //! - `links/N`: the 81-frame example on chains of 8..128 links;
 //! - `frame/angleopt-16-general`: the same warm frame on the general SQP
 //!   path, for the fast path's speed-up as a ratio in one run;
-//! - `frame/angleopt-16-beyond-reach*`, `frame/angleopt-16-just-inside-reach*`:
-//!   tips no admissible shape reaches (beyond the chain's length; within
-//!   it, below the straight chain's tip), by their fast paths and by the
-//!   general path;
+//! - `frame/angleopt-16-beyond-reach*`, `frame/angleopt-16-just-inside-reach*`,
+//!   `frame/angleopt-16-beyond-bounds*`: tips no admissible shape reaches
+//!   (beyond the chain's length; within it, below the straight chain's
+//!   tip; beyond it, 1/30 s after a bent frame, so that the adaptive
+//!   bounds keep the straight chain out of reach), by their fast paths and
+//!   by the general path;
 //! - `result-9000/*`: storing and loading a 9,000-frame job's result.
 
 use std::hint::black_box;
@@ -73,6 +75,9 @@ enum Target {
     Beyond,
     /// A given tip, as a track's first frame.
     At(Point),
+    /// 1/30 s after a first frame bent clockwise to 0.6 rad along an arc,
+    /// that tip's direction 0.05 mm beyond the chain's length.
+    BeyondBounds,
 }
 
 fn frame(c: &mut Criterion) {
@@ -93,6 +98,12 @@ fn frame(c: &mut Criterion) {
         ("angleopt-16-beyond-reach-general", false, Target::Beyond),
         ("angleopt-16-just-inside-reach", true, inside),
         ("angleopt-16-just-inside-reach-general", false, inside),
+        ("angleopt-16-beyond-bounds", true, Target::BeyondBounds),
+        (
+            "angleopt-16-beyond-bounds-general",
+            false,
+            Target::BeyondBounds,
+        ),
     ] {
         let options = AngleOptOptions {
             fast_path,
@@ -112,6 +123,16 @@ fn frame(c: &mut Criterion) {
                 (solver, t, target)
             }
             Target::At(target) => (AngleOpt::new(&chain, &options).unwrap(), 0.0, target),
+            Target::BeyondBounds => {
+                let mut solver = AngleOpt::new(&chain, &options).unwrap();
+                let length = chain.length_mm();
+                let kappa = -0.6 / length;
+                let (s, c) = (std::f64::consts::FRAC_PI_2 + kappa * length).sin_cos();
+                let tip = Point::new((s - 1.0) / kappa, -c / kappa);
+                solver.solve_frame(0.0, tip);
+                let target = tip * ((chain.length_mm() + 0.05) / tip.norm());
+                (solver, 1.0 / 30.0, target)
+            }
         };
         group.bench_function(name, |b| {
             b.iter_batched(

@@ -310,6 +310,101 @@ fn beyond_reach_the_fast_path_gives_the_straight_chain_the_general_path_finds() 
     assert!(straight >= beyond / 2, "{straight} of {beyond} straight");
 }
 
+/// Beyond reach with the straight chain out of the adaptive bounds' reach
+/// (a tip jumping 0.05 mm past the chain's length in the bent shape's own
+/// direction, 1/30 s after it): the answer is the closest shape the
+/// bounds allow, written down without an SQP (0 iterations). It satisfies
+/// every constraint; no admissible shape near it, sampled at random,
+/// comes closer; and the general path (the trust-region SQP) comes no
+/// closer either, and agrees to 1e-3 rad (its penalty trades a sliver of
+/// reach for smoothness). Both directions.
+#[test]
+fn beyond_reach_with_the_straight_chain_out_of_bounds_the_closest_shape_is_written_down() {
+    let chain = Chain::uniform(16, L).unwrap();
+    let mut noise = Noise::new(3);
+    for sign in [-1.0, 1.0] {
+        let bent = common::Arc {
+            kappa: sign * 0.6 / L,
+        };
+        let run = |fast_path: bool| {
+            let options = AngleOptOptions {
+                fast_path,
+                ..AngleOptOptions::default()
+            };
+            let mut solver = AngleOpt::new(&chain, &options).unwrap();
+            solver.solve_frame(0.0, common::Backbone::at(&bent, L));
+            let tip = common::Backbone::at(&bent, L);
+            let target = tip * ((L + 0.05) / tip.norm());
+            let t = 1.0 / 30.0;
+            let set = solver.constraints_for(t, target);
+            (solver.solve_frame(t, target), set, target)
+        };
+        let ((f, set, target), (g, _, _)) = (run(true), run(false));
+        let what = format!(
+            "bent {}",
+            if sign < 0.0 {
+                "clockwise"
+            } else {
+                "counter-clockwise"
+            }
+        );
+        let straight = vec![target.y.atan2(target.x); 16];
+        assert!(
+            set.violation(&straight) > 0.1,
+            "{what}: the straight chain is allowed"
+        );
+        assert_eq!(f.status, FrameStatus::Unreachable, "{what}");
+        assert_eq!(f.iterations, 0, "{what}: an SQP ran");
+        assert!(set.violation(&f.angles) <= 1e-12, "{what}");
+        let distance = |theta: &[f64]| (chain.tip(theta) - target).norm();
+        assert!(
+            f.residual_mm > target.norm() - L + 1e-3,
+            "{what}: {}",
+            f.residual_mm
+        );
+        let mut tried = 0;
+        for _ in 0..20_000 {
+            let scale = 10f64.powf(-2.0 - 4.0 * noise.uniform());
+            // A random step, into the box, then made monotone again.
+            let mut moved: Vec<f64> = f
+                .angles
+                .iter()
+                .enumerate()
+                .map(|(i, a)| {
+                    (a + scale * (2.0 * noise.uniform() - 1.0)).clamp(set.lower[i], set.upper[i])
+                })
+                .collect();
+            for i in 1..moved.len() {
+                let before = moved[i - 1];
+                moved[i] = if sign < 0.0 {
+                    moved[i].min(before)
+                } else {
+                    moved[i].max(before)
+                };
+            }
+            if set.violation(&moved) <= 0.0 {
+                tried += 1;
+                assert!(
+                    distance(&moved) >= f.residual_mm - 1e-12,
+                    "{what}: an admissible shape {scale:.0e} away comes closer"
+                );
+            }
+        }
+        assert!(tried >= 100, "{what}: {tried} admissible shapes sampled");
+        assert!(
+            g.residual_mm >= f.residual_mm - 1e-9,
+            "{what}: {} vs {}",
+            g.residual_mm,
+            f.residual_mm
+        );
+        let apart = max_apart(&f.angles, &g.angles);
+        assert!(
+            apart < 1e-3,
+            "{what}: {apart:.1e} rad from the general path's"
+        );
+    }
+}
+
 #[test]
 fn user_linear_constraints_hold() {
     let chain = Chain::uniform(16, L).unwrap();

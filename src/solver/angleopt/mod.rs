@@ -57,6 +57,10 @@
 //! pointing at the target (residual `|X_k| − L`, in closed form). If that
 //! chain is admissible it is the answer, and the frame is `unreachable`
 //! without an SQP; noisy tips near the straight pose land there often.
+//! Where the bounds forbid that chain (the adaptive bounds on a 30 fps
+//! track, which let a link turn little since the frame before), the
+//! closest shape under the bounds is written down instead and taken where
+//! the rows allow it (`beyond.rs`).
 //!
 //! *Just inside reach* (τ = 0, μ = 0; a target within L of the clamp but
 //! inside the circle the last link's tip sweeps about its joint when the
@@ -119,6 +123,7 @@
 //! `unreachable`. The linear constraints are kept at every iterate, so the
 //! answer satisfies them to the QP tolerance (about 1e-11 rad).
 
+mod beyond;
 mod disc;
 mod general;
 mod last_link;
@@ -446,6 +451,8 @@ impl AngleOpt {
         // general path's exact penalty on the tip makes that its answer too,
         // for any tolerance τ the target is beyond and any weight of E; so
         // where that chain is admissible, it is the answer, without the SQP.
+        // Where the bounds forbid it, the closest shape under them is
+        // written down the same way (`beyond.rs`).
         if self.options.fast_path {
             if let Some(solution) = self.beyond_reach(t_s, target, &set) {
                 return solution;
@@ -565,8 +572,10 @@ impl AngleOpt {
 
     /// The straight chain pointing at a target beyond its length, if it
     /// satisfies `set`: `unreachable` (or `ok` on the circle of reach
-    /// itself). A target within the tip tolerance τ of that circle is left
-    /// to the general path: inside the tolerance, bent shapes compete.
+    /// itself); where the bounds forbid it, the closest shape under them,
+    /// if it satisfies the rows. A target within the tip tolerance τ of
+    /// that circle is left to the general path: inside the tolerance, bent
+    /// shapes compete.
     fn beyond_reach(
         &mut self,
         t_s: f64,
@@ -579,10 +588,19 @@ impl AngleOpt {
             return None;
         }
         let theta = vec![heading_rad(target); self.chain.links()];
-        if set.violation(&theta) > FAST_PATH_SLACK {
-            return None;
+        if set.violation(&theta) <= FAST_PATH_SLACK {
+            let status = if gap <= REACHED_MM {
+                FrameStatus::Ok
+            } else {
+                FrameStatus::Unreachable
+            };
+            return Some(self.finish(t_s, theta, None, target, 0, status));
         }
-        let status = if gap <= REACHED_MM {
+        // The bounds forbid it: the closest shape under the bounds, if the
+        // rows allow it too (`beyond.rs`).
+        let theta = beyond::closest_within_bounds(&self.chain, target, &set.lower, &set.upper)
+            .filter(|theta| set.violation(theta) <= FAST_PATH_SLACK)?;
+        let status = if (self.chain.tip(&theta) - target).norm() <= REACHED_MM {
             FrameStatus::Ok
         } else {
             FrameStatus::Unreachable
