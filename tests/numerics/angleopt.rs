@@ -310,19 +310,26 @@ fn beyond_reach_the_fast_path_gives_the_straight_chain_the_general_path_finds() 
     assert!(straight >= beyond / 2, "{straight} of {beyond} straight");
 }
 
-/// Beyond reach with the straight chain out of the adaptive bounds' reach
-/// (a tip jumping 0.05 mm past the chain's length in the bent shape's own
-/// direction, 1/30 s after it): the answer is the closest shape the
-/// bounds allow, written down without an SQP (0 iterations). It satisfies
-/// every constraint; no admissible shape near it, sampled at random,
-/// comes closer; and the general path (the trust-region SQP) comes no
-/// closer either, and agrees to 1e-3 rad (its penalty trades a sliver of
-/// reach for smoothness). Both directions.
+/// A tip beyond what the adaptive bounds let the chain reach, 1/30 s after
+/// a frame bent to 0.6 rad, in that frame's tip direction: 0.05 mm past
+/// the chain's length (the straight chain out of the bounds' reach), or
+/// 0.05 mm short of it (inside the chain's length, but 0.25 mm beyond the
+/// bent tip, which the bounds cannot straighten that far). The answer is
+/// the closest shape the bounds allow, written down without an SQP (0
+/// iterations). It satisfies every constraint; no admissible shape near
+/// it, sampled at random, comes closer; and the general path (the
+/// trust-region SQP) comes no closer either, and agrees to 1e-3 rad (its
+/// penalty trades a sliver of reach for smoothness). Both directions.
 #[test]
-fn beyond_reach_with_the_straight_chain_out_of_bounds_the_closest_shape_is_written_down() {
+fn beyond_the_bounds_reach_the_closest_shape_is_written_down() {
     let chain = Chain::uniform(16, L).unwrap();
     let mut noise = Noise::new(3);
-    for sign in [-1.0, 1.0] {
+    for (sign, radius) in [
+        (-1.0, L + 0.05),
+        (1.0, L + 0.05),
+        (-1.0, L - 0.05),
+        (1.0, L - 0.05),
+    ] {
         let bent = common::Arc {
             kappa: sign * 0.6 / L,
         };
@@ -334,14 +341,14 @@ fn beyond_reach_with_the_straight_chain_out_of_bounds_the_closest_shape_is_writt
             let mut solver = AngleOpt::new(&chain, &options).unwrap();
             solver.solve_frame(0.0, common::Backbone::at(&bent, L));
             let tip = common::Backbone::at(&bent, L);
-            let target = tip * ((L + 0.05) / tip.norm());
+            let target = tip * (radius / tip.norm());
             let t = 1.0 / 30.0;
             let set = solver.constraints_for(t, target);
             (solver.solve_frame(t, target), set, target)
         };
         let ((f, set, target), (g, _, _)) = (run(true), run(false));
         let what = format!(
-            "bent {}",
+            "bent {}, target {radius} mm out",
             if sign < 0.0 {
                 "clockwise"
             } else {
@@ -358,7 +365,7 @@ fn beyond_reach_with_the_straight_chain_out_of_bounds_the_closest_shape_is_writt
         assert!(set.violation(&f.angles) <= 1e-12, "{what}");
         let distance = |theta: &[f64]| (chain.tip(theta) - target).norm();
         assert!(
-            f.residual_mm > target.norm() - L + 1e-3,
+            f.residual_mm > (target.norm() - L).max(0.0) + 1e-3,
             "{what}: {}",
             f.residual_mm
         );

@@ -1,29 +1,37 @@
-//! The closest shape to a tip beyond the chain's length when the frame's
-//! bounds forbid the straight chain pointing at it.
+//! The closest shape to a tip the frame's bounds keep out of reach: beyond
+//! the chain's length with the straight chain pointing at it forbidden, or
+//! within it but farther than the bounds let the chain bend or straighten.
 //!
 //! Why such frames are common: on a noisy track filmed at 30 fps a tip near
 //! the straight pose is often a few hundredths of a millimetre beyond reach,
 //! and the adaptive bounds let a link turn only `Δ_i = q0 (1 + β s_i/L) dt`
 //! since the frame before (0.033 rad at the clamp): the straight chain
 //! pointing at the tip needs the clamp's link to swing by about half the
-//! bend's tip deflection, more than that. The quick SQP found the closest
-//! admissible shape with elastic steps, milliseconds a frame.
+//! bend's tip deflection, more than that; and a noisy tip that jumps along
+//! the chord asks the shape to straighten or curl faster than the bounds
+//! let it. The quick SQP found the closest admissible shape with elastic
+//! steps, a hundred microseconds and more a frame.
 //!
-//! The shape can be written down instead. For a target `p` beyond reach,
-//! the squared tip distance `‖p − X(θ)‖²` has, in link `i`, the derivative
-//! `−2 l_i (−sin θ_i, cos θ_i)·(p − X)`: at a minimiser under bounds
-//! `lo_i ≤ θ_i ≤ hi_i` alone, each link turns as far towards the direction
-//! `φ` of `p − X` as its bounds let it. So the links whose bounds contain
-//! `φ` (the free ones) lie along `φ`, the others on the bound nearest it,
-//! and `φ` is the direction of `p − A`, `A` the held links' summed vectors
-//! (the free ones, in line, only lengthen `X − A` along `p − A`). The held
-//! set is found by iterating `φ ← heading(p − A(φ))` until it repeats, a
-//! few passes of `n` sines and cosines. The shape then satisfies the
-//! optimality conditions under the bounds (each held link's multiplier is
-//! positive: it would turn on towards `φ`), so where it also satisfies the
-//! frame's rows (monotone deflection, the user's), which it leaves
-//! inactive, it is the frame's answer; otherwise the frame goes on to the
-//! SQP as before.
+//! The shape can be written down instead. Take a direction `φ` and let
+//! every link turn as far towards it as its bounds `lo_i ≤ θ_i ≤ hi_i`
+//! let it: the links whose bounds contain `φ` (the free ones) lie along
+//! it, the others (held) on the bound nearest it, their summed vectors
+//! `A`. Choose `φ` as the direction of `p − A` (iterate `φ ← heading(p −
+//! A(φ))` until the held set repeats, a few passes of `n` sines and
+//! cosines), and suppose the free links, `ℓ` long in all, fall short:
+//! `|p − A| > ℓ`. Then the tip `X* = A + ℓ e(φ)` lies on the segment from
+//! `A` to `p`, and for any shape `θ` within the bounds, whose tip's reach
+//! along `e(φ)` is at most `X*`'s (each link's `cos(θ_i − φ)` is at most
+//! its best within its bounds),
+//!
+//! ```text
+//! |p − X(θ)| ≥ (p − X(θ))·e(φ) ≥ (p − X*)·e(φ) = |p − X*|:
+//! ```
+//!
+//! `X*` is the closest tip under the bounds, globally. The frame's rows
+//! (monotone deflection, the user's) only take shapes away, so where the
+//! shape satisfies them it is the frame's answer; otherwise the frame
+//! goes on to the SQP as before.
 
 use std::f64::consts::TAU;
 
@@ -54,9 +62,11 @@ fn nearest_within(phi: f64, lo: f64, hi: f64) -> (f64, bool) {
     }
 }
 
-/// The shape whose tip comes closest to `target`, a tip beyond the chain's
-/// length, under the bounds `lower ≤ θ ≤ upper` alone (see the module's
-/// comment); `None` if the held set does not settle.
+/// The shape whose tip comes closest to `target` under the bounds `lower ≤
+/// θ ≤ upper` alone, when the bounds keep every tip short of it (see the
+/// module's comment); `None` if the bounds let the free links reach it
+/// (for a target beyond the chain's length they never do) or the held set
+/// does not settle.
 pub(super) fn closest_within_bounds(
     chain: &Chain,
     target: Point,
@@ -66,17 +76,20 @@ pub(super) fn closest_within_bounds(
     let mut phi = heading_rad(target);
     let mut theta = vec![0.0; chain.links()];
     for _ in 0..MAX_PASSES {
-        let mut held = Point::zeros();
+        let (mut held, mut free_mm) = (Point::zeros(), 0.0);
         for (i, l) in chain.lengths_mm().iter().enumerate() {
             let (angle, at_bound) = nearest_within(phi, lower[i], upper[i]);
             theta[i] = angle;
             if at_bound {
                 held += *l * Point::new(angle.cos(), angle.sin());
+            } else {
+                free_mm += l;
             }
         }
         let next = heading_rad(target - held);
         if next == phi {
-            return Some(theta);
+            // The free links, in line, fall short of the target.
+            return ((target - held).norm() > free_mm).then_some(theta);
         }
         phi = next;
     }
@@ -117,6 +130,37 @@ mod tests {
         // The free link points from the held one's end at the target.
         let joint = chain.joints(&theta)[1];
         assert!((theta[1] - heading_rad(target - joint)).abs() < 1e-12);
+    }
+
+    /// Within the chain's length, with both links boxed so that no shape
+    /// reaches the target: the brute force again.
+    #[test]
+    fn within_reach_but_beyond_the_bounds_it_is_the_brute_forces() {
+        let chain = Chain::uniform(2, 20.0).unwrap();
+        let target = Point::new(2.0, 19.0);
+        let (lower, upper) = ([1.0, 0.9], [1.2, 1.1]);
+        let theta = closest_within_bounds(&chain, target, &lower, &upper).unwrap();
+        let distance = |t: &[f64]| (chain.tip(t) - target).norm();
+        let best = (0..=1_000)
+            .flat_map(|a| {
+                (0..=1_000).map(move |b| {
+                    [
+                        lower[0] + 0.2 * a as f64 / 1_000.0,
+                        lower[1] + 0.2 * b as f64 / 1_000.0,
+                    ]
+                })
+            })
+            .map(|t| distance(&t))
+            .fold(f64::INFINITY, f64::min);
+        let gap = distance(&theta);
+        assert!(gap > 1.0, "{gap}: the bounds keep the tip away");
+        assert!(
+            gap <= best + 1e-12,
+            "{gap} against the brute force's {best}"
+        );
+        // Reachable within the bounds: no such shape.
+        let near = chain.tip(&[1.1, 1.0]);
+        assert!(closest_within_bounds(&chain, near, &lower, &upper).is_none());
     }
 
     #[test]

@@ -60,7 +60,8 @@
 //! Where the bounds forbid that chain (the adaptive bounds on a 30 fps
 //! track, which let a link turn little since the frame before), the
 //! closest shape under the bounds is written down instead and taken where
-//! the rows allow it (`beyond.rs`).
+//! the rows allow it (`beyond.rs`); so is a tip within the chain's length
+//! that the bounds keep every shape short of (τ = 0, μ = 0).
 //!
 //! *Just inside reach* (τ = 0, μ = 0; a target within L of the clamp but
 //! inside the circle the last link's tip sweeps about its joint when the
@@ -504,9 +505,18 @@ impl AngleOpt {
 
         // Within reach of the chain, beyond the admissible shapes: a tip
         // just below the straight chain's, where only the last link turned
-        // comes closest (`last_link.rs`).
+        // comes closest (`last_link.rs`); a tip the bounds keep every shape
+        // short of, where the closest shape under them is written down and
+        // taken if the rows allow it (`beyond.rs`).
         if fast_applies {
             if let Some(theta) = self.last_link_turned(target, &set) {
+                return self.finish(t_s, theta, None, target, 0, FrameStatus::Unreachable);
+            }
+            if let Some(theta) =
+                beyond::closest_within_bounds(&self.chain, target, &set.lower, &set.upper)
+                    .filter(|theta| set.violation(theta) <= FAST_PATH_SLACK)
+                    .filter(|theta| (self.chain.tip(theta) - target).norm() > REACHED_MM)
+            {
                 return self.finish(t_s, theta, None, target, 0, FrameStatus::Unreachable);
             }
         }
