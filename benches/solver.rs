@@ -130,7 +130,7 @@ fn frame(c: &mut Criterion) {
                 let (s, c) = (std::f64::consts::FRAC_PI_2 + kappa * length).sin_cos();
                 let tip = Point::new((s - 1.0) / kappa, -c / kappa);
                 solver.solve_frame(0.0, tip);
-                let target = tip * ((chain.length_mm() + 0.05) / tip.norm());
+                let target = tip * ((length + 0.05) / tip.norm());
                 (solver, 1.0 / 30.0, target)
             }
         };

@@ -35,7 +35,9 @@
 
 use std::f64::consts::TAU;
 
+use super::{AngleOpt, FAST_PATH_SLACK};
 use crate::kinematics::{heading_rad, Chain, Point};
+use crate::solver::constraints::FrameConstraints;
 
 /// Passes of the held set's iteration before it is given up (to the SQP):
 /// each pass that changes the set moves a link between held and free.
@@ -59,6 +61,20 @@ fn nearest_within(phi: f64, lo: f64, hi: f64) -> (f64, bool) {
         (lo, true)
     } else {
         (hi, true)
+    }
+}
+
+impl AngleOpt {
+    /// The closest shape to `target` under `set`'s bounds, where the bounds
+    /// keep every tip short of it and the shape satisfies `set`'s rows: then
+    /// the closest under the whole set (see the module's comment).
+    pub(super) fn closest_under_bounds(
+        &self,
+        target: Point,
+        set: &FrameConstraints,
+    ) -> Option<Vec<f64>> {
+        closest_within_bounds(&self.chain, target, &set.lower, &set.upper)
+            .filter(|theta| set.violation(theta) <= FAST_PATH_SLACK)
     }
 }
 
@@ -101,8 +117,8 @@ mod tests {
     use super::*;
     use crate::kinematics::NEUTRAL_ANGLE;
 
-    /// Brute force over one link's angle: the closest tip a two-link chain
-    /// with its first link's angle boxed can reach.
+    /// Brute force over both links' angles: the closest tip a two-link
+    /// chain with its first link's angle boxed can reach.
     #[test]
     fn the_bounded_closest_shape_is_the_brute_forces() {
         let chain = Chain::uniform(2, 20.0).unwrap();

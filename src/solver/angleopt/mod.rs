@@ -512,10 +512,9 @@ impl AngleOpt {
             if let Some(theta) = self.last_link_turned(target, &set) {
                 return self.finish(t_s, theta, None, target, 0, FrameStatus::Unreachable);
             }
-            if let Some(theta) =
-                beyond::closest_within_bounds(&self.chain, target, &set.lower, &set.upper)
-                    .filter(|theta| set.violation(theta) <= FAST_PATH_SLACK)
-                    .filter(|theta| (self.chain.tip(theta) - target).norm() > REACHED_MM)
+            if let Some(theta) = self
+                .closest_under_bounds(target, &set)
+                .filter(|theta| (self.chain.tip(theta) - target).norm() > REACHED_MM)
             {
                 return self.finish(t_s, theta, None, target, 0, FrameStatus::Unreachable);
             }
@@ -608,8 +607,7 @@ impl AngleOpt {
         }
         // The bounds forbid it: the closest shape under the bounds, if the
         // rows allow it too (`beyond.rs`).
-        let theta = beyond::closest_within_bounds(&self.chain, target, &set.lower, &set.upper)
-            .filter(|theta| set.violation(theta) <= FAST_PATH_SLACK)?;
+        let theta = self.closest_under_bounds(target, set)?;
         let status = if (self.chain.tip(&theta) - target).norm() <= REACHED_MM {
             FrameStatus::Ok
         } else {
