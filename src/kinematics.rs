@@ -59,6 +59,14 @@ pub fn heading_rad(v: Point) -> f64 {
     }
 }
 
+/// The total turn (rad, + counter-clockwise) of the circular arc from the
+/// clamp whose chord points at `p`: an arc turns twice as far as its
+/// chord, so twice the chord's turn from neutral. The start every fit and
+/// root find takes for a tip.
+pub fn arc_turn_rad(p: Point) -> f64 {
+    2.0 * (heading_rad(p) - NEUTRAL_ANGLE)
+}
+
 /// The direction of each link in turn along a chain: `(sin θ, cos θ)`
 /// of one angle after another.
 ///

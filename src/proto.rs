@@ -13,6 +13,7 @@ tonic::include_proto!("eapshape.v1");
 pub const FILE_DESCRIPTOR_SET: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/eapshape_descriptor.bin"));
 
+use crate::accuracy::StatusCounts as Counts;
 use crate::model::{StepFit as ModelStepFit, VoltageModel as Model};
 use crate::report::{FrameReport, FrameShape, ShapeReport as Report};
 use crate::solver::track::{NoiseSource, TrackSummary};
@@ -109,13 +110,7 @@ impl ShapeReport {
                 y: r.rms.y,
             }),
             max_residual_mm: r.max_residual_mm,
-            status_counts: Some(StatusCounts {
-                ok: r.status_counts.ok as u64,
-                unreachable: r.status_counts.unreachable as u64,
-                not_converged: r.status_counts.not_converged as u64,
-                outlier: r.status_counts.outlier as u64,
-                at_max_deflection: r.status_counts.at_max_deflection as u64,
-            }),
+            status_counts: Some(StatusCounts::from(&r.status_counts)),
             noise_mm: r.noise_mm,
             track_fit: r.track_fit.as_ref().map(TrackFit::from),
             frames: r
@@ -124,6 +119,30 @@ impl ShapeReport {
                 .enumerate()
                 .map(|(k, f)| Frame::from_report(first + k, f))
                 .collect(),
+        }
+    }
+}
+
+impl From<&Counts> for StatusCounts {
+    fn from(c: &Counts) -> Self {
+        StatusCounts {
+            ok: c.ok as u64,
+            unreachable: c.unreachable as u64,
+            not_converged: c.not_converged as u64,
+            outlier: c.outlier as u64,
+            at_max_deflection: c.at_max_deflection as u64,
+        }
+    }
+}
+
+impl From<&StatusCounts> for Counts {
+    fn from(c: &StatusCounts) -> Self {
+        Counts {
+            ok: c.ok as usize,
+            unreachable: c.unreachable as usize,
+            not_converged: c.not_converged as usize,
+            outlier: c.outlier as usize,
+            at_max_deflection: c.at_max_deflection as usize,
         }
     }
 }

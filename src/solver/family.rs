@@ -6,7 +6,7 @@
 
 use nalgebra::{Matrix2, Vector2};
 
-use crate::kinematics::{heading_rad, Chain, Heading, Point, NEUTRAL_ANGLE};
+use crate::kinematics::{arc_turn_rad, Chain, Heading, Point, NEUTRAL_ANGLE};
 use crate::solver::halved_until_closer;
 
 /// The linear-curvature family `κ(s) = a + b s / L`, written as
@@ -95,7 +95,6 @@ impl CurvatureFamily {
     /// The constant-curvature member whose chord points at the target: a
     /// good, non-singular start.
     pub(crate) fn arc_start(chain: &Chain, target: Point) -> Vector2<f64> {
-        let turn = 2.0 * (heading_rad(target) - NEUTRAL_ANGLE);
-        Vector2::new(turn / chain.length_mm(), 0.0)
+        Vector2::new(arc_turn_rad(target) / chain.length_mm(), 0.0)
     }
 }

@@ -88,13 +88,7 @@ pub fn encode_chunked(solved: &SolvedJob, chunk_frames: usize) -> EncodedResult 
         y: m.rms.y,
     });
     header.max_residual_mm = m.max_residual_mm;
-    header.status_counts = Some(proto::StatusCounts {
-        ok: m.status_counts.ok as u64,
-        unreachable: m.status_counts.unreachable as u64,
-        not_converged: m.status_counts.not_converged as u64,
-        outlier: m.status_counts.outlier as u64,
-        at_max_deflection: m.status_counts.at_max_deflection as u64,
-    });
+    header.status_counts = Some(proto::StatusCounts::from(&m.status_counts));
     let chunks = (0..frames)
         .step_by(chunk_frames)
         .map(|first| {
@@ -166,13 +160,7 @@ pub fn open(format: &str, bytes: &[u8]) -> Result<Opened, StoreError> {
                 metrics: TipMetrics {
                     rms: Rms { x: rms.x, y: rms.y },
                     max_residual_mm: header.max_residual_mm,
-                    status_counts: StatusCounts {
-                        ok: counts.ok as usize,
-                        unreachable: counts.unreachable as usize,
-                        not_converged: counts.not_converged as usize,
-                        outlier: counts.outlier as usize,
-                        at_max_deflection: counts.at_max_deflection as usize,
-                    },
+                    status_counts: StatusCounts::from(&counts),
                 },
                 frames: header.frames as usize,
             };

@@ -339,8 +339,8 @@ fn beyond_the_bounds_reach_the_closest_shape_is_written_down() {
                 ..AngleOptOptions::default()
             };
             let mut solver = AngleOpt::new(&chain, &options).unwrap();
-            solver.solve_frame(0.0, common::Backbone::at(&bent, L));
             let tip = common::Backbone::at(&bent, L);
+            solver.solve_frame(0.0, tip);
             let target = tip * (radius / tip.norm());
             let t = 1.0 / 30.0;
             let set = solver.constraints_for(t, target);

@@ -1381,7 +1381,6 @@ fn frames_curled_past_the_tip_deflection_bound_say_so() {
         assert!(past >= 30, "{name}: {past} frames past the bound");
         for sigma in [0.0, SIGMA] {
             let tips = noisy_tips(&truth, sigma);
-            let targets = tips.clone();
             let track = track_of_tips(times.clone(), &tips);
             for method in [Method::Track, Method::AngleOpt] {
                 let options = SolveOptions {
@@ -1401,7 +1400,7 @@ fn frames_curled_past_the_tip_deflection_bound_say_so() {
                         assert_ne!(f.status, FrameStatus::AtMaxDeflection, "{what}: {d:.3} rad");
                     }
                 }
-                let report = ShapeReport::build(&chain, track.times(), &targets, &solution, None);
+                let report = ShapeReport::build(&chain, track.times(), &tips, &solution, None);
                 assert_eq!(
                     report.status_counts.at_max_deflection,
                     frames_with(&solution, FrameStatus::AtMaxDeflection),

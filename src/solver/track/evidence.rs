@@ -841,7 +841,7 @@ fn aitken_factor(b: f64, d: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kinematics::{heading_rad, Chain, NEUTRAL_ANGLE};
+    use crate::kinematics::{arc_turn_rad, Chain};
 
     #[test]
     fn aitken_extrapolates_a_geometric_series_and_nothing_after_a_zero_step() {
@@ -939,7 +939,7 @@ mod tests {
         for pace in [Pace::Together, Pace::ShapesFirst] {
             let mut u = vec![0.0; t.len() * 3];
             for (k, p) in z.iter().enumerate() {
-                u[k * 3] = 2.0 * (heading_rad(*p) - NEUTRAL_ANGLE);
+                u[k * 3] = arc_turn_rad(*p);
             }
             evidence_is_at_a_maximum(&problem, &mut u, pace);
         }

@@ -109,7 +109,7 @@ use super::{
     FrameStatus, Method, SolveOptions, TrackSolution, REACHED_MM,
 };
 use crate::error::InputError;
-use crate::kinematics::{heading_rad, Chain, Point, NEUTRAL_ANGLE};
+use crate::kinematics::{arc_turn_rad, Chain, Point};
 use crate::track::TipTrack;
 
 mod evidence;
@@ -811,7 +811,7 @@ pub fn fit_track(
     let arcs_through = |points: &mut dyn Iterator<Item = &Point>| -> Vec<f64> {
         let mut u = Vec::with_capacity(n * m);
         for p in points {
-            u.push(2.0 * (heading_rad(*p) - NEUTRAL_ANGLE));
+            u.push(arc_turn_rad(*p));
             u.extend(std::iter::repeat_n(0.0, m - 1));
         }
         u
@@ -1302,7 +1302,7 @@ fn condition_on_tip(family: &ProfileFamily, q: &mut [f64], cov: &DMatrix<f64>, t
     // Last, from the straight profile: where the amplitude vanishes the
     // profile is only the prior's, and can leave the tip insensitive.
     let mut uniform = vec![0.0; m];
-    uniform[0] = 2.0 * (heading_rad(target) - NEUTRAL_ANGLE);
+    uniform[0] = arc_turn_rad(target);
     let identity = DMatrix::identity(m, m);
     let tries = [
         (q.to_vec(), cov),
